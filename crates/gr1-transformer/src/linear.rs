@@ -1,0 +1,140 @@
+//! Linear layers in the two weight orientations GR-1's checkpoints use.
+//!
+//! * [`Linear`] is `torch.nn.Linear`: weight `(out, in)`, `y = x W^T + b`.
+//! * [`Conv1D`] is transformers 4.5.1 `modeling_utils.Conv1D`, used by GR-1's GPT-2 trunk
+//!   (bytedance/GR-1@4a2e956:models/trajectory_gpt2.py) for `c_attn`, `c_proj` and `c_fc`:
+//!   weight `(in, out)`, `y = x W + b`. We keep the stored orientation so checkpoint names and
+//!   shapes map 1:1 and nothing is transposed on load or on export.
+//!
+//! Both fold every leading dimension into one matrix product (`(..., in) -> (N, in)`), which is
+//! one large GEMM instead of a batch of small ones.
+
+use candle_core::{Module, Result, Tensor, D};
+use candle_nn::{Init, VarBuilder};
+
+fn matmul_last_dim(xs: &Tensor, weight_in_out: &Tensor, bias: Option<&Tensor>) -> Result<Tensor> {
+    let mut out_shape = xs.dims().to_vec();
+    let in_dim = xs.dim(D::Minus1)?;
+    let out_dim = weight_in_out.dim(1)?;
+    *out_shape.last_mut().expect("rank >= 1") = out_dim;
+    let x2 = xs.reshape(((), in_dim))?;
+    let y = x2.matmul(weight_in_out)?;
+    let y = match bias {
+        Some(b) => y.broadcast_add(b)?,
+        None => y,
+    };
+    y.reshape(out_shape)
+}
+
+/// `torch.nn.Linear`: keys `weight` `(out, in)` and, if present, `bias` `(out,)`.
+#[derive(Debug, Clone)]
+pub struct Linear {
+    weight: Tensor,
+    bias: Option<Tensor>,
+}
+
+impl Linear {
+    /// Linear with bias; init as PyTorch's default (uniform in `±1/sqrt(in)`).
+    pub fn new(in_dim: usize, out_dim: usize, vb: VarBuilder) -> Result<Self> {
+        Self::with_bias(in_dim, out_dim, true, vb)
+    }
+
+    /// Linear without bias (flamingo-pytorch's `to_q`, `to_kv`, `to_out`, feed-forward).
+    pub fn no_bias(in_dim: usize, out_dim: usize, vb: VarBuilder) -> Result<Self> {
+        Self::with_bias(in_dim, out_dim, false, vb)
+    }
+
+    /// Linear with or without bias.
+    pub fn with_bias(in_dim: usize, out_dim: usize, bias: bool, vb: VarBuilder) -> Result<Self> {
+        let bound = 1.0 / (in_dim.max(1) as f64).sqrt();
+        let init = Init::Uniform {
+            lo: -bound,
+            up: bound,
+        };
+        let weight = vb.get_with_hints((out_dim, in_dim), "weight", init)?;
+        let bias = if bias {
+            Some(vb.get_with_hints(out_dim, "bias", init)?)
+        } else {
+            None
+        };
+        Ok(Self { weight, bias })
+    }
+
+    /// Builds a layer from tensors already in hand (`weight` `(out, in)`).
+    pub fn from_tensors(weight: Tensor, bias: Option<Tensor>) -> Self {
+        Self { weight, bias }
+    }
+
+    /// The `(out, in)` weight.
+    pub fn weight(&self) -> &Tensor {
+        &self.weight
+    }
+
+    /// The bias, if the layer has one.
+    pub fn bias(&self) -> Option<&Tensor> {
+        self.bias.as_ref()
+    }
+}
+
+impl Module for Linear {
+    fn forward(&self, xs: &Tensor) -> Result<Tensor> {
+        matmul_last_dim(xs, &self.weight.t()?, self.bias.as_ref())
+    }
+}
+
+/// HF GPT-2 `Conv1D`: keys `weight` `(in, out)` and `bias` `(out,)`; `y = x @ weight + bias`.
+#[derive(Debug, Clone)]
+pub struct Conv1D {
+    weight: Tensor,
+    bias: Tensor,
+}
+
+impl Conv1D {
+    /// Init N(0, 0.02) weight and zero bias, as GPT-2's `_init_weights`.
+    pub fn new(in_dim: usize, out_dim: usize, vb: VarBuilder) -> Result<Self> {
+        let init = Init::Randn {
+            mean: 0.0,
+            stdev: 0.02,
+        };
+        let weight = vb.get_with_hints((in_dim, out_dim), "weight", init)?;
+        let bias = vb.get_with_hints(out_dim, "bias", Init::Const(0.0))?;
+        Ok(Self { weight, bias })
+    }
+
+    /// The stored `(in, out)` weight.
+    pub fn weight(&self) -> &Tensor {
+        &self.weight
+    }
+}
+
+impl Module for Conv1D {
+    fn forward(&self, xs: &Tensor) -> Result<Tensor> {
+        matmul_last_dim(xs, &self.weight, Some(&self.bias))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{Device, Module};
+
+    #[test]
+    fn conv1d_is_linear_with_transposed_weight() -> Result<()> {
+        let dev = Device::Cpu;
+        let w_in_out = Tensor::arange(0f32, 12., &dev)?.reshape((3, 4))?.affine(0.1, -0.5)?;
+        let b = Tensor::new(&[0.5f32, -1.0, 0.25, 2.0], &dev)?;
+        let x = Tensor::arange(0f32, 30., &dev)?.reshape((2, 5, 3))?.affine(0.05, 0.0)?;
+        let conv = Conv1D {
+            weight: w_in_out.clone(),
+            bias: b.clone(),
+        };
+        let lin = Linear::from_tensors(w_in_out.t()?.contiguous()?, Some(b));
+        let diff = (conv.forward(&x)? - lin.forward(&x)?)?.abs()?.max_all()?.to_scalar::<f32>()?;
+        assert!(diff < 1e-6);
+        assert_eq!(conv.forward(&x)?.dims(), &[2, 5, 4]);
+        // x[0, 0] = [0, 0.05, 0.1]; column 0 of W = [-0.5, -0.1, 0.3]
+        let y00 = conv.forward(&x)?.get(0)?.get(0)?.get(0)?.to_scalar::<f32>()?;
+        assert!((y00 - (0.05 * -0.1 + 0.1 * 0.3 + 0.5)).abs() < 1e-6);
+        Ok(())
+    }
+}
