@@ -118,7 +118,9 @@ impl ClipTextEncoder {
     /// Loads the text tower from `vb` positioned at the CLIP root (GR-1: `model_clip`).
     pub fn new(cfg: &ClipTextConfig, vb: VarBuilder) -> Result<Self> {
         let w = cfg.transformer_width;
-        let token_embedding = vb.pp("token_embedding").get((cfg.vocab_size, w), "weight")?;
+        let token_embedding = vb
+            .pp("token_embedding")
+            .get((cfg.vocab_size, w), "weight")?;
         let positional_embedding = vb.get((cfg.context_length, w), "positional_embedding")?;
         let resblocks = (0..cfg.transformer_layers)
             .map(|i| ResidualAttentionBlock::new(cfg, vb.pp("transformer").pp("resblocks").pp(i)))
@@ -154,13 +156,22 @@ impl ClipTextEncoder {
         let ids = ids.to_dtype(DType::I64)?;
         let rows: Vec<Vec<i64>> = ids.to_vec2()?;
         for row in &rows {
-            if let Some(bad) = row.iter().find(|&&t| t < 0 || t as usize >= self.cfg.vocab_size) {
-                candle_core::bail!("token id {bad} outside the vocabulary of {}", self.cfg.vocab_size)
+            if let Some(bad) = row
+                .iter()
+                .find(|&&t| t < 0 || t as usize >= self.cfg.vocab_size)
+            {
+                candle_core::bail!(
+                    "token id {bad} outside the vocabulary of {}",
+                    self.cfg.vocab_size
+                )
             }
         }
         let flat = ids.flatten_all()?.to_dtype(DType::U32)?;
         let w = self.cfg.transformer_width;
-        let xs = self.token_embedding.index_select(&flat, 0)?.reshape((b, n, w))?;
+        let xs = self
+            .token_embedding
+            .index_select(&flat, 0)?
+            .reshape((b, n, w))?;
         let xs = xs.broadcast_add(&self.positional_embedding.narrow(0, 0, n)?)?;
         let causal_bias = causal_bias(n, xs.dtype(), xs.device())?;
         let mut xs = xs;
@@ -181,7 +192,10 @@ impl ClipTextEncoder {
 
 /// GR-1's post-processing of the text feature: `e / (||e||_2 + 1e-6)` over the last dimension.
 pub fn normalize_text_features(features: &Tensor) -> Result<Tensor> {
-    let norm = features.sqr()?.sum_keepdim(candle_core::D::Minus1)?.sqrt()?;
+    let norm = features
+        .sqr()?
+        .sum_keepdim(candle_core::D::Minus1)?
+        .sqrt()?;
     features.broadcast_div(&(norm + 1e-6)?)
 }
 
@@ -199,7 +213,13 @@ fn first_argmax(row: &[i64]) -> usize {
 /// `build_attention_mask`).
 fn causal_bias(n: usize, dtype: DType, dev: &candle_core::Device) -> Result<Tensor> {
     let v: Vec<f32> = (0..n * n)
-        .map(|ij| if ij % n > ij / n { f32::NEG_INFINITY } else { 0.0 })
+        .map(|ij| {
+            if ij % n > ij / n {
+                f32::NEG_INFINITY
+            } else {
+                0.0
+            }
+        })
         .collect();
     Tensor::from_vec(v, (n, n), dev)?.to_dtype(dtype)
 }

@@ -37,6 +37,7 @@
 pub mod clip_text;
 pub mod mae;
 pub mod perceiver;
+pub mod preprocess;
 pub mod state;
 
 pub use clip_text::{normalize_text_features, ClipTextConfig, ClipTextEncoder};

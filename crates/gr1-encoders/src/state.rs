@@ -56,7 +56,8 @@ impl StateEncoder {
         let arm = self.embed_arm_state.forward(arm)?;
         let gripper = self.embed_gripper_state.forward(gripper)?;
         let rank = arm.rank();
-        self.embed_state.forward(&Tensor::cat(&[&arm, &gripper], rank - 1)?)
+        self.embed_state
+            .forward(&Tensor::cat(&[&arm, &gripper], rank - 1)?)
     }
 }
 

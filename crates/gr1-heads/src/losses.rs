@@ -33,7 +33,10 @@ pub fn masked_timestep_mean(values: &Tensor, mask: &Tensor) -> Result<Tensor> {
     let per_step = values.reshape((b, l, ()))?.mean(D::Minus1)?; // (b, l)
     let mask = mask.to_dtype(per_step.dtype())?;
     let total = (per_step * &mask)?.sum_all()?;
-    let count = mask.sum_all()?.to_dtype(candle_core::DType::F64)?.to_scalar::<f64>()?;
+    let count = mask
+        .sum_all()?
+        .to_dtype(candle_core::DType::F64)?
+        .to_scalar::<f64>()?;
     total / count.max(1.0)
 }
 
@@ -56,7 +59,14 @@ mod tests {
         let x = Tensor::new(&[-100f32, -40., 0., 0.3, 40., 100.], &Device::Cpu)?;
         let t = Tensor::new(&[1f32, 0., 1., 1., 0., 1.], &Device::Cpu)?;
         let l = bce_with_logits(&x, &t)?.to_vec1::<f32>()?;
-        let want = [100.0f64, 4.25e-18, 2f64.ln(), (1.0 + (-0.3f64).exp()).ln(), 40.0, 3.7e-44];
+        let want = [
+            100.0f64,
+            4.25e-18,
+            2f64.ln(),
+            (1.0 + (-0.3f64).exp()).ln(),
+            40.0,
+            3.7e-44,
+        ];
         for (g, w) in l.iter().zip(want) {
             assert!(g.is_finite());
             assert!((*g as f64 - w).abs() < 1e-5, "{g} vs {w}");

@@ -10,7 +10,7 @@ use candle_core::{Device, Result, Tensor};
 
 /// `(1, grid * grid, dim)` table; `dim` must be a multiple of 4.
 pub fn sincos_2d(dim: usize, grid: usize, dev: &Device) -> Result<Tensor> {
-    if dim % 4 != 0 {
+    if !dim.is_multiple_of(4) {
         candle_core::bail!("sin-cos table width {dim} is not a multiple of 4")
     }
     let quarter = dim / 4;
@@ -34,9 +34,20 @@ mod tests {
 
     #[test]
     fn first_half_encodes_the_column() -> Result<()> {
-        let t = sincos_2d(8, 3, &Device::Cpu)?.squeeze(0)?.to_vec2::<f32>()?;
+        let t = sincos_2d(8, 3, &Device::Cpu)?
+            .squeeze(0)?
+            .to_vec2::<f32>()?;
         // patch 1 = row 0, column 1: column half is sin(1), sin(0.01), cos(1), cos(0.01).
-        let want = [1f64.sin(), 0.01f64.sin(), 1f64.cos(), 0.01f64.cos(), 0., 0., 1., 1.];
+        let want = [
+            1f64.sin(),
+            0.01f64.sin(),
+            1f64.cos(),
+            0.01f64.cos(),
+            0.,
+            0.,
+            1.,
+            1.,
+        ];
         for (g, w) in t[1].iter().zip(want) {
             assert!((*g as f64 - w).abs() < 1e-6, "{g} vs {w}");
         }

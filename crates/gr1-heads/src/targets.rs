@@ -57,7 +57,12 @@ pub fn denormalize_patches(pred: &Tensor, reference: &Tensor) -> Result<Tensor> 
 }
 
 /// Inverse of [`patchify`]: `(..., gh * gw, p * p * c)` -> `(..., c, gh * p, gw * p)`.
-pub fn unpatchify(patches: &Tensor, patch: usize, channels: usize, grid_h: usize) -> Result<Tensor> {
+pub fn unpatchify(
+    patches: &Tensor,
+    patch: usize,
+    channels: usize,
+    grid_h: usize,
+) -> Result<Tensor> {
     let dims = patches.dims();
     let (lead, tail) = dims.split_at(dims.len() - 2);
     let grid_w = tail[0] / grid_h;
@@ -80,7 +85,9 @@ mod tests {
     fn patch_order_is_row_col_then_py_px_c() -> Result<()> {
         // 2 channels, 4x4 image, patch 2: value = c * 100 + y * 10 + x.
         let v: Vec<f32> = (0..2)
-            .flat_map(|c| (0..4).flat_map(move |y| (0..4).map(move |x| (c * 100 + y * 10 + x) as f32)))
+            .flat_map(|c| {
+                (0..4).flat_map(move |y| (0..4).map(move |x| (c * 100 + y * 10 + x) as f32))
+            })
             .collect();
         let img = Tensor::from_vec(v, (1, 2, 4, 4), &Device::Cpu)?;
         let p = patchify(&img, 2)?;
@@ -91,7 +98,10 @@ mod tests {
         // patch 2 = row 1, col 0.
         assert_eq!(rows[2][0], 20.);
         let back = unpatchify(&p, 2, 2, 2)?;
-        assert_eq!(back.flatten_all()?.to_vec1::<f32>()?, img.flatten_all()?.to_vec1::<f32>()?);
+        assert_eq!(
+            back.flatten_all()?.to_vec1::<f32>()?,
+            img.flatten_all()?.to_vec1::<f32>()?
+        );
         Ok(())
     }
 

@@ -155,7 +155,10 @@ impl VideoDecoder {
     pub fn forward(&self, query_outputs: &Tensor) -> Result<Tensor> {
         let (b, l, q, h) = query_outputs.dims4()?;
         let n = self.cfg.num_patches();
-        let queries = self.decoder_embed.forward(query_outputs)?.reshape((b * l, q, h))?;
+        let queries = self
+            .decoder_embed
+            .forward(query_outputs)?
+            .reshape((b * l, q, h))?;
         let mask_tokens = self
             .mask_token
             .reshape((1, 1, h))?

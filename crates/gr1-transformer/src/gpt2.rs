@@ -105,7 +105,9 @@ impl Attention {
             bias: Some(&mask.bias),
         };
         let attn_drop = train.then_some(self.attn_pdrop);
-        let ys = merge_heads(&scaled_dot_product(&q, &k, &v, scale, score_mask, attn_drop)?)?;
+        let ys = merge_heads(&scaled_dot_product(
+            &q, &k, &v, scale, score_mask, attn_drop,
+        )?)?;
         dropout(&self.c_proj.forward(&ys)?, self.resid_pdrop, train)
     }
 }
@@ -245,10 +247,18 @@ impl CausalTransformer {
     /// 0 for one they may not (padding, query tokens). Returns `(b, s, H)`.
     ///
     /// `train` turns dropout on.
-    pub fn forward(&self, inputs_embeds: &Tensor, key_mask: &Tensor, train: bool) -> Result<Tensor> {
+    pub fn forward(
+        &self,
+        inputs_embeds: &Tensor,
+        key_mask: &Tensor,
+        train: bool,
+    ) -> Result<Tensor> {
         let (b, s, hidden) = inputs_embeds.dims3()?;
         if hidden != self.cfg.n_embd {
-            candle_core::bail!("trunk input width {hidden}, expected n_embd {}", self.cfg.n_embd)
+            candle_core::bail!(
+                "trunk input width {hidden}, expected n_embd {}",
+                self.cfg.n_embd
+            )
         }
         if s > self.cfg.n_ctx {
             candle_core::bail!(

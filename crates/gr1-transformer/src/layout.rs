@@ -115,7 +115,9 @@ impl TokenLayout {
             return Err("[OBS_HAND] queries need the hand camera (use_hand_rgb)".into());
         }
         if self.obs_hand_queries && !self.obs_queries {
-            return Err("[OBS_HAND] queries (fwd_pred_hand) need the [OBS] queries (fwd_pred)".into());
+            return Err(
+                "[OBS_HAND] queries (fwd_pred_hand) need the [OBS] queries (fwd_pred)".into(),
+            );
         }
         if self.act_query && !self.state {
             return Err("the [ACT] query needs the state token (robot data)".into());
@@ -256,7 +258,11 @@ mod tests {
         let kinds = l.kinds();
         for (i, v) in m[0].iter().enumerate() {
             let (t, k) = (i / 15, i % 15);
-            let want = if kinds[k].is_query() || t == 2 { 0.0 } else { 1.0 };
+            let want = if kinds[k].is_query() || t == 2 {
+                0.0
+            } else {
+                1.0
+            };
             assert_eq!(*v, want, "token {i}");
         }
         Ok(())

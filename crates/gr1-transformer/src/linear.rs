@@ -121,19 +121,31 @@ mod tests {
     #[test]
     fn conv1d_is_linear_with_transposed_weight() -> Result<()> {
         let dev = Device::Cpu;
-        let w_in_out = Tensor::arange(0f32, 12., &dev)?.reshape((3, 4))?.affine(0.1, -0.5)?;
+        let w_in_out = Tensor::arange(0f32, 12., &dev)?
+            .reshape((3, 4))?
+            .affine(0.1, -0.5)?;
         let b = Tensor::new(&[0.5f32, -1.0, 0.25, 2.0], &dev)?;
-        let x = Tensor::arange(0f32, 30., &dev)?.reshape((2, 5, 3))?.affine(0.05, 0.0)?;
+        let x = Tensor::arange(0f32, 30., &dev)?
+            .reshape((2, 5, 3))?
+            .affine(0.05, 0.0)?;
         let conv = Conv1D {
             weight: w_in_out.clone(),
             bias: b.clone(),
         };
         let lin = Linear::from_tensors(w_in_out.t()?.contiguous()?, Some(b));
-        let diff = (conv.forward(&x)? - lin.forward(&x)?)?.abs()?.max_all()?.to_scalar::<f32>()?;
+        let diff = (conv.forward(&x)? - lin.forward(&x)?)?
+            .abs()?
+            .max_all()?
+            .to_scalar::<f32>()?;
         assert!(diff < 1e-6);
         assert_eq!(conv.forward(&x)?.dims(), &[2, 5, 4]);
         // x[0, 0] = [0, 0.05, 0.1]; column 0 of W = [-0.5, -0.1, 0.3]
-        let y00 = conv.forward(&x)?.get(0)?.get(0)?.get(0)?.to_scalar::<f32>()?;
+        let y00 = conv
+            .forward(&x)?
+            .get(0)?
+            .get(0)?
+            .get(0)?
+            .to_scalar::<f32>()?;
         assert!((y00 - (0.05 * -0.1 + 0.1 * 0.3 + 0.5)).abs() < 1e-6);
         Ok(())
     }

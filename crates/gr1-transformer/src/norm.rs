@@ -84,7 +84,9 @@ mod tests {
 
     fn sample(shape: &[usize]) -> Result<Tensor> {
         let n: usize = shape.iter().product();
-        let v: Vec<f32> = (0..n).map(|i| ((i * 37 % 101) as f32 / 17.0).sin() * 3.0).collect();
+        let v: Vec<f32> = (0..n)
+            .map(|i| ((i * 37 % 101) as f32 / 17.0).sin() * 3.0)
+            .collect();
         Tensor::from_vec(v, shape, &Device::Cpu)
     }
 
@@ -113,7 +115,9 @@ mod tests {
         let loss = (y.sqr()?.sum_all()? + y.sum_all()?)?;
         let grads = loss.backward()?;
         for (name, v) in [("x", &x), ("weight", &w), ("bias", &b)] {
-            let g = grads.get(v).unwrap_or_else(|| panic!("no gradient for {name}"));
+            let g = grads
+                .get(v)
+                .unwrap_or_else(|| panic!("no gradient for {name}"));
             assert!(g.abs()?.sum_all()?.to_scalar::<f32>()? > 0.0, "{name}");
         }
         Ok(())

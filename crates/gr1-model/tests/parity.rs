@@ -1,0 +1,108 @@
+//! Golden parity with the official PyTorch GR-1 on the tiny random-weight fixture
+//! (`tests/fixtures/gr1-tiny`, produced by bytedance/GR-1@4a2e956 with torch 2.15 on CPU).
+//! Every output and every recorded intermediate must agree within 1e-4 absolute.
+
+use std::collections::HashMap;
+use std::path::PathBuf;
+
+use candle_core::{DType, Device, Tensor};
+use gr1_model::io::read_inputs;
+use gr1_model::{build_model, Gr1Config, TrainingTargets, WeightStore};
+
+const ATOL: f32 = 1e-4;
+
+fn fixture(name: &str) -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("../../tests/fixtures/gr1-tiny")
+        .join(name)
+}
+
+fn golden() -> HashMap<String, Tensor> {
+    candle_core::safetensors::load(fixture("outputs.safetensors"), &Device::Cpu).unwrap()
+}
+
+fn tiny_config() -> Gr1Config {
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(fixture("config.json")).unwrap()).unwrap();
+    Gr1Config::from_official_json(&json, "config.json").unwrap()
+}
+
+fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
+    assert_eq!(a.dims(), b.dims(), "shape");
+    let a = a.to_dtype(DType::F32).unwrap();
+    let b = b.to_dtype(DType::F32).unwrap();
+    (a - b)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .max(0)
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap()
+}
+
+#[test]
+fn fixture_config_translates_to_the_tiny_preset() {
+    assert_eq!(tiny_config(), Gr1Config::tiny());
+}
+
+#[test]
+fn every_output_and_intermediate_matches_pytorch() {
+    let dev = Device::Cpu;
+    let cfg = tiny_config();
+    let store = WeightStore::from_safetensors(&fixture("model.safetensors")).unwrap();
+    let (model, weights) = build_model(&cfg, &store, &dev).unwrap();
+    // The known-unused keys are reported, not loaded.
+    assert!(weights
+        .ignored
+        .iter()
+        .any(|k| k == "transformer.h.0.attn.bias"));
+    assert!(weights
+        .ignored
+        .iter()
+        .any(|k| k == "model_clip.logit_scale"));
+    assert!(weights
+        .ignored
+        .iter()
+        .any(|k| k.starts_with("model_clip.visual.")));
+    assert!(weights.filled.is_empty(), "{:?}", weights.filled);
+
+    let inputs = read_inputs(&fixture("inputs.safetensors"), &cfg, &dev).unwrap();
+    let mut trace = Default::default();
+    let out = model
+        .forward(
+            &inputs,
+            &cfg.layout(TrainingTargets::ALL),
+            false,
+            Some(&mut trace),
+        )
+        .unwrap();
+    let golden = golden();
+    let mut checked = 0;
+    for (name, got) in out.named() {
+        let d = max_abs_diff(got, &golden[name]);
+        eprintln!("{name}: max abs diff {d:.2e}");
+        assert!(d <= ATOL, "{name}: max abs diff {d}");
+        checked += 1;
+    }
+    assert_eq!(checked, 6, "all six official outputs");
+    for (name, want) in golden.iter().filter(|(n, _)| n.starts_with("inter.")) {
+        let got = trace
+            .get(name)
+            .unwrap_or_else(|| panic!("{name} not traced"));
+        let d = max_abs_diff(got, want);
+        eprintln!("{name}: max abs diff {d:.2e}");
+        assert!(d <= ATOL, "{name}: max abs diff {d}");
+        checked += 1;
+    }
+    assert_eq!(checked, 6 + 11, "all eleven recorded intermediates");
+}
+
+#[test]
+fn sincos_table_matches_the_official_generator() {
+    let want = &golden()["ref.decoder_pos_embed_sincos"];
+    let got = gr1_heads::sincos::sincos_2d(64, 14, &Device::Cpu).unwrap();
+    assert!(max_abs_diff(&got, want) < 1e-6);
+}
