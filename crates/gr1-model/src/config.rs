@@ -525,28 +525,37 @@ mod tests {
 
     #[test]
     fn official_flat_config_translates_to_the_preset() {
-        let json: Value = serde_json::from_str(
-            r#"{"embed_dim": 384, "n_layer": 12, "n_head": 12, "activation_function": "relu", "dropout": 0.1,
+        let json: Value = serde_json::from_str(OFFICIAL).unwrap();
+        let cfg = Gr1Config::from_official_json(&json, "configs.json").unwrap();
+        assert_eq!(cfg, Gr1Config::gr1_calvin());
+    }
+
+    /// bytedance/GR-1@4a2e956:logs/configs.json
+    const OFFICIAL: &str = r#"{"embed_dim": 384, "n_layer": 12, "n_head": 12, "activation_function": "relu", "dropout": 0.1,
             "n_positions": 1024, "device": "cuda", "resampler_depth": 3, "resampler_dim_head": 128,
             "resampler_heads": 4, "resampler_num_media_embeds": 1, "resampler_num_latents": 9, "seq_len": 10,
             "action_mode": "ee_rel_pose", "act_dim": 7, "state_dim": 7, "use_hand_rgb": true,
             "clip_backbone": "ViT-B/32", "act_pred": true, "fwd_pred": true, "fwd_pred_hand": true,
             "fwd_pred_next_n": 3, "without_norm_pix_loss": false, "img_feat_dim": 768,
-            "patch_feat_dim": 768, "lang_feat_dim": 512}"#,
-        )
-        .unwrap();
-        let cfg = Gr1Config::from_official_json(&json, "configs.json").unwrap();
-        assert_eq!(cfg, Gr1Config::gr1_calvin());
-    }
+            "patch_feat_dim": 768, "lang_feat_dim": 512}"#;
 
     #[test]
     fn bad_fields_are_named() {
-        let json: Value =
-            serde_json::from_str(r#"{"embed_dim": 384, "n_layer": "twelve"}"#).unwrap();
+        let mut json: Value = serde_json::from_str(OFFICIAL).unwrap();
+        json["n_layer"] = Value::from("twelve");
         let e = Gr1Config::from_official_json(&json, "c.json")
             .unwrap_err()
             .to_string();
-        assert!(e.contains("c.json") && e.contains("`n_layer`"), "{e}");
+        assert!(
+            e.contains("c.json: field `n_layer`: expected a non-negative integer"),
+            "{e}"
+        );
+        let mut json: Value = serde_json::from_str(OFFICIAL).unwrap();
+        json["lang_feat_dim"] = Value::from(768);
+        let e = Gr1Config::from_official_json(&json, "c.json")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("`lang_feat_dim`: 768 does not match"), "{e}");
         let json: Value = serde_json::from_str(r#"{"n_layer": 2}"#).unwrap();
         let e = Gr1Config::from_official_json(&json, "c.json")
             .unwrap_err()
