@@ -383,6 +383,7 @@ pub fn write_safetensors(
     std::fs::File::open(&tmp)
         .and_then(|f| f.sync_all())
         .map_err(io)?;
+    make_readable(&tmp).map_err(io)?;
     std::fs::rename(&tmp, path).map_err(io)?;
     Ok(())
 }
@@ -400,6 +401,17 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     f.sync_all().map_err(io)?;
     drop(f);
     std::fs::rename(&tmp, path).map_err(io)
+}
+
+/// safetensors creates its file owner-only; model files are meant to be shared.
+fn make_readable(path: &Path) -> std::io::Result<()> {
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::PermissionsExt as _;
+        std::fs::set_permissions(path, std::fs::Permissions::from_mode(0o644))?;
+    }
+    let _ = path;
+    Ok(())
 }
 
 fn tmp_path(path: &Path) -> PathBuf {

@@ -171,8 +171,7 @@ fn inputs_error(edit: impl FnOnce(&mut std::collections::BTreeMap<String, Tensor
             .collect();
     edit(&mut t);
     inputs_from_tensors("inputs.safetensors", t, &Gr1Config::tiny())
-        .err()
-        .expect("bad inputs were accepted")
+        .expect_err("bad inputs were accepted")
         .to_string()
 }
 
@@ -231,4 +230,16 @@ fn bad_inputs_name_the_tensor_and_what_was_expected() {
         e.contains("inputs.safetensors: not a readable safetensors file"),
         "{e}"
     );
+}
+
+#[test]
+fn model_configs_in_the_repository_match_the_presets() {
+    let dir = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../models");
+    for (file, preset) in [
+        ("gr1-calvin.json", Gr1Config::gr1_calvin()),
+        ("gr1-tiny.json", Gr1Config::tiny()),
+    ] {
+        let cfg = gr1_model::io::read_config(&dir.join(file)).unwrap();
+        assert_eq!(cfg, preset, "{file}");
+    }
 }

@@ -1,1 +1,48 @@
-fn main() {}
+//! `gr1`: the command-line front end of the gr1 workspace. Argument parsing, progress and error
+//! reporting only; the work lives in the library crates.
+
+mod cmd;
+
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+
+/// GR-1 (Wu et al., ICLR 2024) in Rust: convert official weights, run, benchmark.
+#[derive(Debug, Parser)]
+#[command(name = "gr1", version, about)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Turn an official GR-1 state dict and configuration into a gr1 model folder.
+    Convert(cmd::convert::Args),
+    /// Run a model folder on a batch of inputs and write every prediction.
+    Predict(cmd::predict::Args),
+    /// Compare the tensors of two safetensors files (e.g. gr1's outputs against PyTorch's).
+    Compare(cmd::compare::Args),
+    /// Time the full model on this machine.
+    Bench(cmd::bench::Args),
+    /// Print a preset or translated official configuration as gr1's `config.json`.
+    Config(cmd::config::Args),
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Convert(args) => cmd::convert::run(args),
+        Command::Predict(args) => cmd::predict::run(args),
+        Command::Compare(args) => cmd::compare::run(args),
+        Command::Bench(args) => cmd::bench::run(args),
+        Command::Config(args) => cmd::config::run(args),
+    };
+    match result {
+        Ok(code) => code,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}

@@ -1,0 +1,53 @@
+//! `gr1 predict`: run a model folder on an inputs file.
+
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use anyhow::Result;
+use candle_core::Device;
+use gr1_model::io::read_inputs;
+use gr1_model::weights::write_safetensors;
+use gr1_model::{load_model_dir, TrainingTargets};
+
+#[derive(Debug, clap::Args)]
+pub struct Args {
+    /// A model folder written by `gr1 convert`.
+    #[arg(long)]
+    model: PathBuf,
+    /// Inputs stored like the parity fixture: rgb, hand_rgb (U8 raw or F32 normalised),
+    /// state_arm, state_gripper, language (token ids), attention_mask.
+    #[arg(long)]
+    inputs: PathBuf,
+    /// Where to write the predictions (official names).
+    #[arg(long)]
+    out: PathBuf,
+    /// Comma-separated training targets: act_pred, fwd_pred, fwd_pred_hand.
+    #[arg(long, default_value = "act_pred,fwd_pred,fwd_pred_hand", value_parser = TrainingTargets::parse)]
+    training_target: TrainingTargets,
+    /// Also write the intermediates (`inter.*`: CLIP, MAE, resampler, trunk input and output).
+    #[arg(long)]
+    trace: bool,
+}
+
+pub fn run(args: Args) -> Result<ExitCode> {
+    let dev = Device::Cpu;
+    let (model, _) = load_model_dir(&args.model, &dev)?;
+    let cfg = model.config().clone();
+    let inputs = read_inputs(&args.inputs, &cfg, &dev)?;
+    let layout = cfg.layout(args.training_target);
+    let mut trace = BTreeMap::new();
+    let out = model.forward(&inputs, &layout, false, args.trace.then_some(&mut trace))?;
+    let mut tensors: BTreeMap<String, candle_core::Tensor> = out
+        .named()
+        .into_iter()
+        .map(|(n, t)| (n.to_string(), t.clone()))
+        .collect();
+    tensors.extend(trace);
+    write_safetensors(&args.out, &tensors, None)?;
+    for (name, t) in &tensors {
+        println!("{name}: {:?}", t.dims());
+    }
+    println!("wrote {}", args.out.display());
+    Ok(ExitCode::SUCCESS)
+}
