@@ -8,7 +8,8 @@
 //! * [`MaeImageEncoder`]: the MAE ViT-B/16 encoder in timm naming (frozen), returning the CLS and
 //!   patch tokens after the final norm;
 //! * [`PerceiverResampler`]: flamingo-pytorch's resampler, 196 patch tokens -> 9 latents;
-//! * [`StateEncoder`]: arm pose + one-hot gripper -> one token.
+//! * [`StateEncoder`]: arm pose + one-hot gripper -> one token;
+//! * [`ClipTokenizer`]: OpenAI's `clip.tokenize` (77 ids), with the vocabulary embedded.
 //!
 //! Each takes a `candle_nn::VarBuilder` positioned at its checkpoint prefix. A tiny MAE encoder
 //! with zero weights, to show the shapes:
@@ -35,12 +36,14 @@
 //! ```
 
 pub mod clip_text;
+pub mod clip_tokenizer;
 pub mod mae;
 pub mod perceiver;
 pub mod preprocess;
 pub mod state;
 
 pub use clip_text::{normalize_text_features, ClipTextConfig, ClipTextEncoder};
+pub use clip_tokenizer::{ClipTokenizer, TokenizerError};
 pub use mae::{MaeConfig, MaeFeatures, MaeImageEncoder};
 pub use perceiver::{PerceiverResampler, PerceiverResamplerConfig};
 pub use state::{gripper_one_hot, StateEncoder, StateEncoderConfig};
