@@ -31,6 +31,19 @@ pub fn read_config(path: &Path) -> Result<Gr1Config> {
     Ok(cfg)
 }
 
+/// Reads an official configuration file (see [`Gr1Config::from_official_json`]).
+pub fn read_official_config(path: &Path) -> Result<Gr1Config> {
+    let text = std::fs::read_to_string(path).map_err(|e| Error::Io {
+        path: path.to_path_buf(),
+        source: e,
+    })?;
+    let json: serde_json::Value = serde_json::from_str(&text).map_err(|e| Error::Format {
+        path: path.to_path_buf(),
+        message: format!("not JSON: {e}"),
+    })?;
+    Gr1Config::from_official_json(&json, &path.display().to_string())
+}
+
 /// Builds GR-1 from a store with the strict key check.
 pub fn build_model(
     cfg: &Gr1Config,
@@ -87,7 +100,12 @@ pub const INPUT_NAMES: [&str; 6] = [
 /// against `cfg`. Images may be `F32` (already normalised) or `U8` (raw RGB, normalised here
 /// with the ImageNet mean/std). `hand_rgb` is required when `cfg.use_hand_rgb`.
 pub fn read_inputs(path: &Path, cfg: &Gr1Config, dev: &Device) -> Result<Gr1Inputs> {
-    let file = path.display().to_string();
+    let tensors = read_input_tensors(path, dev)?;
+    inputs_from_tensors(&path.display().to_string(), tensors, cfg)
+}
+
+/// Every tensor of an inputs file, unchecked (see [`inputs_from_tensors`]).
+pub fn read_input_tensors(path: &Path, dev: &Device) -> Result<BTreeMap<String, Tensor>> {
     let bytes = std::fs::read(path).map_err(|e| Error::Io {
         path: path.to_path_buf(),
         source: e,
@@ -100,7 +118,7 @@ pub fn read_inputs(path: &Path, cfg: &Gr1Config, dev: &Device) -> Result<Gr1Inpu
                 e.to_string().lines().next().unwrap_or("")
             ),
         })?;
-    inputs_from_tensors(&file, tensors.into_iter().collect(), cfg)
+    Ok(tensors.into_iter().collect())
 }
 
 /// Checks named input tensors against `cfg` (see [`read_inputs`]); `file` names them in errors.
@@ -241,4 +259,78 @@ pub fn inputs_from_tensors(
         language,
         attention_mask,
     })
+}
+
+/// The metadata key under which an exported file carries its `config.json`.
+pub const EXPORT_CONFIG_KEY: &str = "gr1.config";
+
+/// Writes a model folder as one self-describing safetensors file: every tensor of
+/// `model.safetensors` plus the model configuration (JSON) in the metadata under
+/// [`EXPORT_CONFIG_KEY`]. Tensors are copied as stored (bit for bit).
+pub fn export_model(dir: &Path, file: &Path) -> Result<()> {
+    let cfg_path = dir.join(CONFIG_FILE);
+    let cfg = read_config(&cfg_path)?;
+    let weights = dir.join(WEIGHTS_FILE);
+    let tensors =
+        candle_core::safetensors::load(&weights, &Device::Cpu).map_err(|e| Error::Format {
+            path: weights.clone(),
+            message: format!(
+                "not a readable safetensors file: {}",
+                e.to_string().lines().next().unwrap_or("")
+            ),
+        })?;
+    let mut meta = HashMap::new();
+    meta.insert(
+        EXPORT_CONFIG_KEY.to_string(),
+        serde_json::to_string(&cfg).expect("config serialises"),
+    );
+    crate::weights::write_safetensors(file, &tensors.into_iter().collect(), Some(meta))
+}
+
+/// Unpacks a file written by [`export_model`] into a model folder.
+pub fn import_model(file: &Path, dir: &Path) -> Result<Gr1Config> {
+    let bytes = std::fs::read(file).map_err(|e| Error::Io {
+        path: file.to_path_buf(),
+        source: e,
+    })?;
+    let bad = |message: String| Error::Format {
+        path: file.to_path_buf(),
+        message,
+    };
+    let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes)
+        .map_err(|e| bad(format!("not a readable safetensors file: {e}")))?;
+    let json = meta
+        .metadata()
+        .as_ref()
+        .and_then(|m| m.get(EXPORT_CONFIG_KEY))
+        .ok_or_else(|| {
+            bad(format!(
+                "no `{EXPORT_CONFIG_KEY}` metadata: not a file written by `gr1 export`"
+            ))
+        })?;
+    let cfg: Gr1Config = serde_json::from_str(json).map_err(|e| {
+        bad(format!(
+            "metadata `{EXPORT_CONFIG_KEY}` is not a gr1 config: {e}"
+        ))
+    })?;
+    cfg.validate(&file.display().to_string())?;
+    let tensors = candle_core::safetensors::load_buffer(&bytes, &Device::Cpu)?;
+    std::fs::create_dir_all(dir).map_err(|e| Error::Io {
+        path: dir.to_path_buf(),
+        source: e,
+    })?;
+    write_atomic(
+        &dir.join(CONFIG_FILE),
+        serde_json::to_string_pretty(&cfg)
+            .expect("config serialises")
+            .as_bytes(),
+    )?;
+    let mut meta = HashMap::new();
+    meta.insert("format".to_string(), "gr1".to_string());
+    crate::weights::write_safetensors(
+        &dir.join(WEIGHTS_FILE),
+        &tensors.into_iter().collect(),
+        Some(meta),
+    )?;
+    Ok(cfg)
 }

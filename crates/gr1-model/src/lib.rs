@@ -39,7 +39,11 @@ pub mod bench;
 pub mod config;
 pub mod error;
 pub mod gr1;
+pub mod hf_layout;
+pub mod hub;
 pub mod io;
+pub mod sources;
+pub mod torch;
 pub mod weights;
 
 pub use config::{Gr1Config, TrainingTargets};

@@ -7,7 +7,7 @@ use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
 
-/// GR-1 (Wu et al., ICLR 2024) in Rust: convert official weights, run, benchmark.
+/// GR-1 (Wu et al., ICLR 2024) in Rust: convert official weights, run, benchmark, export.
 #[derive(Debug, Parser)]
 #[command(name = "gr1", version, about)]
 struct Cli {
@@ -27,6 +27,12 @@ enum Command {
     Bench(cmd::bench::Args),
     /// Print a preset or translated official configuration as gr1's `config.json`.
     Config(cmd::config::Args),
+    /// Print the 77 CLIP token ids of an instruction as a JSON array.
+    Tokenize(cmd::tokenize::Args),
+    /// Write a model folder as one self-describing safetensors file.
+    Export(cmd::export::ExportArgs),
+    /// Unpack a file written by `gr1 export` into a model folder.
+    Import(cmd::export::ImportArgs),
 }
 
 fn main() -> ExitCode {
@@ -37,6 +43,9 @@ fn main() -> ExitCode {
         Command::Compare(args) => cmd::compare::run(args),
         Command::Bench(args) => cmd::bench::run(args),
         Command::Config(args) => cmd::config::run(args),
+        Command::Tokenize(args) => cmd::tokenize::run(args),
+        Command::Export(args) => cmd::export::export(args),
+        Command::Import(args) => cmd::export::import(args),
     };
     match result {
         Ok(code) => code,

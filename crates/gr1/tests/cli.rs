@@ -20,19 +20,24 @@ fn gr1(args: &[&str]) -> (bool, String) {
     (out.status.success(), text)
 }
 
+/// `gr1 convert` of a fixture weights file with the fixture's configuration into `out`.
+fn convert_fixture(weights: &str, out: &std::path::Path) -> (bool, String) {
+    gr1(&[
+        "convert",
+        "--weights",
+        fixture(weights).to_str().unwrap(),
+        "--official-config",
+        fixture("config.json").to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ])
+}
+
 #[test]
 fn convert_predict_compare_reproduces_pytorch() {
     let dir = tempfile::tempdir().unwrap();
     let model = dir.path().join("model");
-    let (ok, text) = gr1(&[
-        "convert",
-        "--weights",
-        fixture("model.safetensors").to_str().unwrap(),
-        "--official-config",
-        fixture("config.json").to_str().unwrap(),
-        "--out",
-        model.to_str().unwrap(),
-    ]);
+    let (ok, text) = convert_fixture("model.safetensors", &model);
     assert!(ok, "{text}");
     assert!(text.contains("369511 trainable parameters"), "{text}");
     for f in ["config.json", "model.safetensors", "README.md"] {
@@ -121,5 +126,210 @@ fn bad_files_give_clear_errors_and_no_panic() {
     assert!(
         !dir.path().join("m").exists(),
         "nothing is written on failure"
+    );
+}
+
+fn gr1_env(args: &[&str], env: &[(&str, &std::path::Path)]) -> (bool, String) {
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_gr1"));
+    cmd.args(args)
+        .env("HF_HUB_OFFLINE", "1")
+        .env_remove("HF_HUB_CACHE")
+        .env_remove("HUGGINGFACE_HUB_CACHE");
+    for (k, v) in env {
+        cmd.env(k, v);
+    }
+    let out = cmd.output().unwrap();
+    let text =
+        String::from_utf8_lossy(&out.stdout).to_string() + &String::from_utf8_lossy(&out.stderr);
+    (out.status.success(), text)
+}
+
+fn fixture_tensors() -> std::collections::BTreeMap<String, candle_core::Tensor> {
+    candle_core::safetensors::load(fixture("model.safetensors"), &candle_core::Device::Cpu)
+        .unwrap()
+        .into_iter()
+        .collect()
+}
+
+#[test]
+fn the_pt_snapshot_with_encoders_from_the_hub_cache_reproduces_pytorch() {
+    let dir = tempfile::tempdir().unwrap();
+    let all = fixture_tensors();
+    let part = |prefix: &str, keep: bool| -> std::collections::BTreeMap<_, _> {
+        all.iter()
+            .filter(|(k, _)| k.starts_with(prefix) == keep)
+            .map(|(k, v)| {
+                (
+                    if keep {
+                        k[prefix.len()..].to_string()
+                    } else {
+                        k.clone()
+                    },
+                    v.clone(),
+                )
+            })
+            .collect()
+    };
+    // A snapshot without encoders, as a torch.save zip.
+    let mut policy = part("model_clip.", false);
+    policy.retain(|k, _| !k.starts_with("model_mae."));
+    let snapshot = dir.path().join("snapshot_ABC.pt");
+    gr1_model::torch::write_torch(&snapshot, Some("state_dict"), &policy).unwrap();
+    // MAE as facebookresearch/mae ships it.
+    let mae = dir.path().join("mae_pretrain_vit_base.pth");
+    gr1_model::torch::write_torch(&mae, Some("model"), &part("model_mae.", true)).unwrap();
+    // CLIP in a local hub cache under HF_HOME.
+    let home = dir.path().join("hf");
+    let clip_file = dir.path().join("clip.safetensors");
+    gr1_model::weights::write_safetensors(&clip_file, &part("model_clip.", true), None).unwrap();
+    gr1_model::hub::write_cache_entry(
+        &home.join("hub"),
+        "openai/clip-vit-base-patch32",
+        "main",
+        "abc123",
+        "model.safetensors",
+        &std::fs::read(&clip_file).unwrap(),
+    )
+    .unwrap();
+    let model = dir.path().join("model");
+    let args = |clip: &str| {
+        vec![
+            "convert".to_string(),
+            "--weights".into(),
+            snapshot.display().to_string(),
+            "--official-config".into(),
+            fixture("config.json").display().to_string(),
+            "--clip".into(),
+            clip.into(),
+            "--mae".into(),
+            mae.display().to_string(),
+            "--out".into(),
+            model.display().to_string(),
+        ]
+    };
+    let run = |a: Vec<String>| {
+        gr1_env(
+            &a.iter().map(String::as_str).collect::<Vec<_>>(),
+            &[("HF_HOME", &home)],
+        )
+    };
+    let (ok, text) = run(args("hub"));
+    assert!(ok, "{text}");
+    assert!(
+        text.contains("hf://openai/clip-vit-base-patch32@main:model.safetensors"),
+        "{text}"
+    );
+    let card = std::fs::read_to_string(model.join("README.md")).unwrap();
+    assert!(
+        card.contains("mae_pretrain_vit_base.pth` (sha256"),
+        "{card}"
+    );
+
+    let out = dir.path().join("out.safetensors");
+    let (ok, text) = gr1(&[
+        "predict",
+        "--model",
+        model.to_str().unwrap(),
+        "--inputs",
+        fixture("inputs.safetensors").to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--instruction",
+        "open the drawer",
+        "--instruction",
+        "lift the red block from the table",
+    ]);
+    assert!(ok, "{text}");
+    let (ok, text) = gr1(&[
+        "compare",
+        out.to_str().unwrap(),
+        fixture("outputs.safetensors").to_str().unwrap(),
+    ]);
+    assert!(ok, "{text}");
+    assert_eq!(text.matches(" ok").count(), 6, "{text}");
+
+    // Offline and not cached: the error names the repo, the revision and the file.
+    let (ok, text) = run(args("hub:openai/clip-vit-base-patch32@refs/pr/15"));
+    assert!(!ok);
+    assert!(
+        text.contains("openai/clip-vit-base-patch32@refs/pr/15:model.safetensors"),
+        "{text}"
+    );
+    assert!(text.contains("HF_HUB_OFFLINE"), "{text}");
+}
+
+#[test]
+fn tokenize_prints_the_openai_ids() {
+    let (ok, text) = gr1(&["tokenize", "open the drawer"]);
+    assert!(ok, "{text}");
+    let ids: Vec<u32> = serde_json::from_str(text.trim()).unwrap();
+    assert_eq!(&ids[..6], &[49406, 1488, 518, 23219, 49407, 0]);
+    assert_eq!(ids.len(), 77);
+    let long = "push the block ".repeat(30);
+    let (ok, text) = gr1(&["tokenize", &long]);
+    assert!(
+        !ok && text.contains("more than the context length 77"),
+        "{text}"
+    );
+    let (ok, text) = gr1(&["tokenize", &long, "--truncate"]);
+    assert!(ok, "{text}");
+    let ids: Vec<u32> = serde_json::from_str(text.trim()).unwrap();
+    assert_eq!(ids[76], 49407);
+}
+
+#[test]
+fn export_and_import_round_trip_bit_for_bit() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = dir.path().join("model");
+    let (ok, text) = convert_fixture("model.pt", &model);
+    assert!(ok, "{text}");
+    let file = dir.path().join("gr1-tiny.safetensors");
+    let (ok, text) = gr1(&[
+        "export",
+        "--model",
+        model.to_str().unwrap(),
+        "--out",
+        file.to_str().unwrap(),
+    ]);
+    assert!(ok, "{text}");
+    let back = dir.path().join("back");
+    let (ok, text) = gr1(&[
+        "import",
+        file.to_str().unwrap(),
+        "--out",
+        back.to_str().unwrap(),
+    ]);
+    assert!(ok, "{text}");
+    assert_eq!(
+        std::fs::read_to_string(model.join("config.json")).unwrap(),
+        std::fs::read_to_string(back.join("config.json")).unwrap()
+    );
+    assert_eq!(
+        std::fs::read(model.join("model.safetensors")).unwrap(),
+        std::fs::read(back.join("model.safetensors")).unwrap(),
+        "model.safetensors differs after export + import"
+    );
+    let again = dir.path().join("again.safetensors");
+    let (ok, _) = gr1(&[
+        "export",
+        "--model",
+        back.to_str().unwrap(),
+        "--out",
+        again.to_str().unwrap(),
+    ]);
+    assert!(ok);
+    assert_eq!(
+        std::fs::read(&file).unwrap(),
+        std::fs::read(&again).unwrap()
+    );
+    let (ok, text) = gr1(&[
+        "import",
+        fixture("inputs.safetensors").to_str().unwrap(),
+        "--out",
+        back.to_str().unwrap(),
+    ]);
+    assert!(
+        !ok && text.contains("not a file written by `gr1 export`"),
+        "{text}"
     );
 }

@@ -3,7 +3,7 @@
 use std::path::PathBuf;
 use std::process::ExitCode;
 
-use anyhow::{Context, Result};
+use anyhow::Result;
 use gr1_model::Gr1Config;
 
 #[derive(Debug, clap::Args)]
@@ -18,13 +18,7 @@ pub struct Args {
 
 pub fn run(args: Args) -> Result<ExitCode> {
     let cfg = match &args.official {
-        Some(path) => {
-            let text = std::fs::read_to_string(path)
-                .with_context(|| format!("reading {}", path.display()))?;
-            let json: serde_json::Value = serde_json::from_str(&text)
-                .with_context(|| format!("{} is not JSON", path.display()))?;
-            Gr1Config::from_official_json(&json, &path.display().to_string())?
-        }
+        Some(path) => gr1_model::io::read_official_config(path)?,
         None => preset(&args.preset)?,
     };
     println!("{}", serde_json::to_string_pretty(&cfg)?);

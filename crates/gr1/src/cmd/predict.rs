@@ -6,7 +6,7 @@ use std::process::ExitCode;
 
 use anyhow::Result;
 use candle_core::Device;
-use gr1_model::io::read_inputs;
+use gr1_model::io::{inputs_from_tensors, read_input_tensors};
 use gr1_model::weights::write_safetensors;
 use gr1_model::{load_model_dir, TrainingTargets};
 
@@ -28,13 +28,33 @@ pub struct Args {
     /// Also write the intermediates (`inter.*`: CLIP, MAE, resampler, trunk input and output).
     #[arg(long)]
     trace: bool,
+    /// Instruction of each batch row, tokenised with CLIP's tokenizer; replaces the `language`
+    /// tensor of the inputs file. Repeat once per row.
+    #[arg(long = "instruction")]
+    instructions: Vec<String>,
+    /// Cut instructions longer than 77 tokens instead of failing.
+    #[arg(long)]
+    truncate: bool,
 }
 
 pub fn run(args: Args) -> Result<ExitCode> {
     let dev = Device::Cpu;
     let (model, _) = load_model_dir(&args.model, &dev)?;
     let cfg = model.config().clone();
-    let inputs = read_inputs(&args.inputs, &cfg, &dev)?;
+    let mut tensors = read_input_tensors(&args.inputs, &dev)?;
+    if !args.instructions.is_empty() {
+        let tok = gr1_model::sources::load_tokenizer(&super::hub_options());
+        let mut ids = Vec::new();
+        for text in &args.instructions {
+            ids.extend(tok.encode(text, args.truncate)?);
+        }
+        let n = args.instructions.len();
+        tensors.insert(
+            "language".into(),
+            candle_core::Tensor::from_vec(ids, (n, 77), &dev)?,
+        );
+    }
+    let inputs = inputs_from_tensors(&args.inputs.display().to_string(), tensors, &cfg)?;
     let layout = cfg.layout(args.training_target);
     let mut trace = BTreeMap::new();
     let out = model.forward(&inputs, &layout, false, args.trace.then_some(&mut trace))?;
