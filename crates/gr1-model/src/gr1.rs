@@ -278,13 +278,16 @@ impl Gr1Core {
         layout: &TokenLayout,
     ) -> Result<(Tensor, Tensor)> {
         let (b, l, h) = inputs.frames.cls.dims3()?;
-        if l != self.cfg.seq_len {
+        // The official model takes exactly seq_len timesteps. A shorter window (the first l
+        // rows of the timestep embedding) gives, by causality, exactly what the official
+        // right-padded window gives at those timesteps: incremental inference uses that.
+        if l == 0 || l > self.cfg.seq_len {
             candle_core::bail!(
-                "{l} timesteps, the model's timestep embedding has exactly seq_len = {}",
+                "{l} timesteps, the model's timestep embedding has seq_len = {} rows",
                 self.cfg.seq_len
             )
         }
-        let time = &self.embed_timestep; // (l, H), row t for timestep t
+        let time = &self.embed_timestep.narrow(0, 0, l)?; // (l, H), row t for timestep t
         let time_tok = time.unsqueeze(1)?; // (l, 1, H)
         let per_step = |x: &Tensor| -> Result<Tensor> { x.broadcast_add(time)?.unsqueeze(2) };
         let per_latent = |x: &Tensor| -> Result<Tensor> { x.broadcast_add(&time_tok) };
