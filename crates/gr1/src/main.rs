@@ -23,8 +23,10 @@ enum Command {
     Predict(cmd::predict::Args),
     /// Compare the tensors of two safetensors files (e.g. gr1's outputs against PyTorch's).
     Compare(cmd::compare::Args),
-    /// Time the full model on this machine.
+    /// Time the model, a policy step or the server on this machine.
     Bench(cmd::bench::Args),
+    /// Serve a model over openpi's WebSocket protocol (one policy session per connection).
+    Serve(cmd::serve::Args),
     /// Print a preset or translated official configuration as gr1's `config.json`.
     Config(cmd::config::Args),
     /// Print the 77 CLIP token ids of an instruction as a JSON array.
@@ -42,6 +44,7 @@ fn main() -> ExitCode {
         Command::Predict(args) => cmd::predict::run(args),
         Command::Compare(args) => cmd::compare::run(args),
         Command::Bench(args) => cmd::bench::run(args),
+        Command::Serve(args) => cmd::serve::run(args),
         Command::Config(args) => cmd::config::run(args),
         Command::Tokenize(args) => cmd::tokenize::run(args),
         Command::Export(args) => cmd::export::export(args),

@@ -1,56 +1,136 @@
-//! `gr1 bench`: timings of the full model, batch 1, on this machine.
+//! `gr1 bench`: timings on this machine, medians of repeated runs.
 
 use std::path::PathBuf;
 use std::process::ExitCode;
+use std::sync::Arc;
 
 use anyhow::Result;
 use candle_core::Device;
-use gr1_model::bench::model_workloads;
-use gr1_model::{build_model, load_model_dir, WeightStore};
+use gr1_model::bench::{median, model_workloads};
+use gr1_model::{build_model, load_model_dir, Gr1, WeightStore};
+use gr1_policy::{Gr1Policy, InferenceMode, PolicyServer, ServerConfig};
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum What {
+    /// The official evaluation step and its parts (encoders, trunk + heads).
+    Model,
+    /// Per-control-step latency of the policy, cached against uncached.
+    Step,
+    /// A loopback load test of `gr1 serve`.
+    Serve,
+}
 
 #[derive(Debug, clap::Args)]
 pub struct Args {
+    /// What to time.
+    #[arg(value_enum, default_value = "model")]
+    what: What,
     /// Time this model folder instead of a preset with zero weights.
     #[arg(long)]
     model: Option<PathBuf>,
     /// Preset to time when no model folder is given: `calvin` (the official configuration) or `tiny`.
     #[arg(long, default_value = "calvin")]
     preset: String,
-    /// Timed repeats per workload (after one warm-up run); medians are reported.
+    /// Timed repeats per workload (after one warm-up run), or timed steps for `step`.
     #[arg(long, default_value_t = 7)]
     repeats: usize,
+    /// Clients of the `serve` load test.
+    #[arg(long, default_value_t = 4)]
+    clients: usize,
+}
+
+fn load(args: &Args) -> Result<Gr1> {
+    let dev = Device::Cpu;
+    Ok(match &args.model {
+        Some(dir) => load_model_dir(dir, &dev)?.0,
+        None => {
+            build_model(
+                &super::config::preset(&args.preset)?,
+                &WeightStore::zeros(),
+                &dev,
+            )?
+            .0
+        }
+    })
 }
 
 pub fn run(args: Args) -> Result<ExitCode> {
-    let dev = Device::Cpu;
-    let model = match &args.model {
-        Some(dir) => load_model_dir(dir, &dev)?.0,
-        None => {
-            let cfg = super::config::preset(&args.preset)?;
-            build_model(&cfg, &WeightStore::zeros(), &dev)?.0
-        }
-    };
+    let model = Arc::new(load(&args)?);
     let threads = std::thread::available_parallelism()
         .map(|n| n.get())
         .unwrap_or(1);
     println!(
-        "gr1 bench: {} timesteps, batch 1, f32, CPU ({} threads available), {} repeats, medians",
+        "gr1 bench {:?}: {} timesteps, batch 1, f32, CPU ({threads} threads available), {} repeats, medians",
+        args.what,
         model.config().seq_len,
-        threads,
         args.repeats
     );
-    model_workloads(&model, args.repeats, |t| {
-        let (lo, hi) = t
-            .samples_ms
-            .iter()
-            .fold((f64::INFINITY, 0f64), |(lo, hi), &x| (lo.min(x), hi.max(x)));
-        println!(
-            "{:55} {:9.1} ms   (min {:.1}, max {:.1})",
-            t.name,
-            t.median_ms(),
-            lo,
-            hi
-        );
-    })?;
+    match args.what {
+        What::Model => {
+            model_workloads(&model, args.repeats, |t| {
+                let (lo, hi) = t
+                    .samples_ms
+                    .iter()
+                    .fold((f64::INFINITY, 0f64), |(lo, hi), &x| (lo.min(x), hi.max(x)));
+                println!(
+                    "{:55} {:9.1} ms   (min {:.1}, max {:.1})",
+                    t.name,
+                    t.median_ms(),
+                    lo,
+                    hi
+                );
+            })?;
+        }
+        What::Step => {
+            let tok = Arc::new(gr1_model::sources::load_tokenizer(&super::hub_options()));
+            let mut cached =
+                Gr1Policy::new(Arc::clone(&model), Arc::clone(&tok), InferenceMode::Cached);
+            let mut uncached = Gr1Policy::new(Arc::clone(&model), tok, InferenceMode::Uncached);
+            // Interleave the two so that machine noise hits both alike.
+            gr1_policy::bench::warm_up(&mut cached)?;
+            gr1_policy::bench::warm_up(&mut uncached)?;
+            let (mut c, mut u) = (Vec::new(), Vec::new());
+            for s in 0..args.repeats.max(1) {
+                c.push(gr1_policy::bench::timed_step(&mut cached, 100 + s)?);
+                u.push(gr1_policy::bench::timed_step(&mut uncached, 100 + s)?);
+            }
+            let (mc, mu) = (median(&c), median(&u));
+            println!(
+                "{:55} {:9.1} ms",
+                "policy step, cached (2 new images + trunk)", mc
+            );
+            println!(
+                "{:55} {:9.1} ms",
+                "policy step, uncached (official: 20 images + trunk)", mu
+            );
+            println!("{:55} {:9.2}x", "speed-up of caching", mu / mc);
+        }
+        What::Serve => {
+            let tok = Arc::new(gr1_model::sources::load_tokenizer(&super::hub_options()));
+            let server = PolicyServer::new(Arc::clone(&model), tok, ServerConfig::default());
+            let addr = server.spawn("127.0.0.1:0")?;
+            let report = gr1_policy::bench::load_test(
+                &format!("ws://{addr}"),
+                args.clients,
+                args.repeats,
+                |c, s| {
+                    let o = gr1_policy::bench::synthetic_observation(s + c);
+                    let mut state = o.arm.to_vec();
+                    state.push(o.gripper);
+                    gr1_policy::client::observation(
+                        &o.rgb_static,
+                        o.rgb_gripper.as_ref(),
+                        &state,
+                        "open the drawer",
+                        s == 0,
+                    )
+                },
+            )?;
+            println!("{report}");
+            if report.failed > 0 {
+                return Ok(ExitCode::FAILURE);
+            }
+        }
+    }
     Ok(ExitCode::SUCCESS)
 }

@@ -6,6 +6,7 @@ pub mod config;
 pub mod convert;
 pub mod export;
 pub mod predict;
+pub mod serve;
 pub mod tokenize;
 
 use std::path::PathBuf;

@@ -1,0 +1,58 @@
+//! `gr1 serve`: a model folder behind an openpi-compatible WebSocket server.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::sync::Arc;
+
+use anyhow::{Context, Result};
+use candle_core::Device;
+use gr1_policy::{InferenceMode, PolicyServer, ServerConfig};
+
+#[derive(Debug, clap::Args)]
+pub struct Args {
+    /// A model folder (`gr1 convert` or a training checkpoint).
+    #[arg(long)]
+    model: PathBuf,
+    /// Address to listen on.
+    #[arg(long, default_value = "127.0.0.1")]
+    host: String,
+    /// Port to listen on (openpi's default is 8000).
+    #[arg(long, default_value_t = 8000)]
+    port: u16,
+    /// Recompute every image of the window at every step, as the official evaluation does,
+    /// instead of caching per-frame encoder outputs.
+    #[arg(long)]
+    uncached: bool,
+    /// Largest accepted message in MiB.
+    #[arg(long, default_value_t = 16)]
+    max_message_mib: usize,
+    /// Sessions served at once.
+    #[arg(long, default_value_t = 64)]
+    max_sessions: usize,
+}
+
+pub fn run(args: Args) -> Result<ExitCode> {
+    let (model, _) = gr1_model::load_model_dir(&args.model, &Device::Cpu)?;
+    let tokenizer = gr1_model::sources::load_tokenizer(&super::hub_options());
+    let config = ServerConfig {
+        mode: if args.uncached {
+            InferenceMode::Uncached
+        } else {
+            InferenceMode::Cached
+        },
+        max_message_bytes: args.max_message_mib << 20,
+        max_sessions: args.max_sessions,
+    };
+    let server = PolicyServer::new(Arc::new(model), Arc::new(tokenizer), config);
+    let addr = format!("{}:{}", args.host, args.port);
+    let listener =
+        std::net::TcpListener::bind(&addr).with_context(|| format!("cannot listen on {addr}"))?;
+    eprintln!(
+        "gr1 serve: {} on ws://{} (GET /healthz for health; {} inference)",
+        args.model.display(),
+        listener.local_addr()?,
+        if args.uncached { "uncached" } else { "cached" }
+    );
+    server.serve(listener)?;
+    Ok(ExitCode::SUCCESS)
+}

@@ -1,0 +1,217 @@
+#!/usr/bin/env python3
+"""CALVIN long-horizon evaluation of a GR-1 served by `gr1 serve`.
+
+The protocol of bytedance/GR-1's evaluate_calvin.py and calvin_agent's evaluate_policy.py:
+the first N of calvin_agent's `get_sequences(1000)` chains of 5 subtasks; per chain the env is
+reset to the chain's initial condition (`get_env_state_for_initial_condition`), then for each
+subtask the policy is reset, the instruction is `new_playtable_validation.yaml[subtask][0]`,
+up to 360 steps are run, and the task oracle (`new_playtable_tasks.yaml`) decides success from
+the subtask's start info and the current info; a chain stops at its first failure. It writes the
+paper's Table 1 row (tasks completed in a row 1..5, average length) and per-task success rates
+as JSON and Markdown, and optionally rollout GIFs.
+
+Needs a CALVIN checkout (mees/calvin, with mees/calvin_env installed from its git clone as its
+README says, `pip install -e calvin_env`) and `pip install msgpack numpy websockets`. The
+calvin_models requirements (torch, pytorch-lightning...) are not needed: the few modules the
+evaluation helpers import but never use are stubbed. No dataset is needed for scene D.
+
+    gr1 serve --model models/gr1-abcd --port 8000 &
+    CALVIN_ROOT=~/calvin python3 scripts/calvin_eval.py --num-chains 20 --out eval/abcd
+"""
+import argparse
+import json
+import os
+import sys
+import time
+import types
+from collections import Counter, defaultdict
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from gr1_client import Gr1Client, observation  # noqa: E402
+
+EP_LEN = 360
+NUM_SEQUENCES = 1000
+
+
+def fnv1_32_seed0(text):
+    """pyhash 0.9.3's fnv1_32(), which calvin seeds block placement with: FNV-1, 32 bit, seed 0,
+    over the UTF-16-LE bytes of the string (pyhash no longer builds with current setuptools)."""
+    h = 0
+    for b in text.encode("utf-16-le"):
+        h = (h * 16777619) & 0xFFFFFFFF
+        h ^= b
+    return h
+
+
+def install_stubs():
+    """Stand-ins for modules calvin_agent.evaluation.utils imports but the helpers never use."""
+    def stub(name, **attrs):
+        if name in sys.modules:
+            return
+        try:
+            __import__(name)
+            return
+        except Exception:
+            pass
+        m = types.ModuleType(name)
+        m.__dict__.update(attrs)
+        sys.modules[name] = m
+
+    stub("torch")
+    stub("calvin_agent.models.mcil", MCIL=object)
+    stub("calvin_agent.utils.utils", add_text=lambda *a, **k: None, format_sftp_path=lambda p: p)
+    try:
+        import pyhash  # noqa: F401
+    except Exception:
+        sys.modules["pyhash"] = types.SimpleNamespace(fnv1_32=lambda: fnv1_32_seed0)
+
+
+def load_sequences(cache, num_chains):
+    if cache and Path(cache).exists():
+        seqs = json.loads(Path(cache).read_text())
+    else:
+        from calvin_agent.evaluation.multistep_sequences import get_sequences
+
+        t = time.time()
+        seqs = [[dict(state), list(chain)] for state, chain in get_sequences(NUM_SEQUENCES)]
+        print(f"get_sequences({NUM_SEQUENCES}) took {time.time() - t:.0f} s", file=sys.stderr)
+        if cache:
+            Path(cache).parent.mkdir(parents=True, exist_ok=True)
+            Path(cache).write_text(json.dumps(seqs))
+    return seqs[:num_chains]
+
+
+def make_env(calvin_env_root, dataset, egl):
+    import hydra
+
+    obs_space = {"rgb_obs": ["rgb_static", "rgb_gripper"], "depth_obs": [], "state_obs": ["robot_obs"], "actions": ["rel_actions"], "language": ["language"]}
+    if dataset:
+        from calvin_env.envs.play_table_env import get_env
+
+        return get_env(Path(dataset) / "validation", obs_space=obs_space, show_gui=False)
+    # Scene D from calvin_env's own configuration (no dataset download needed).
+    conf = Path(calvin_env_root) / "conf"
+    overrides = ["scene=calvin_scene_D", "robot=panda_longer_finger", "cameras=static_and_gripper", "use_vr=false", f"env.use_egl={'true' if egl else 'false'}"]
+    with hydra.initialize_config_dir(config_dir=str(conf), version_base=None):
+        cfg = hydra.compose("config_data_collection", overrides=overrides)
+    return hydra.utils.instantiate(cfg.env, show_gui=False, use_vr=False, use_scene_info=True)
+
+
+def binarize(action):
+    a = np.asarray(action, dtype=np.float64).reshape(7).copy()
+    a[-1] = 1.0 if a[-1] > 0 else -1.0  # as GR-1's CalvinEnvWrapperRaw does
+    return a
+
+
+def save_gif(frames, path):
+    from PIL import Image
+
+    imgs = [Image.fromarray(f) for f in frames[::2]]
+    imgs[0].save(path, save_all=True, append_images=imgs[1:], duration=66, loop=0)
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--url", default="ws://127.0.0.1:8000", help="the gr1 serve address")
+    ap.add_argument("--calvin-root", default=os.environ.get("CALVIN_ROOT"), help="mees/calvin checkout (default $CALVIN_ROOT)")
+    ap.add_argument("--calvin-env-root", default=None, help="mees/calvin_env checkout (default: the installed calvin_env)")
+    ap.add_argument("--dataset", default=None, help="a CALVIN dataset root (uses validation/.hydra/merged_config.yaml); default: scene D from calvin_env's conf")
+    ap.add_argument("--num-chains", type=int, default=NUM_SEQUENCES, help="the first N of the 1000 evaluation chains")
+    ap.add_argument("--sequences-cache", default="eval/calvin_sequences_1000.json", help="cache of get_sequences(1000) (takes ~2 min to compute)")
+    ap.add_argument("--instructions", default=None, help="JSON {task: instruction} replacing the validation instructions (unseen language)")
+    ap.add_argument("--videos", type=int, default=0, help="write GIFs of the first K chains")
+    ap.add_argument("--egl", action="store_true", help="render with EGL (closer to the dataset's OpenGL frames, 1.5-2x slower on a CPU)")
+    ap.add_argument("--out", default="eval/calvin", help="output folder")
+    args = ap.parse_args()
+    if not args.calvin_root:
+        ap.error("set CALVIN_ROOT or pass --calvin-root")
+    root = Path(args.calvin_root).expanduser()
+    sys.path.insert(0, str(root / "calvin_models"))
+    install_stubs()
+    import hydra
+    from omegaconf import OmegaConf
+    from calvin_agent.evaluation.utils import count_success, get_env_state_for_initial_condition
+
+    conf = root / "calvin_models" / "conf"
+    task_oracle = hydra.utils.instantiate(OmegaConf.load(conf / "callbacks/rollout/tasks/new_playtable_tasks.yaml"))
+    annotations = OmegaConf.load(conf / "annotations/new_playtable_validation.yaml")
+    instructions = {task: str(annotations[task][0]) for task in annotations}
+    if args.instructions:
+        instructions.update(json.loads(Path(args.instructions).read_text()))
+    import calvin_env
+
+    env_root = Path(args.calvin_env_root) if args.calvin_env_root else Path(calvin_env.__file__).resolve().parents[1]
+    env = make_env(env_root, args.dataset, args.egl)
+    chains = load_sequences(args.sequences_cache, args.num_chains)
+    client = Gr1Client(args.url)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+
+    results, attempts, successes = [], Counter(), Counter()
+    env_s = policy_s = 0.0
+    steps = 0
+    start = time.time()
+    for i, (state, chain) in enumerate(chains):
+        robot_obs, scene_obs = get_env_state_for_initial_condition(state)
+        env.reset(robot_obs=robot_obs, scene_obs=scene_obs)
+        done = 0
+        frames = []
+        for subtask in chain:
+            attempts[subtask] += 1
+            obs = env.get_obs()
+            start_info = env.get_info()
+            ok = False
+            for step in range(EP_LEN):
+                t0 = time.time()
+                reply = client.infer(observation(obs["rgb_obs"]["rgb_static"], obs["rgb_obs"]["rgb_gripper"], obs["robot_obs"], instructions[subtask], reset=step == 0))
+                t1 = time.time()
+                obs, _, _, info = env.step(binarize(reply["actions"][0]))
+                t2 = time.time()
+                policy_s += t1 - t0
+                env_s += t2 - t1
+                steps += 1
+                if i < args.videos:
+                    frames.append(obs["rgb_obs"]["rgb_static"])
+                if task_oracle.get_task_info_for_set(start_info, info, {subtask}):
+                    ok = True
+                    break
+            if not ok:
+                break
+            successes[subtask] += 1
+            done += 1
+        results.append(done)
+        if frames:
+            save_gif(frames, out / f"chain_{i:04d}.gif")
+        sr = count_success(results)
+        print(f"chain {i + 1}/{len(chains)}: {done} | " + " ".join(f"{k + 1}:{v * 100:.1f}%" for k, v in enumerate(sr)) + f" | avg len {np.mean(results):.2f}", file=sys.stderr)
+
+    sr = count_success(results)
+    report = {
+        "num_chains": len(results),
+        "success_in_a_row": sr,
+        "avg_len": float(np.mean(results)),
+        "per_task": {t: successes[t] / attempts[t] for t in sorted(attempts)},
+        "attempts": dict(attempts),
+        "chain_lengths": results,
+        "wall_s": time.time() - start,
+        "env_step_ms": 1e3 * env_s / max(steps, 1),
+        "policy_step_ms": 1e3 * policy_s / max(steps, 1),
+        "steps": steps,
+        "server": {k: (v.decode() if isinstance(v, bytes) else v) for k, v in client.metadata.items() if not isinstance(v, (list, dict))},
+    }
+    (out / "results.json").write_text(json.dumps(report, indent=2))
+    md = ["| chains | 1 | 2 | 3 | 4 | 5 | Avg. Len. |", "| --- | --- | --- | --- | --- | --- | --- |"]
+    md.append(f"| {len(results)} | " + " | ".join(f"{v * 100:.1f}%" for v in sr) + f" | {np.mean(results):.2f} |")
+    md += ["", "| task | success | attempts |", "| --- | --- | --- |"]
+    md += [f"| {t} | {successes[t] / attempts[t] * 100:.1f}% | {attempts[t]} |" for t in sorted(attempts)]
+    md += ["", f"{steps} steps: env {report['env_step_ms']:.1f} ms/step, policy (round trip) {report['policy_step_ms']:.1f} ms/step, wall {report['wall_s']:.0f} s"]
+    (out / "results.md").write_text("\n".join(md) + "\n")
+    print("\n".join(md))
+    client.close()
+
+
+if __name__ == "__main__":
+    main()
