@@ -46,8 +46,12 @@ def fnv1_32_seed0(text):
     return h
 
 
-def install_stubs():
-    """Stand-ins for modules calvin_agent.evaluation.utils imports but the helpers never use."""
+def import_calvin_helpers():
+    """calvin_agent.evaluation.utils imports torch, calvin_agent.models.mcil, calvin_agent.utils.utils
+    and pyhash at the top but its evaluation helpers use none of them: stand-ins are put in
+    sys.modules for the import only (a lasting torch stub would confuse scipy)."""
+    added = []
+
     def stub(name, **attrs):
         if name in sys.modules:
             return
@@ -59,14 +63,18 @@ def install_stubs():
         m = types.ModuleType(name)
         m.__dict__.update(attrs)
         sys.modules[name] = m
+        added.append(name)
 
-    stub("torch")
+    stub("torch", Tensor=type("Tensor", (), {}))
     stub("calvin_agent.models.mcil", MCIL=object)
     stub("calvin_agent.utils.utils", add_text=lambda *a, **k: None, format_sftp_path=lambda p: p)
-    try:
-        import pyhash  # noqa: F401
-    except Exception:
-        sys.modules["pyhash"] = types.SimpleNamespace(fnv1_32=lambda: fnv1_32_seed0)
+    stub("pyhash", fnv1_32=lambda: fnv1_32_seed0)
+    from calvin_agent.evaluation import utils
+
+    for name in added:
+        if name != "pyhash":
+            del sys.modules[name]
+    return utils
 
 
 def load_sequences(cache, num_chains):
@@ -130,10 +138,10 @@ def main():
         ap.error("set CALVIN_ROOT or pass --calvin-root")
     root = Path(args.calvin_root).expanduser()
     sys.path.insert(0, str(root / "calvin_models"))
-    install_stubs()
+    helpers = import_calvin_helpers()
+    count_success, get_env_state_for_initial_condition = helpers.count_success, helpers.get_env_state_for_initial_condition
     import hydra
     from omegaconf import OmegaConf
-    from calvin_agent.evaluation.utils import count_success, get_env_state_for_initial_condition
 
     conf = root / "calvin_models" / "conf"
     task_oracle = hydra.utils.instantiate(OmegaConf.load(conf / "callbacks/rollout/tasks/new_playtable_tasks.yaml"))

@@ -14,7 +14,7 @@
 
 use candle_core::{DType, Module, Result, Tensor};
 use candle_nn::VarBuilder;
-use gr1_transformer::attention::{merge_heads, scaled_dot_product, split_heads, ScoreMask};
+use gr1_transformer::attention::{multi_head_attention, ScoreMask};
 use gr1_transformer::{Activation, LayerNorm, Linear};
 use serde::{Deserialize, Serialize};
 
@@ -88,15 +88,17 @@ impl ResidualAttentionBlock {
     fn forward(&self, xs: &Tensor, causal_bias: &Tensor) -> Result<Tensor> {
         let w = xs.dim(2)?;
         let qkv = self.in_proj.forward(&self.ln_1.forward(xs)?)?;
-        let q = split_heads(&qkv.narrow(2, 0, w)?, self.heads)?;
-        let k = split_heads(&qkv.narrow(2, w, w)?, self.heads)?;
-        let v = split_heads(&qkv.narrow(2, 2 * w, w)?, self.heads)?;
+        let (q, k, v) = (
+            qkv.narrow(2, 0, w)?,
+            qkv.narrow(2, w, w)?,
+            qkv.narrow(2, 2 * w, w)?,
+        );
         let scale = ((w / self.heads) as f64).powf(-0.5);
         let mask = ScoreMask {
             keep: None,
             bias: Some(causal_bias),
         };
-        let attn = merge_heads(&scaled_dot_product(&q, &k, &v, scale, mask, None)?)?;
+        let attn = multi_head_attention(&q, &k, &v, self.heads, scale, mask, None)?;
         let xs = (xs + self.out_proj.forward(&attn)?)?;
         let hidden = Activation::QuickGelu.apply(&self.c_fc.forward(&self.ln_2.forward(&xs)?)?)?;
         &xs + self.c_proj.forward(&hidden)?

@@ -12,7 +12,7 @@
 
 use candle_core::{Module, Result, Tensor};
 use candle_nn::{Init, VarBuilder};
-use gr1_transformer::attention::{merge_heads, scaled_dot_product, split_heads, ScoreMask};
+use gr1_transformer::attention::{multi_head_attention, ScoreMask};
 use gr1_transformer::{Activation, LayerNorm, Linear};
 use serde::{Deserialize, Serialize};
 
@@ -96,11 +96,17 @@ impl PerceiverAttention {
         let q = self.to_q.forward(&latents)?;
         let kv = self.to_kv.forward(&Tensor::cat(&[&media, &latents], 1)?)?;
         let inner = q.dim(2)?;
-        let k = split_heads(&kv.narrow(2, 0, inner)?, self.heads)?;
-        let v = split_heads(&kv.narrow(2, inner, inner)?, self.heads)?;
-        let q = split_heads(&q, self.heads)?;
-        let out = scaled_dot_product(&q, &k, &v, self.scale, ScoreMask::default(), None)?;
-        self.to_out.forward(&merge_heads(&out)?)
+        let (k, v) = (kv.narrow(2, 0, inner)?, kv.narrow(2, inner, inner)?);
+        let out = multi_head_attention(
+            &q,
+            &k,
+            &v,
+            self.heads,
+            self.scale,
+            ScoreMask::default(),
+            None,
+        )?;
+        self.to_out.forward(&out)
     }
 }
 

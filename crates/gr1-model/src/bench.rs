@@ -164,3 +164,119 @@ pub fn model_workloads(
     )?);
     Ok(out)
 }
+
+/// One kernel timed with candle's kernels and with gr1's, interleaved.
+#[derive(Debug, Clone)]
+pub struct KernelTiming {
+    /// What was timed.
+    pub name: String,
+    /// Median with candle's kernels, ms.
+    pub candle_ms: f64,
+    /// Median with gr1's kernels, ms.
+    pub gr1_ms: f64,
+}
+
+/// Times `f` under both kernel sets, alternating so that machine noise hits both alike.
+pub fn time_both(
+    name: &str,
+    repeats: usize,
+    f: impl Fn() -> candle_core::Result<()>,
+) -> candle_core::Result<KernelTiming> {
+    use gr1_transformer::kernels::{set_kernel_set, KernelSet};
+    let (mut a, mut b) = (Vec::new(), Vec::new());
+    for set in [KernelSet::Candle, KernelSet::Fast] {
+        set_kernel_set(set);
+        f()?; // warm-up
+    }
+    for _ in 0..repeats.max(1) {
+        for (set, out) in [(KernelSet::Candle, &mut a), (KernelSet::Fast, &mut b)] {
+            set_kernel_set(set);
+            let t = Instant::now();
+            f()?;
+            out.push(t.elapsed().as_secs_f64() * 1e3);
+        }
+    }
+    set_kernel_set(KernelSet::Fast);
+    Ok(KernelTiming {
+        name: name.to_string(),
+        candle_ms: median(&a),
+        gr1_ms: median(&b),
+    })
+}
+
+/// The kernels of the CPU-speed table on GR-1's shapes (f32 unless named), plus the whole MAE
+/// ViT-B/16 encoder over 10 frames (zero weights, random images).
+pub fn kernel_workloads(
+    repeats: usize,
+    mut report: impl FnMut(&KernelTiming),
+) -> candle_core::Result<Vec<KernelTiming>> {
+    use gr1_transformer::attention::{multi_head_attention, ScoreMask};
+    use gr1_transformer::{kernels, Activation, LayerNorm, Linear};
+    let dev = Device::Cpu;
+    let r = |shape: &[usize]| Tensor::randn(0f32, 1.0, shape, &dev);
+    let mut out = Vec::new();
+    let mut push = |t: KernelTiming| {
+        report(&t);
+        out.push(t);
+    };
+    let a = r(&[2048, 2048])?;
+    push(time_both("f32 matmul 2048^3", repeats, || {
+        a.matmul(&a).map(drop)
+    })?);
+    let x = r(&[1970, 768])?;
+    for (name, n_out) in [
+        ("linear 1970x768 -> 2304 (qkv)", 2304),
+        ("linear 1970x768 -> 3072 (fc1)", 3072),
+    ] {
+        let lin = Linear::from_tensors(r(&[n_out, 768])?, Some(r(&[n_out])?));
+        push(time_both(name, repeats, || {
+            candle_core::Module::forward(&lin, &x).map(drop)
+        })?);
+    }
+    let x3 = r(&[1970, 3072])?;
+    let fc2 = Linear::from_tensors(r(&[768, 3072])?, Some(r(&[768])?));
+    push(time_both("linear 1970x3072 -> 768 (fc2)", repeats, || {
+        candle_core::Module::forward(&fc2, &x3).map(drop)
+    })?);
+    let qkv = r(&[10, 197, 3 * 768])?;
+    let (q, k, v) = (
+        qkv.narrow(2, 0, 768)?,
+        qkv.narrow(2, 768, 768)?,
+        qkv.narrow(2, 1536, 768)?,
+    );
+    push(time_both(
+        "attention (10, 12, 197, 64), softmax(q k^T) v",
+        repeats,
+        || multi_head_attention(&q, &k, &v, 12, 0.125, ScoreMask::default(), None).map(drop),
+    )?);
+    let scores = r(&[10, 12, 197, 197])?;
+    push(time_both(
+        "softmax over the last dim (10, 12, 197, 197)",
+        repeats,
+        || kernels::softmax_last_dim(&scores).map(drop),
+    )?);
+    let ln = LayerNorm::from_tensors(r(&[768])?, r(&[768])?, 1e-6);
+    push(time_both("LayerNorm (1970 x 768)", repeats, || {
+        candle_core::Module::forward(&ln, &x).map(drop)
+    })?);
+    push(time_both("GELU (erf), 1970 x 3072", repeats, || {
+        Activation::Gelu.apply(&x3).map(drop)
+    })?);
+    let ab = a.to_dtype(DType::BF16)?;
+    push(time_both(
+        "bf16 matmul 2048^3 (candle: widened to f32)",
+        repeats,
+        || ab.matmul(&ab).map(drop),
+    )?);
+    let cfg = crate::Gr1Config::gr1_calvin();
+    let zeros = crate::WeightStore::zeros();
+    let (vb, _) = zeros.builder(DType::F32, &dev, None);
+    let mae = gr1_encoders::MaeImageEncoder::new(&cfg.mae, vb.pp("model_mae"))?;
+    let images = r(&[10, 3, 224, 224])?;
+    push(time_both(
+        "whole MAE ViT-B/16 encoder, 10 images",
+        repeats,
+        || mae.forward(&images).map(drop),
+    )?);
+    Ok(out)
+}

@@ -52,5 +52,7 @@ pub use gr1::{
     Camera, FrameTokens, FrozenEncoders, Gr1, Gr1Core, Gr1Inputs, Gr1Outputs, RobotState,
     TokenInputs, Trace,
 };
+/// The CPU kernels and precision switches (re-exported from `gr1-transformer`).
+pub use gr1_transformer::kernels;
 pub use io::{build_model, load_model_dir, read_inputs, save_model_dir};
 pub use weights::{LoadedWeights, WeightStore};

@@ -23,9 +23,9 @@ impl Activation {
     pub fn apply(self, xs: &Tensor) -> Result<Tensor> {
         match self {
             Self::Relu => xs.relu(),
-            Self::Gelu => xs.gelu_erf(),
+            Self::Gelu => crate::kernels::gelu(xs),
             Self::GeluNew => xs.gelu(),
-            Self::QuickGelu => xs.mul(&candle_nn::ops::sigmoid(&(xs * 1.702)?)?),
+            Self::QuickGelu => crate::kernels::quick_gelu(xs),
         }
     }
 }

@@ -33,6 +33,7 @@
 pub mod activation;
 pub mod attention;
 pub mod gpt2;
+pub mod kernels;
 pub mod layout;
 pub mod linear;
 pub mod norm;

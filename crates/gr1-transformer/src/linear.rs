@@ -12,6 +12,9 @@
 use candle_core::{Module, Result, Tensor, D};
 use candle_nn::{Init, VarBuilder};
 
+/// The bf16 copy of a weight, made on first use of the bf16 path.
+type Bf16Weight = std::sync::Arc<std::sync::OnceLock<Vec<u16>>>;
+
 fn matmul_last_dim(xs: &Tensor, weight_in_out: &Tensor, bias: Option<&Tensor>) -> Result<Tensor> {
     let mut out_shape = xs.dims().to_vec();
     let in_dim = xs.dim(D::Minus1)?;
@@ -31,6 +34,7 @@ fn matmul_last_dim(xs: &Tensor, weight_in_out: &Tensor, bias: Option<&Tensor>) -
 pub struct Linear {
     weight: Tensor,
     bias: Option<Tensor>,
+    bf16: Bf16Weight,
 }
 
 impl Linear {
@@ -57,12 +61,16 @@ impl Linear {
         } else {
             None
         };
-        Ok(Self { weight, bias })
+        Ok(Self::from_tensors(weight, bias))
     }
 
     /// Builds a layer from tensors already in hand (`weight` `(out, in)`).
     pub fn from_tensors(weight: Tensor, bias: Option<Tensor>) -> Self {
-        Self { weight, bias }
+        Self {
+            weight,
+            bias,
+            bf16: Bf16Weight::default(),
+        }
     }
 
     /// The `(out, in)` weight.
@@ -78,6 +86,11 @@ impl Linear {
 
 impl Module for Linear {
     fn forward(&self, xs: &Tensor) -> Result<Tensor> {
+        if let Some(out) =
+            crate::kernels::gemm::linear(xs, &self.weight, self.bias.as_ref(), true, &self.bf16)
+        {
+            return out;
+        }
         matmul_last_dim(xs, &self.weight.t()?, self.bias.as_ref())
     }
 }
@@ -87,6 +100,7 @@ impl Module for Linear {
 pub struct Conv1D {
     weight: Tensor,
     bias: Tensor,
+    bf16: Bf16Weight,
 }
 
 impl Conv1D {
@@ -98,7 +112,11 @@ impl Conv1D {
         };
         let weight = vb.get_with_hints((in_dim, out_dim), "weight", init)?;
         let bias = vb.get_with_hints(out_dim, "bias", Init::Const(0.0))?;
-        Ok(Self { weight, bias })
+        Ok(Self {
+            weight,
+            bias,
+            bf16: Bf16Weight::default(),
+        })
     }
 
     /// The stored `(in, out)` weight.
@@ -109,6 +127,11 @@ impl Conv1D {
 
 impl Module for Conv1D {
     fn forward(&self, xs: &Tensor) -> Result<Tensor> {
+        if let Some(out) =
+            crate::kernels::gemm::linear(xs, &self.weight, Some(&self.bias), false, &self.bf16)
+        {
+            return out;
+        }
         matmul_last_dim(xs, &self.weight, Some(&self.bias))
     }
 }
@@ -131,6 +154,7 @@ mod tests {
         let conv = Conv1D {
             weight: w_in_out.clone(),
             bias: b.clone(),
+            bf16: Bf16Weight::default(),
         };
         let lin = Linear::from_tensors(w_in_out.t()?.contiguous()?, Some(b));
         let diff = (conv.forward(&x)? - lin.forward(&x)?)?

@@ -61,20 +61,19 @@ impl candle_core::Module for LayerNorm {
     fn forward(&self, xs: &Tensor) -> Result<Tensor> {
         if xs.track_op() || self.weight.track_op() || self.bias.track_op() {
             self.forward_differentiable(xs)
+        } else if let Some(out) = crate::kernels::layer_norm(xs, &self.weight, &self.bias, self.eps)
+        {
+            out
         } else {
             candle_nn::ops::layer_norm(&xs.contiguous()?, &self.weight, &self.bias, self.eps as f32)
         }
     }
 }
 
-/// Softmax over the last dimension: the fused kernel for inference, the differentiable
+/// Softmax over the last dimension: a fast kernel for inference, the differentiable
 /// max-subtracted composition when `xs` takes part in a gradient graph.
 pub fn softmax_last_dim(xs: &Tensor) -> Result<Tensor> {
-    if xs.track_op() {
-        candle_nn::ops::softmax(xs, D::Minus1)
-    } else {
-        candle_nn::ops::softmax_last_dim(&xs.contiguous()?)
-    }
+    crate::kernels::softmax_last_dim(xs)
 }
 
 #[cfg(test)]

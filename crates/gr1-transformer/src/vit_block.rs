@@ -10,7 +10,7 @@ use candle_nn::VarBuilder;
 use serde::{Deserialize, Serialize};
 
 use crate::activation::Activation;
-use crate::attention::{merge_heads, scaled_dot_product, split_heads, ScoreMask};
+use crate::attention::{multi_head_attention, ScoreMask};
 use crate::linear::Linear;
 use crate::norm::LayerNorm;
 
@@ -60,11 +60,21 @@ impl Module for Attention {
     fn forward(&self, xs: &Tensor) -> Result<Tensor> {
         let c = xs.dim(2)?;
         let qkv = self.qkv.forward(xs)?; // (b, n, 3c)
-        let q = split_heads(&qkv.narrow(2, 0, c)?, self.num_heads)?;
-        let k = split_heads(&qkv.narrow(2, c, c)?, self.num_heads)?;
-        let v = split_heads(&qkv.narrow(2, 2 * c, c)?, self.num_heads)?;
-        let ys = scaled_dot_product(&q, &k, &v, self.scale, ScoreMask::default(), None)?;
-        self.proj.forward(&merge_heads(&ys)?)
+        let (q, k, v) = (
+            qkv.narrow(2, 0, c)?,
+            qkv.narrow(2, c, c)?,
+            qkv.narrow(2, 2 * c, c)?,
+        );
+        let ys = multi_head_attention(
+            &q,
+            &k,
+            &v,
+            self.num_heads,
+            self.scale,
+            ScoreMask::default(),
+            None,
+        )?;
+        self.proj.forward(&ys)
     }
 }
 

@@ -38,6 +38,13 @@ enum Command {
 }
 
 fn main() -> ExitCode {
+    // Intel OpenMP threads spin for 200 ms after each MKL call by default, stealing the cores
+    // from gr1's own (rayon) kernels that run in between; make them sleep at once instead.
+    #[cfg(feature = "mkl")]
+    if std::env::var_os("KMP_BLOCKTIME").is_none() {
+        // SAFETY: set before any other thread exists.
+        unsafe { std::env::set_var("KMP_BLOCKTIME", "0") };
+    }
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Convert(args) => cmd::convert::run(args),

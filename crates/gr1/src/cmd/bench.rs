@@ -18,6 +18,9 @@ pub enum What {
     Step,
     /// A loopback load test of `gr1 serve`.
     Serve,
+    /// GELU, softmax, LayerNorm, attention, matmuls and the MAE encoder: gr1's kernels
+    /// against candle's, on GR-1's shapes.
+    Kernels,
 }
 
 #[derive(Debug, clap::Args)]
@@ -37,6 +40,8 @@ pub struct Args {
     /// Clients of the `serve` load test.
     #[arg(long, default_value_t = 4)]
     clients: usize,
+    #[command(flatten)]
+    speed: super::SpeedArgs,
 }
 
 fn load(args: &Args) -> Result<Gr1> {
@@ -55,6 +60,24 @@ fn load(args: &Args) -> Result<Gr1> {
 }
 
 pub fn run(args: Args) -> Result<ExitCode> {
+    args.speed.apply()?;
+    println!("{}", super::SpeedArgs::describe());
+    if args.what == What::Kernels {
+        println!(
+            "{:55} {:>10} {:>10} {:>8}",
+            "kernel", "candle ms", "gr1 ms", "speed-up"
+        );
+        gr1_model::bench::kernel_workloads(args.repeats, |t| {
+            println!(
+                "{:55} {:10.2} {:10.2} {:7.2}x",
+                t.name,
+                t.candle_ms,
+                t.gr1_ms,
+                t.candle_ms / t.gr1_ms
+            );
+        })?;
+        return Ok(ExitCode::SUCCESS);
+    }
     let model = Arc::new(load(&args)?);
     let threads = std::thread::available_parallelism()
         .map(|n| n.get())
@@ -105,6 +128,7 @@ pub fn run(args: Args) -> Result<ExitCode> {
             );
             println!("{:55} {:9.2}x", "speed-up of caching", mu / mc);
         }
+        What::Kernels => unreachable!("handled above"),
         What::Serve => {
             let tok = Arc::new(gr1_model::sources::load_tokenizer(&super::hub_options()));
             let server = PolicyServer::new(Arc::clone(&model), tok, ServerConfig::default());

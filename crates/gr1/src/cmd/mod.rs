@@ -37,3 +37,53 @@ pub fn hub_options() -> HubOptions {
         progress: true,
     }
 }
+
+/// Kernel and precision switches shared by the commands that run the model.
+#[derive(Debug, Clone, clap::Args)]
+pub struct SpeedArgs {
+    /// Element-wise, softmax, LayerNorm and attention kernels: gr1's (`fast`) or candle's.
+    #[arg(long, value_enum, default_value = "fast")]
+    kernels: Kernels,
+    /// Run the linear layers in bf16 with f32 accumulation (AMX; needs the `mkl` build).
+    #[arg(long)]
+    bf16: bool,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum Kernels {
+    Fast,
+    Candle,
+}
+
+impl SpeedArgs {
+    /// Applies the switches to the process.
+    pub fn apply(&self) -> anyhow::Result<()> {
+        use gr1_model::kernels::{bf16, set_kernel_set, KernelSet};
+        set_kernel_set(match self.kernels {
+            Kernels::Fast => KernelSet::Fast,
+            Kernels::Candle => KernelSet::Candle,
+        });
+        let p = if self.bf16 {
+            bf16::Precision::Bf16
+        } else {
+            bf16::Precision::F32
+        };
+        bf16::set_precision(p).map_err(anyhow::Error::msg)
+    }
+
+    /// One line naming the matmul backend, kernels and precision in use.
+    pub fn describe() -> String {
+        use gr1_model::kernels::{bf16, kernel_set, math::simd_level};
+        format!(
+            "matmul: {}; kernels: {:?} ({:?}); linear precision: {:?}",
+            if bf16::available() {
+                "Intel MKL"
+            } else {
+                "candle gemm (pure Rust)"
+            },
+            kernel_set(),
+            simd_level(),
+            bf16::precision()
+        )
+    }
+}

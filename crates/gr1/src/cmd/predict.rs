@@ -35,9 +35,12 @@ pub struct Args {
     /// Cut instructions longer than 77 tokens instead of failing.
     #[arg(long)]
     truncate: bool,
+    #[command(flatten)]
+    speed: super::SpeedArgs,
 }
 
 pub fn run(args: Args) -> Result<ExitCode> {
+    args.speed.apply()?;
     let dev = Device::Cpu;
     let (model, _) = load_model_dir(&args.model, &dev)?;
     let cfg = model.config().clone();

@@ -29,9 +29,12 @@ pub struct Args {
     /// Sessions served at once.
     #[arg(long, default_value_t = 64)]
     max_sessions: usize,
+    #[command(flatten)]
+    speed: super::SpeedArgs,
 }
 
 pub fn run(args: Args) -> Result<ExitCode> {
+    args.speed.apply()?;
     let (model, _) = gr1_model::load_model_dir(&args.model, &Device::Cpu)?;
     let tokenizer = gr1_model::sources::load_tokenizer(&super::hub_options());
     let config = ServerConfig {

@@ -1,0 +1,203 @@
+//! Fast CPU kernels for what GR-1 runs, next to candle's own as the reference.
+//!
+//! candle 0.11's CPU kernels for GELU (erf), softmax and LayerNorm run 3-16x slower than
+//! PyTorch's on GR-1's shapes (see docs/PERFORMANCE.md). This module provides vectorised,
+//! multi-threaded f32 replacements ([`math`]) behind the same functions the model calls:
+//! [`gelu`], [`quick_gelu`], [`softmax_last_dim`], [`layer_norm`]. They are used for f32 CPU
+//! tensors that take part in no gradient graph (inference and the frozen encoders); otherwise
+//! the differentiable candle composition runs, so training keeps its gradients.
+//!
+//! [`set_kernel_set`] switches the whole process back to candle's kernels, which is how
+//! `gr1 bench` measures both side by side.
+
+pub mod math;
+
+use std::mem::MaybeUninit;
+use std::sync::atomic::{AtomicU8, Ordering};
+
+use candle_core::{CpuStorage, CustomOp1, CustomOp3, DType, Layout, Result, Shape, Tensor};
+use rayon::prelude::*;
+
+/// Which kernels the model's element-wise and row operations use.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum KernelSet {
+    /// candle's own CPU kernels.
+    Candle,
+    /// gr1's vectorised kernels ([`math`]).
+    Fast,
+}
+
+static KERNELS: AtomicU8 = AtomicU8::new(1);
+
+/// Selects the kernels for the whole process (default [`KernelSet::Fast`]).
+pub fn set_kernel_set(k: KernelSet) {
+    KERNELS.store(matches!(k, KernelSet::Fast) as u8, Ordering::Relaxed);
+}
+
+/// The kernels in use.
+pub fn kernel_set() -> KernelSet {
+    if KERNELS.load(Ordering::Relaxed) == 1 {
+        KernelSet::Fast
+    } else {
+        KernelSet::Candle
+    }
+}
+
+fn fast_ok(xs: &[&Tensor]) -> bool {
+    kernel_set() == KernelSet::Fast
+        && xs
+            .iter()
+            .all(|x| x.dtype() == DType::F32 && x.device().is_cpu() && !x.track_op())
+}
+
+/// Work below this many elements runs on the calling thread.
+const PAR_MIN: usize = 1 << 15;
+
+fn contiguous_f32<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]> {
+    let data = match s {
+        CpuStorage::F32(v) => v.as_slice(),
+        _ => candle_core::bail!("{what}: f32 only"),
+    };
+    match l.contiguous_offsets() {
+        Some((a, b)) => Ok(&data[a..b]),
+        None => candle_core::bail!("{what}: contiguous input only"),
+    }
+}
+
+/// Runs `fill(out)` on a fresh vector of `n` f32 that `fill` must write entirely, without
+/// zeroing it first (the zero fill costs as much as a cheap element-wise kernel itself).
+pub(crate) fn filled(n: usize, fill: impl FnOnce(&mut [MaybeUninit<f32>])) -> Vec<f32> {
+    let mut v: Vec<MaybeUninit<f32>> = Vec::with_capacity(n);
+    // SAFETY: MaybeUninit needs no initialisation.
+    unsafe { v.set_len(n) };
+    fill(&mut v);
+    let mut v = std::mem::ManuallyDrop::new(v);
+    // SAFETY: `fill` wrote every element (the contract of every caller below), and
+    // MaybeUninit<f32> has the layout of f32.
+    unsafe { Vec::from_raw_parts(v.as_mut_ptr() as *mut f32, v.len(), v.capacity()) }
+}
+
+/// Runs `f(chunk_in, chunk_out)` over row-aligned chunks, in parallel when large; `f` writes
+/// every element of its output chunk.
+fn par_rows(x: &[f32], dim: usize, f: impl Fn(&[f32], &mut [MaybeUninit<f32>]) + Sync) -> Vec<f32> {
+    if dim == 0 || x.is_empty() {
+        return filled(x.len(), |o| o.fill(MaybeUninit::new(0.0)));
+    }
+    let rows_per_task = (PAR_MIN / dim).max(1);
+    filled(x.len(), |out| {
+        if x.len() < 2 * PAR_MIN {
+            f(x, out);
+        } else {
+            x.par_chunks(rows_per_task * dim)
+                .zip(out.par_chunks_mut(rows_per_task * dim))
+                .for_each(|(a, b)| f(a, b));
+        }
+    })
+}
+
+struct Elementwise(&'static str, fn(&[f32], &mut [MaybeUninit<f32>]));
+
+impl CustomOp1 for Elementwise {
+    fn name(&self) -> &'static str {
+        self.0
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let x = contiguous_f32(s, l, self.0)?;
+        let out = par_rows(x, 1024.min(x.len().max(1)), |a, b| (self.1)(a, b));
+        Ok((CpuStorage::F32(out), l.shape().clone()))
+    }
+}
+
+struct Softmax;
+
+impl CustomOp1 for Softmax {
+    fn name(&self) -> &'static str {
+        "gr1-softmax"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let x = contiguous_f32(s, l, "softmax")?;
+        let dim = l.dims().last().copied().unwrap_or(1);
+        let out = par_rows(x, dim, |a, b| math::softmax_rows(a, b, dim));
+        Ok((CpuStorage::F32(out), l.shape().clone()))
+    }
+}
+
+struct LayerNormOp(f32);
+
+impl CustomOp3 for LayerNormOp {
+    fn name(&self) -> &'static str {
+        "gr1-layer-norm"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let x = contiguous_f32(s1, l1, "layer_norm")?;
+        let w = contiguous_f32(s2, l2, "layer_norm weight")?;
+        let b = contiguous_f32(s3, l3, "layer_norm bias")?;
+        let dim = w.len();
+        if l1.dims().last() != Some(&dim) || b.len() != dim {
+            candle_core::bail!(
+                "layer_norm: input {:?}, weight {dim}, bias {}",
+                l1.dims(),
+                b.len()
+            )
+        }
+        let out = par_rows(x, dim, |a, o| math::layer_norm_rows(a, w, b, o, self.0));
+        Ok((CpuStorage::F32(out), l1.shape().clone()))
+    }
+}
+
+/// Exact-erf GELU.
+pub fn gelu(x: &Tensor) -> Result<Tensor> {
+    if fast_ok(&[x]) {
+        x.contiguous()?
+            .apply_op1_no_bwd(&Elementwise("gr1-gelu", math::gelu_slice))
+    } else {
+        x.gelu_erf()
+    }
+}
+
+/// CLIP's QuickGELU, `x * sigmoid(1.702 x)`.
+pub fn quick_gelu(x: &Tensor) -> Result<Tensor> {
+    if fast_ok(&[x]) {
+        x.contiguous()?
+            .apply_op1_no_bwd(&Elementwise("gr1-quick-gelu", math::quick_gelu_slice))
+    } else {
+        x.mul(&candle_nn::ops::sigmoid(&(x * 1.702)?)?)
+    }
+}
+
+/// Softmax over the last dimension; differentiable when `x` tracks gradients.
+pub fn softmax_last_dim(x: &Tensor) -> Result<Tensor> {
+    if fast_ok(&[x]) {
+        x.contiguous()?.apply_op1_no_bwd(&Softmax)
+    } else if x.track_op() {
+        candle_nn::ops::softmax(x, candle_core::D::Minus1)
+    } else {
+        candle_nn::ops::softmax_last_dim(&x.contiguous()?)
+    }
+}
+
+/// LayerNorm over the last dimension with the fast kernel, or None when it does not apply (the
+/// caller then uses a reference form).
+pub fn layer_norm(x: &Tensor, weight: &Tensor, bias: &Tensor, eps: f64) -> Option<Result<Tensor>> {
+    fast_ok(&[x, weight, bias]).then(|| {
+        x.contiguous()?.apply_op3_no_bwd(
+            &weight.contiguous()?,
+            &bias.contiguous()?,
+            &LayerNormOp(eps as f32),
+        )
+    })
+}
+pub mod attention;
+pub mod bf16;
+pub mod gemm;
