@@ -45,6 +45,17 @@ pub fn normalize_u8_images(images: &Tensor) -> Result<Tensor> {
     Tensor::from_vec(out, dims, images.device())
 }
 
+/// An RGB camera frame, `height x width x 3` uint8, row-major (as numpy and cameras give it).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Image {
+    /// Rows.
+    pub height: usize,
+    /// Columns.
+    pub width: usize,
+    /// `height * width * 3` bytes, RGB.
+    pub pixels: Vec<u8>,
+}
+
 /// The cubic convolution weights of the 4 taps around a sample at fraction `t` (PyTorch's
 /// `get_cubic_upsample_coefficients`, A = -0.75).
 fn cubic_weights(t: f32) -> [f32; 4] {

@@ -48,16 +48,7 @@ pub enum PolicyError {
     Model(#[from] candle_core::Error),
 }
 
-/// An RGB camera frame, `height x width x 3` uint8, row-major (as numpy and cameras give it).
-#[derive(Debug, Clone)]
-pub struct Image {
-    /// Rows.
-    pub height: usize,
-    /// Columns.
-    pub width: usize,
-    /// `height * width * 3` bytes, RGB.
-    pub pixels: Vec<u8>,
-}
+pub use gr1_encoders::preprocess::Image;
 
 /// What the robot observes at one control step.
 #[derive(Debug, Clone)]

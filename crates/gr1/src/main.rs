@@ -27,6 +27,9 @@ enum Command {
     Bench(cmd::bench::Args),
     /// Serve a model over openpi's WebSocket protocol (one policy session per connection).
     Serve(cmd::serve::Args),
+    /// Datasets: inspect, convert CALVIN to MCAP, prepare Ego4D clips, time the pipeline.
+    #[command(subcommand)]
+    Data(cmd::data::DataCommand),
     /// Print a preset or translated official configuration as gr1's `config.json`.
     Config(cmd::config::Args),
     /// Print the 77 CLIP token ids of an instruction as a JSON array.
@@ -52,6 +55,7 @@ fn main() -> ExitCode {
         Command::Compare(args) => cmd::compare::run(args),
         Command::Bench(args) => cmd::bench::run(args),
         Command::Serve(args) => cmd::serve::run(args),
+        Command::Data(cmd) => cmd::data::run(cmd),
         Command::Config(args) => cmd::config::run(args),
         Command::Tokenize(args) => cmd::tokenize::run(args),
         Command::Export(args) => cmd::export::export(args),

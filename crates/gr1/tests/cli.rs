@@ -333,3 +333,42 @@ fn export_and_import_round_trip_bit_for_bit() {
         "{text}"
     );
 }
+
+#[test]
+fn data_inspect_prints_the_dataset_as_json() {
+    let calvin = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../tests/fixtures/calvin");
+    let dir = tempfile::tempdir().unwrap();
+    let sheet = dir.path().join("sheet.png");
+    let (ok, text) = gr1(&[
+        "data",
+        "inspect",
+        calvin.to_str().unwrap(),
+        "--json",
+        "--sheet",
+        sheet.to_str().unwrap(),
+    ]);
+    assert!(ok, "{text}");
+    let v: serde_json::Value = serde_json::from_str(text.lines().next().unwrap()).unwrap();
+    assert_eq!(v["episodes"], 3);
+    assert_eq!(v["frames"], 40);
+    assert_eq!(v["annotated_windows"], 44);
+    assert_eq!(v["tasks"]["open_drawer"], 2);
+    assert!(sheet.exists());
+    // The MCAP route: convert, then inspect the logs.
+    let logs = dir.path().join("logs");
+    let (ok, text) = gr1(&[
+        "data",
+        "convert",
+        "--calvin",
+        calvin.join("validation").to_str().unwrap(),
+        "--out",
+        logs.to_str().unwrap(),
+    ]);
+    assert!(ok, "{text}");
+    let (ok, text) = gr1(&["data", "inspect", logs.to_str().unwrap(), "--json"]);
+    assert!(ok, "{text}");
+    let v: serde_json::Value = serde_json::from_str(text.lines().next().unwrap()).unwrap();
+    assert_eq!(v["frames"], 16);
+    let (ok, text) = gr1(&["data", "inspect", "/nonexistent", "--json"]);
+    assert!(!ok && text.contains("/nonexistent"), "{text}");
+}

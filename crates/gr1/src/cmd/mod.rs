@@ -4,6 +4,7 @@ pub mod bench;
 pub mod compare;
 pub mod config;
 pub mod convert;
+pub mod data;
 pub mod export;
 pub mod predict;
 pub mod serve;

@@ -1,0 +1,209 @@
+//! Windows over CALVIN's language-annotated segments, loaded as [`Sample`]s.
+//!
+//! Only annotated frames are used, as in the paper. Every segment `(start, end)` yields windows
+//! starting at `start, start + stride, ..., end`; a window covers `seq_len` input steps, of
+//! which those past `end` are right padding (attention mask 0), plus `delta_t` more frames for
+//! the video targets, which must lie in the same episode (else their target is masked).
+
+use gr1_encoders::gripper_one_hot;
+use gr1_encoders::preprocess::{preprocess_u8_hwc, Image};
+
+use crate::augment::{draw_shift, shift, ShiftAugment};
+use crate::error::{DataError, Result};
+use crate::rng::Rng;
+use crate::sample::{RobotData, Sample};
+use crate::source::FrameSource;
+
+/// How windows are cut and pre-processed.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct WindowConfig {
+    /// Input steps per window (GR-1: 10).
+    pub seq_len: usize,
+    /// Frames between an input step and its video target (3 for robot data, 1 for clips).
+    pub delta_t: usize,
+    /// Step between consecutive window starts within a segment.
+    pub stride: usize,
+    /// Side of the pre-processed frames (224).
+    pub image_size: usize,
+    /// Whether to load the gripper camera.
+    pub use_gripper: bool,
+    /// Random-shift augmentation, if any.
+    pub augment: Option<ShiftAugment>,
+}
+
+impl WindowConfig {
+    /// GR-1 fine-tuning on CALVIN: 10 steps, targets 3 ahead, 224 pixels, both cameras.
+    pub fn calvin() -> Self {
+        Self {
+            seq_len: 10,
+            delta_t: 3,
+            stride: 1,
+            image_size: 224,
+            use_gripper: true,
+            augment: None,
+        }
+    }
+}
+
+/// A window: segment `segment` of the split, input steps from frame `start`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct WindowRef {
+    /// Index into `CalvinSplit::segments`.
+    pub segment: usize,
+    /// First frame.
+    pub start: u64,
+}
+
+/// Every window of the annotated segments `segments` (indices into the split's list).
+pub fn windows(split: &dyn FrameSource, segments: &[usize], cfg: &WindowConfig) -> Vec<WindowRef> {
+    let stride = cfg.stride.max(1) as u64;
+    segments
+        .iter()
+        .flat_map(|&i| {
+            let s = &split.segments()[i];
+            (s.start..=s.end)
+                .step_by(stride as usize)
+                .map(move |start| WindowRef { segment: i, start })
+        })
+        .collect()
+}
+
+fn prep(
+    img: &Image,
+    size: usize,
+    pad: usize,
+    offset: Option<(usize, usize)>,
+) -> candle_core::Result<Vec<f32>> {
+    let img = match offset {
+        Some(o) => shift(img, pad, o),
+        None => img.clone(),
+    };
+    preprocess_u8_hwc(
+        &img.pixels,
+        img.height,
+        img.width,
+        size,
+        &candle_core::Device::Cpu,
+    )?
+    .flatten_all()?
+    .to_vec1()
+}
+
+/// Loads window `w`; `seed` drives the augmentation draw (the same seed, the same shift).
+pub fn load_window(
+    split: &dyn FrameSource,
+    w: WindowRef,
+    cfg: &WindowConfig,
+    seed: u64,
+) -> Result<Sample> {
+    let seg = split
+        .segments()
+        .get(w.segment)
+        .ok_or_else(|| DataError::Dataset {
+            path: split.location().to_path_buf(),
+            message: format!("no segment {}", w.segment),
+        })?;
+    let (_, ep_end) = split
+        .episode_of(w.start)
+        .ok_or_else(|| DataError::Dataset {
+            path: split.location().to_path_buf(),
+            message: format!(
+                "frame {} of segment {} lies in no episode of ep_start_end_ids.npy",
+                w.start, w.segment
+            ),
+        })?;
+    let (l, d, s) = (cfg.seq_len, cfg.delta_t, cfg.image_size);
+    let frame = 3 * s * s;
+    let mut rng = Rng::for_item(seed, w.start ^ ((w.segment as u64) << 40));
+    let aug = cfg.augment.map(|a| {
+        (
+            a,
+            draw_shift(&mut rng, a.pad_static),
+            draw_shift(&mut rng, a.pad_gripper),
+        )
+    });
+    let total = l + d;
+    let mut static_frames = vec![0f32; total * frame];
+    let mut gripper_frames = cfg.use_gripper.then(|| vec![0f32; total * frame]);
+    let mut frame_valid = vec![0u8; total];
+    let mut attention_mask = vec![0u8; l];
+    let mut robot = RobotData {
+        arm_state: vec![0.0; l * 6],
+        gripper_state: (0..l).flat_map(|_| gripper_one_hot(-1.0)).collect(),
+        arm_action: vec![0.0; l * 6],
+        gripper_action: vec![0.0; l],
+    };
+    let indices: Vec<(usize, u64)> = (0..total)
+        .map(|t| (t, w.start + t as u64))
+        .filter(|&(_, f)| f <= ep_end)
+        .collect();
+    let map_err = |e: candle_core::Error, f: u64| {
+        DataError::field(
+            std::path::Path::new(&split.frame_label(f)),
+            "<pre-processing>",
+            e.to_string(),
+        )
+    };
+    // (step, static frame, gripper frame, raw frame) per loaded step.
+    type Loaded = (usize, Vec<f32>, Option<Vec<f32>>, crate::calvin::RawFrame);
+    let loaded: Vec<Loaded> = {
+        use rayon::prelude::*;
+        indices
+            .par_iter()
+            .map(|&(t, f)| {
+                let raw = split.read_frame(f)?;
+                let st = prep(
+                    &raw.rgb_static,
+                    s,
+                    aug.map_or(0, |a| a.0.pad_static),
+                    aug.map(|a| a.1),
+                )
+                .map_err(|e| map_err(e, f))?;
+                let gr = if cfg.use_gripper {
+                    Some(
+                        prep(
+                            &raw.rgb_gripper,
+                            s,
+                            aug.map_or(0, |a| a.0.pad_gripper),
+                            aug.map(|a| a.2),
+                        )
+                        .map_err(|e| map_err(e, f))?,
+                    )
+                } else {
+                    None
+                };
+                Ok((t, st, gr, raw))
+            })
+            .collect::<Result<Vec<_>>>()?
+    };
+    for (t, st, gr, raw) in loaded {
+        static_frames[t * frame..(t + 1) * frame].copy_from_slice(&st);
+        if let (Some(dst), Some(gr)) = (gripper_frames.as_mut(), gr) {
+            dst[t * frame..(t + 1) * frame].copy_from_slice(&gr);
+        }
+        frame_valid[t] = 1;
+        // Input steps past the segment are padding: invisible to the model (mask 0), with the
+        // official padding state; their frames still serve as video targets of earlier steps.
+        if t < l && raw.index <= seg.end {
+            attention_mask[t] = 1;
+            robot.arm_state[t * 6..t * 6 + 6].copy_from_slice(&raw.robot_obs[..6]);
+            robot.gripper_state[t * 2..t * 2 + 2]
+                .copy_from_slice(&gripper_one_hot(raw.robot_obs[14]));
+            robot.arm_action[t * 6..t * 6 + 6].copy_from_slice(&raw.rel_actions[..6]);
+            robot.gripper_action[t] = if raw.rel_actions[6] > 0.0 { 1.0 } else { 0.0 };
+        }
+    }
+    Ok(Sample {
+        instruction: seg.instruction.clone(),
+        task: Some(seg.task.clone()),
+        seq_len: l,
+        delta_t: d,
+        image_size: s,
+        static_frames,
+        gripper_frames,
+        attention_mask,
+        frame_valid,
+        robot: Some(robot),
+        origin: format!("{}#{}", split.location().display(), w.start),
+    })
+}
