@@ -55,6 +55,7 @@ enum Source {
     Mmap(candle_core::safetensors::MmapedSafetensors),
     Memory(HashMap<String, Tensor>),
     Zeros,
+    Seeded(u64),
 }
 
 /// Where the tensors come from: a safetensors file, tensors in memory, or nothing (zeros, to
@@ -120,6 +121,18 @@ impl WeightStore {
         }
     }
 
+    /// Serves a fresh, reproducible initialisation: each tensor drawn from its layer's init
+    /// hint with a generator seeded by `seed` and the tensor's name (candle's own CPU generator
+    /// cannot be seeded). Tensors requested without a hint (the encoders' plain `get`s) get
+    /// N(0, 0.02), biases 0.
+    pub fn seeded(seed: u64) -> Self {
+        Self {
+            label: format!("<fresh init, seed {seed}>"),
+            source: Source::Seeded(seed),
+            names: BTreeMap::new(),
+        }
+    }
+
     /// What the store is (a path, or a label).
     pub fn label(&self) -> &str {
         &self.label
@@ -137,7 +150,7 @@ impl WeightStore {
                 .get(name)
                 .cloned()
                 .ok_or_else(|| candle_core::Error::Msg(format!("no tensor {name}"))),
-            Source::Zeros => candle_core::bail!("no tensor {name}"),
+            Source::Zeros | Source::Seeded(_) => candle_core::bail!("no tensor {name}"),
         }
     }
 
@@ -150,17 +163,101 @@ impl WeightStore {
         dev: &Device,
         trainable: Option<&VarMap>,
     ) -> (VarBuilder<'_>, Recorder) {
+        self.builder_with(dtype, dev, trainable, None)
+    }
+
+    /// As [`Self::builder`], with `trainable_if` choosing which names become `Var`s instead of
+    /// [`is_trainable`] (e.g. to also train the image encoder).
+    pub fn builder_with(
+        &self,
+        dtype: DType,
+        dev: &Device,
+        trainable: Option<&VarMap>,
+        trainable_if: Option<fn(&str) -> bool>,
+    ) -> (VarBuilder<'_>, Recorder) {
         let recorder = Recorder::default();
         let backend = Recording {
             store: self,
             log: recorder.clone(),
             trainable: trainable.cloned(),
+            trainable_if,
         };
         (
             VarBuilder::from_backend(Box::new(backend), dtype, dev.clone()),
             recorder,
         )
     }
+}
+
+fn name_hash(seed: u64, name: &str) -> u64 {
+    // FNV-1a over the name, mixed with the seed.
+    let mut h = 0xcbf2_9ce4_8422_2325u64 ^ seed.wrapping_mul(0x9e37_79b9_7f4a_7c15);
+    for b in name.bytes() {
+        h ^= b as u64;
+        h = h.wrapping_mul(0x0100_0000_01b3);
+    }
+    h
+}
+
+fn splitmix(x: &mut u64) -> u64 {
+    *x = x.wrapping_add(0x9e37_79b9_7f4a_7c15);
+    let mut z = *x;
+    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+    z ^ (z >> 31)
+}
+
+/// A tensor drawn from `init` with a generator seeded by `seed` and `name`.
+fn seeded_tensor(seed: u64, name: &str, shape: &Shape, init: Init) -> candle_core::Result<Tensor> {
+    let mut state = name_hash(seed, name);
+    let n = shape.elem_count();
+    let mut unit = || (splitmix(&mut state) >> 11) as f64 / (1u64 << 53) as f64;
+    let init = match init {
+        Init::Const(c)
+            if c == 0.0
+                && !name.ends_with("bias")
+                && shape.rank() >= 1
+                && name.starts_with("model_") =>
+        {
+            Init::Randn {
+                mean: 0.0,
+                stdev: 0.02,
+            }
+        }
+        other => other,
+    };
+    let values: Vec<f32> = match init {
+        Init::Const(c) => vec![c as f32; n],
+        Init::Uniform { lo, up } => (0..n).map(|_| (lo + (up - lo) * unit()) as f32).collect(),
+        Init::Randn { mean, stdev } => (0..n)
+            .map(|_| {
+                let (u1, u2) = (unit().max(1e-300), unit());
+                (mean + stdev * (-2.0 * u1.ln()).sqrt() * (2.0 * std::f64::consts::PI * u2).cos())
+                    as f32
+            })
+            .collect(),
+        Init::Kaiming {
+            dist,
+            fan,
+            non_linearity,
+        } => {
+            let std = non_linearity.gain() / (fan.for_shape(shape) as f64).sqrt();
+            match dist {
+                candle_nn::init::NormalOrUniform::Uniform => {
+                    let b = 3f64.sqrt() * std;
+                    (0..n).map(|_| (-b + 2.0 * b * unit()) as f32).collect()
+                }
+                candle_nn::init::NormalOrUniform::Normal => (0..n)
+                    .map(|_| {
+                        let (u1, u2) = (unit().max(1e-300), unit());
+                        (std * (-2.0 * u1.ln()).sqrt() * (2.0 * std::f64::consts::PI * u2).cos())
+                            as f32
+                    })
+                    .collect(),
+            }
+        }
+    };
+    Tensor::from_vec(values, shape.clone(), &Device::Cpu)
 }
 
 fn root_cause(e: &candle_core::Error) -> String {
@@ -188,6 +285,7 @@ struct Recording<'a> {
     store: &'a WeightStore,
     log: Recorder,
     trainable: Option<VarMap>,
+    trainable_if: Option<fn(&str) -> bool>,
 }
 
 impl Recording<'_> {
@@ -203,26 +301,24 @@ impl Recording<'_> {
         log.requested
             .insert(name.to_string(), shape.dims().to_vec());
         let stored = match &self.store.source {
-            Source::Zeros => None,
+            Source::Zeros | Source::Seeded(_) => None,
             _ => self.store.names.get(name),
         };
         let tensor = match stored {
-            None => {
-                if !matches!(self.store.source, Source::Zeros) {
+            None => match &self.store.source {
+                Source::Seeded(seed) => seeded_tensor(*seed, name, shape, init)?
+                    .to_dtype(dtype)?
+                    .to_device(dev)?,
+                Source::Zeros => Tensor::zeros(shape, dtype, dev)?,
+                _ => {
                     if is_optional(name) {
                         log.filled.insert(name.to_string());
                     } else {
                         log.missing.insert(name.to_string());
                     }
+                    Tensor::zeros(shape, dtype, dev)?
                 }
-                match (&self.trainable, is_trainable(name), &self.store.source) {
-                    // A fresh trainable parameter gets the layer's own initialisation.
-                    (Some(_), true, Source::Zeros) => {
-                        init.var(shape.clone(), dtype, dev)?.as_tensor().clone()
-                    }
-                    _ => Tensor::zeros(shape, dtype, dev)?,
-                }
-            }
+            },
             Some((dims, stored_dtype)) => {
                 if dims.as_slice() != shape.dims() {
                     log.mismatched.insert(
@@ -244,7 +340,11 @@ impl Recording<'_> {
                 }
             }
         };
-        let tensor = match (&self.trainable, is_trainable(name)) {
+        let trainable = self
+            .trainable_if
+            .as_ref()
+            .map_or(is_trainable(name), |f| f(name));
+        let tensor = match (&self.trainable, trainable) {
             (Some(map), true) => {
                 let var = candle_core::Var::from_tensor(&tensor)?;
                 map.data()
@@ -304,7 +404,7 @@ impl LoadedWeights {
     /// Checks what `recorder` saw against `store` and fails with every problem at once.
     pub fn check(store: &WeightStore, recorder: &Recorder) -> Result<Self> {
         let log = recorder.inner.lock().expect("weight log poisoned");
-        let zeros = matches!(store.source, Source::Zeros);
+        let zeros = matches!(store.source, Source::Zeros | Source::Seeded(_));
         let mut ignored = Vec::new();
         let mut unexpected = Vec::new();
         for name in store.names.keys() {

@@ -1,4 +1,32 @@
 //! # gr1-train
 //!
-//! Video generative pre-training and robot fine-tuning of GR-1: loops, optimiser, schedules,
-//! checkpoints. Filled by the training issue; nothing here yet.
+//! Training GR-1 the way the paper describes (sections 3.3 and A.1; the official release has no
+//! training code): video generative pre-training on clips ([`Stage::Pretrain`]) and fine-tuning
+//! on robot data ([`Stage::Finetune`]), with the losses of [`losses`], AdamW with decay groups
+//! and gradient clipping ([`optim`]), warm-up + cosine schedule ([`schedule`]), gradient
+//! accumulation, reproducible dropout, and atomic, resumable checkpoints ([`checkpoint`]).
+//!
+//! ```
+//! use gr1_encoders::ClipTokenizer;
+//! use gr1_model::Gr1Config;
+//! use gr1_train::{TrainConfig, Trainer};
+//!
+//! # fn main() -> Result<(), gr1_train::TrainError> {
+//! let trainer = Trainer::fresh(&Gr1Config::tiny(), TrainConfig::finetune(), ClipTokenizer::embedded())?;
+//! assert_eq!(trainer.layout().tokens_per_step(), 43);
+//! # Ok(())
+//! # }
+//! ```
+
+pub mod checkpoint;
+pub mod config;
+pub mod images;
+pub mod losses;
+pub mod optim;
+pub mod run;
+pub mod schedule;
+pub mod trainer;
+
+pub use config::{LossWeights, Stage, TrainConfig};
+pub use losses::LossParts;
+pub use trainer::{StepReport, TrainError, TrainState, Trainer};

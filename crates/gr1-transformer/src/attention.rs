@@ -37,7 +37,7 @@ pub fn scaled_dot_product(
     }
     let mut probs = softmax_last_dim(&scores)?;
     if let Some(p) = dropout.filter(|p| *p > 0.0) {
-        probs = candle_nn::ops::dropout(&probs, p)?;
+        probs = crate::dropout::dropout(&probs, p)?;
     }
     probs.matmul(&v.contiguous()?)
 }

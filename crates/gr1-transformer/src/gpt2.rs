@@ -192,7 +192,7 @@ impl TrunkMask {
 
 fn dropout(xs: &Tensor, p: f32, train: bool) -> Result<Tensor> {
     if train && p > 0.0 {
-        candle_nn::ops::dropout(xs, p)
+        crate::dropout::dropout(xs, p)
     } else {
         Ok(xs.clone())
     }

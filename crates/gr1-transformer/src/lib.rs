@@ -32,6 +32,7 @@
 
 pub mod activation;
 pub mod attention;
+pub mod dropout;
 pub mod gpt2;
 pub mod kernels;
 pub mod layout;

@@ -27,6 +27,10 @@ enum Command {
     Bench(cmd::bench::Args),
     /// Serve a model over openpi's WebSocket protocol (one policy session per connection).
     Serve(cmd::serve::Args),
+    /// Fine-tune GR-1 on robot data (CALVIN folders or MCAP logs).
+    Finetune(cmd::train::Args),
+    /// Pre-train GR-1 on language-conditioned video prediction (Ego4D-style clips).
+    Pretrain(cmd::train::Args),
     /// Datasets: inspect, convert CALVIN to MCAP, prepare Ego4D clips, time the pipeline.
     #[command(subcommand)]
     Data(cmd::data::DataCommand),
@@ -56,6 +60,8 @@ fn main() -> ExitCode {
         Command::Bench(args) => cmd::bench::run(args),
         Command::Serve(args) => cmd::serve::run(args),
         Command::Data(cmd) => cmd::data::run(cmd),
+        Command::Finetune(args) => cmd::train::run(args, gr1_train::Stage::Finetune),
+        Command::Pretrain(args) => cmd::train::run(args, gr1_train::Stage::Pretrain),
         Command::Config(args) => cmd::config::run(args),
         Command::Tokenize(args) => cmd::tokenize::run(args),
         Command::Export(args) => cmd::export::export(args),

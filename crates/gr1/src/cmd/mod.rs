@@ -9,6 +9,7 @@ pub mod export;
 pub mod predict;
 pub mod serve;
 pub mod tokenize;
+pub mod train;
 
 use std::path::PathBuf;
 

@@ -1,0 +1,170 @@
+//! The training loop: epochs over a sample source with a prefetching loader, gradient
+//! accumulation, metrics as JSON lines, periodic checkpoints, validation loss and prediction
+//! images, stop and resume.
+
+use std::io::Write as _;
+use std::path::Path;
+use std::sync::Arc;
+use std::time::Instant;
+
+use candle_core::Device;
+use gr1_data::loader::{spawn_epoch, LoaderConfig, SampleSource};
+use gr1_data::Batch;
+
+use crate::checkpoint;
+use crate::trainer::{Result, StepReport, TrainError, TrainState, Trainer};
+
+/// What the loop reports after every step.
+#[derive(Debug, Clone, Copy)]
+pub struct Progress {
+    /// The step.
+    pub report: StepReport,
+    /// The run position after it.
+    pub state: TrainState,
+    /// Total steps of the run.
+    pub total: u64,
+    /// Samples per second over the step.
+    pub samples_per_s: f64,
+    /// The last validation loss, when computed at this step.
+    pub val_loss: Option<f64>,
+}
+
+fn metrics_line(run: &Path, p: &Progress) -> Result<()> {
+    let path = run.join("metrics.jsonl");
+    let mut f = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(&path)
+        .map_err(|e| TrainError::Checkpoint(format!("{}: {e}", path.display())))?;
+    let mut v = serde_json::to_value(p.report).expect("report");
+    v["epoch"] = p.state.epoch.into();
+    v["samples_per_s"] = p.samples_per_s.into();
+    if let Some(val) = p.val_loss {
+        v["val_loss"] = val.into();
+    }
+    writeln!(f, "{v}").map_err(|e| TrainError::Checkpoint(format!("{}: {e}", path.display())))
+}
+
+/// Trains until the configured epochs (or `max_steps`) are done, starting from the trainer's
+/// state (0 for a new run, the checkpoint's for a resumed one). `val` batches give the
+/// validation loss. `on_step` sees every step (progress bars); returning false stops the run
+/// after a checkpoint, as an interruption would (the run resumes from there).
+pub fn train(
+    trainer: &mut Trainer,
+    source: Arc<dyn SampleSource>,
+    val: &[Batch],
+    run: &Path,
+    mut on_step: impl FnMut(&Progress) -> bool,
+) -> Result<()> {
+    std::fs::create_dir_all(run)
+        .map_err(|e| TrainError::Checkpoint(format!("{}: {e}", run.display())))?;
+    let cfg = trainer.cfg.clone();
+    let per_step = cfg.batch_size.max(1) * cfg.grad_accum.max(1);
+    if source.is_empty() {
+        return Err(TrainError::Checkpoint(
+            "the dataset has no annotated windows to train on".into(),
+        ));
+    }
+    trainer.state.steps_per_epoch = source.len().div_ceil(per_step) as u64;
+    let total = trainer.total_steps();
+    let lc = LoaderConfig {
+        batch_size: cfg.batch_size.max(1),
+        prefetch: 2,
+        seed: cfg.seed,
+        shuffle: true,
+        skip_bad: false,
+    };
+    let dev = Device::Cpu;
+    while trainer.state.step < total && (trainer.state.epoch as usize) < cfg.epochs {
+        let first_batch = (trainer.state.step_in_epoch as usize) * cfg.grad_accum.max(1);
+        let rx = spawn_epoch(source.clone(), lc, trainer.state.epoch, first_batch);
+        let mut micro = Vec::new();
+        let mut t0 = Instant::now();
+        for loaded in rx {
+            let (samples, _) = loaded?;
+            let origins = samples
+                .iter()
+                .map(|s| s.origin.as_str())
+                .collect::<Vec<_>>()
+                .join(", ");
+            micro.push((Batch::collate(&samples, &dev)?, origins));
+            if micro.len() < cfg.grad_accum.max(1) {
+                continue;
+            }
+            let n: usize = micro.iter().map(|(b, _)| b.instructions.len()).sum();
+            let (acc, loss) = trainer.accumulate(&micro)?;
+            let last_batch = micro.pop().map(|m| m.0);
+            micro.clear();
+            let report = trainer.apply(acc, loss, n)?;
+            let step = trainer.state.step;
+            let val_loss = if !val.is_empty()
+                && (step.is_multiple_of(cfg.val_every.max(1)) || step == total)
+            {
+                let mut sum = 0.0;
+                for b in val {
+                    sum += trainer.evaluate(b)?.0.total;
+                }
+                Some(sum / val.len() as f64)
+            } else {
+                None
+            };
+            if cfg.image_every > 0 && step.is_multiple_of(cfg.image_every) {
+                if let Some(b) = &last_batch {
+                    write_grid(trainer, b, run, step)?;
+                }
+            }
+            let p = Progress {
+                report,
+                state: trainer.state,
+                total,
+                samples_per_s: n as f64 / t0.elapsed().as_secs_f64().max(1e-9),
+                val_loss,
+            };
+            metrics_line(run, &p)?;
+            let go_on = on_step(&p);
+            t0 = Instant::now();
+            if step.is_multiple_of(cfg.checkpoint_every.max(1)) || step >= total || !go_on {
+                checkpoint::save(trainer, run, None)?;
+            }
+            if step >= total || !go_on {
+                return Ok(());
+            }
+        }
+        trainer.state.epoch += 1;
+        trainer.state.step_in_epoch = 0;
+    }
+    checkpoint::save(trainer, run, None)?;
+    Ok(())
+}
+
+fn write_grid(trainer: &Trainer, batch: &Batch, run: &Path, step: u64) -> Result<()> {
+    let (_, out) = trainer.evaluate(batch)?;
+    let Some(preds) = &out.obs_preds else {
+        return Ok(());
+    };
+    let mc = trainer.model.config();
+    let dir = run.join("images");
+    std::fs::create_dir_all(&dir)
+        .map_err(|e| TrainError::Checkpoint(format!("{}: {e}", dir.display())))?;
+    let grid = crate::images::prediction_grid(
+        preds,
+        &batch.future_rgb,
+        &batch.target_mask,
+        mc.decoder.patch_size,
+        mc.norm_pixel_loss,
+        &format!("step {step}, static camera"),
+    )?;
+    grid.save_png(&dir.join(format!("step_{step:08}_static.png")))?;
+    if let (Some(p), Some(f)) = (&out.obs_hand_preds, &batch.future_hand_rgb) {
+        let grid = crate::images::prediction_grid(
+            p,
+            f,
+            &batch.target_mask,
+            mc.decoder.patch_size,
+            mc.norm_pixel_loss,
+            &format!("step {step}, gripper camera"),
+        )?;
+        grid.save_png(&dir.join(format!("step_{step:08}_gripper.png")))?;
+    }
+    Ok(())
+}

@@ -1,0 +1,352 @@
+//! The training loop's state and one optimiser step, shaped for data parallelism: a step is
+//! forward + backward over micro-batches ([`Trainer::accumulate`]), then the gradients are
+//! combined ([`Trainer::apply`]); an all-reduce of the accumulated gradients across GPUs slots
+//! in between the two (docs/ARCHITECTURE.md, "Multi-GPU").
+
+use std::collections::BTreeMap;
+
+use candle_core::{DType, Device, Tensor, Var};
+use candle_nn::VarMap;
+use gr1_data::Batch;
+use gr1_encoders::ClipTokenizer;
+use gr1_model::weights::{is_trainable, LoadedWeights, WeightStore};
+use gr1_model::{Gr1, Gr1Config, Gr1Inputs, RobotState, TrainingTargets};
+use gr1_transformer::TokenLayout;
+
+use crate::config::{Stage, TrainConfig};
+use crate::losses::{gr1_loss, LossParts};
+use crate::optim::{Accumulated, AdamW};
+use crate::schedule::lr_at;
+
+/// Errors of training.
+#[derive(Debug, thiserror::Error)]
+pub enum TrainError {
+    /// The loss is not finite: training stops, the last checkpoint is kept.
+    #[error("non-finite loss {loss} at step {step} (batch from {origins}); the last good checkpoint is kept")]
+    NonFinite {
+        /// The step.
+        step: u64,
+        /// The loss value.
+        loss: f64,
+        /// Where the batch's samples came from.
+        origins: String,
+    },
+    /// A model or tensor error.
+    #[error(transparent)]
+    Candle(#[from] candle_core::Error),
+    /// A weights or config problem.
+    #[error(transparent)]
+    Model(#[from] gr1_model::Error),
+    /// A data problem.
+    #[error(transparent)]
+    Data(#[from] gr1_data::DataError),
+    /// A tokenizer problem.
+    #[error(transparent)]
+    Tokenizer(#[from] gr1_encoders::TokenizerError),
+    /// A checkpoint cannot be read or written.
+    #[error("{0}")]
+    Checkpoint(String),
+}
+
+/// Result alias.
+pub type Result<T> = std::result::Result<T, TrainError>;
+
+/// Where the run is.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct TrainState {
+    /// Optimiser steps taken.
+    pub step: u64,
+    /// Current epoch.
+    pub epoch: u64,
+    /// Optimiser steps taken within the current epoch.
+    pub step_in_epoch: u64,
+    /// Optimiser steps per epoch.
+    pub steps_per_epoch: u64,
+    /// Samples consumed.
+    pub samples: u64,
+}
+
+/// What one optimiser step did.
+#[derive(Debug, Clone, Copy, serde::Serialize)]
+pub struct StepReport {
+    /// The step number (after the update).
+    pub step: u64,
+    /// Learning rate used.
+    pub lr: f64,
+    /// Loss parts averaged over the micro-batches.
+    pub loss: LossParts,
+    /// Gradient norm before clipping.
+    pub grad_norm: f64,
+    /// Samples in the step.
+    pub samples: usize,
+}
+
+fn trainable_with_image_encoder(name: &str) -> bool {
+    is_trainable(name) || name.starts_with("model_mae.")
+}
+
+/// Keys that start fresh when fine-tuning from a pre-trained checkpoint (paper 3.3: the state
+/// encoder, the [ACT] query and the action head are new).
+pub fn fresh_for_finetuning(name: &str) -> bool {
+    [
+        "embed_arm_state.",
+        "embed_gripper_state.",
+        "embed_state.",
+        "action_queries.",
+        "pred_act_mlps.",
+        "pred_arm_act.",
+        "pred_gripper_act.",
+    ]
+    .iter()
+    .any(|p| name.starts_with(p))
+}
+
+/// A model being trained.
+pub struct Trainer {
+    /// The model (its trainable tensors are the optimiser's `Var`s).
+    pub model: Gr1,
+    /// The optimiser.
+    pub opt: AdamW,
+    /// The run's hyper-parameters.
+    pub cfg: TrainConfig,
+    /// Position in the run.
+    pub state: TrainState,
+    frozen: BTreeMap<String, Tensor>,
+    tokenizer: ClipTokenizer,
+}
+
+impl Trainer {
+    fn build(
+        model_cfg: &Gr1Config,
+        store: &WeightStore,
+        cfg: TrainConfig,
+        tokenizer: ClipTokenizer,
+    ) -> Result<Self> {
+        let varmap = VarMap::new();
+        let pick: fn(&str) -> bool = if cfg.train_image_encoder {
+            trainable_with_image_encoder
+        } else {
+            is_trainable
+        };
+        let (vb, recorder) =
+            store.builder_with(DType::F32, &Device::Cpu, Some(&varmap), Some(pick));
+        let model = Gr1::new(model_cfg, vb)?;
+        let loaded = LoadedWeights::check(store, &recorder)?;
+        let vars: BTreeMap<String, Var> = varmap
+            .data()
+            .lock()
+            .expect("varmap")
+            .iter()
+            .map(|(k, v)| (k.clone(), v.clone()))
+            .collect();
+        let frozen = loaded
+            .tensors
+            .into_iter()
+            .filter(|(k, _)| !vars.contains_key(k))
+            .collect();
+        let opt = AdamW::new(vars, cfg.betas, cfg.eps, cfg.weight_decay)?;
+        Ok(Self {
+            model,
+            opt,
+            cfg,
+            state: TrainState::default(),
+            frozen,
+            tokenizer,
+        })
+    }
+
+    /// A model initialised from scratch (seeded by `cfg.seed`).
+    pub fn fresh(
+        model_cfg: &Gr1Config,
+        cfg: TrainConfig,
+        tokenizer: ClipTokenizer,
+    ) -> Result<Self> {
+        Self::build(model_cfg, &WeightStore::seeded(cfg.seed), cfg, tokenizer)
+    }
+
+    /// A model initialised from `tensors` (a converted official model, a pre-trained checkpoint):
+    /// every tensor whose name satisfies `reinit` (and any the file lacks) starts fresh instead.
+    pub fn from_tensors(
+        model_cfg: &Gr1Config,
+        tensors: BTreeMap<String, Tensor>,
+        reinit: fn(&str) -> bool,
+        cfg: TrainConfig,
+        tokenizer: ClipTokenizer,
+    ) -> Result<(Self, Vec<String>)> {
+        let (_, init) =
+            gr1_model::build_model(model_cfg, &WeightStore::seeded(cfg.seed), &Device::Cpu)?;
+        let mut all = init.tensors;
+        let mut fresh = Vec::new();
+        for (name, t) in all.iter_mut() {
+            match tensors.get(name) {
+                Some(src) if !reinit(name) => {
+                    if src.dims() != t.dims() {
+                        return Err(TrainError::Checkpoint(format!(
+                            "`{name}` has shape {:?} in the checkpoint, the configuration wants {:?}: the config does not fit the checkpoint",
+                            src.dims(),
+                            t.dims()
+                        )));
+                    }
+                    *t = src.to_dtype(DType::F32)?;
+                }
+                _ => fresh.push(name.clone()),
+            }
+        }
+        let store = WeightStore::from_tensors("initial weights", all.into_iter().collect());
+        Ok((Self::build(model_cfg, &store, cfg, tokenizer)?, fresh))
+    }
+
+    /// The token layout the stage trains.
+    pub fn layout(&self) -> TokenLayout {
+        let mc = self.model.config();
+        match self.cfg.stage {
+            Stage::Pretrain => mc.pretrain_layout(),
+            Stage::Finetune => mc.layout(TrainingTargets {
+                act_pred: true,
+                fwd_pred: self.cfg.video_prediction,
+                fwd_pred_hand: self.cfg.video_prediction && mc.use_hand_rgb,
+            }),
+        }
+    }
+
+    /// The model inputs of a batch (instructions tokenised with CLIP's tokenizer).
+    pub fn inputs(&self, b: &Batch) -> Result<Gr1Inputs> {
+        let mut ids = Vec::with_capacity(b.instructions.len() * 77);
+        for text in &b.instructions {
+            ids.extend(self.tokenizer.encode(text, true)?);
+        }
+        let n = b.instructions.len();
+        let layout = self.layout();
+        let state = match (&b.arm_state, &b.gripper_state, layout.state) {
+            (Some(arm), Some(gripper), true) => Some(RobotState {
+                arm: arm.clone(),
+                gripper: gripper.clone(),
+            }),
+            (_, _, true) => {
+                return Err(TrainError::Checkpoint(
+                    "fine-tuning needs robot data (state and actions)".into(),
+                ))
+            }
+            _ => None,
+        };
+        Ok(Gr1Inputs {
+            rgb: b.rgb.clone(),
+            hand_rgb: if layout.hand {
+                b.hand_rgb.clone()
+            } else {
+                None
+            },
+            state,
+            language: Tensor::from_vec(ids, (n, 77), b.rgb.device())?,
+            attention_mask: b.attention_mask.clone(),
+        })
+    }
+
+    /// The loss of `batch` without updating anything (dropout off).
+    pub fn evaluate(&self, batch: &Batch) -> Result<(LossParts, gr1_model::Gr1Outputs)> {
+        let out = self
+            .model
+            .forward(&self.inputs(batch)?, &self.layout(), false, None)?;
+        let (_, parts) = gr1_loss(&out, batch, &self.cfg.loss, self.model.config())?;
+        Ok((parts, out))
+    }
+
+    /// Forward and backward over micro-batches, gradients summed (each loss scaled by
+    /// `1 / micro.len()`, so the sum is the mean gradient).
+    pub fn accumulate(&self, micro: &[(Batch, String)]) -> Result<(Accumulated, LossParts)> {
+        gr1_transformer::dropout::set_seed(
+            self.cfg.seed ^ (self.state.step + 1).wrapping_mul(0x2545_f491_4f6c_dd1d),
+        );
+        let mut acc = Accumulated::default();
+        let mut mean = LossParts::default();
+        let k = micro.len().max(1) as f64;
+        for (batch, origins) in micro {
+            let out = self
+                .model
+                .forward(&self.inputs(batch)?, &self.layout(), true, None)?;
+            let (loss, parts) = gr1_loss(&out, batch, &self.cfg.loss, self.model.config())?;
+            if !parts.total.is_finite() {
+                return Err(TrainError::NonFinite {
+                    step: self.state.step + 1,
+                    loss: parts.total,
+                    origins: origins.clone(),
+                });
+            }
+            let grads = (loss / k)?.backward()?;
+            acc.add(&self.opt.vars, &grads)?;
+            for (m, p) in [
+                (&mut mean.total, parts.total),
+                (&mut mean.arm, parts.arm),
+                (&mut mean.gripper, parts.gripper),
+                (&mut mean.video, parts.video),
+                (&mut mean.video_hand, parts.video_hand),
+            ] {
+                *m += p / k;
+            }
+        }
+        Ok((acc, mean))
+    }
+
+    /// Clips and applies accumulated gradients with the scheduled learning rate.
+    pub fn apply(
+        &mut self,
+        mut acc: Accumulated,
+        loss: LossParts,
+        samples: usize,
+    ) -> Result<StepReport> {
+        let grad_norm = acc.norm()?;
+        if !grad_norm.is_finite() {
+            return Err(TrainError::NonFinite {
+                step: self.state.step + 1,
+                loss: grad_norm,
+                origins: "the gradient norm".into(),
+            });
+        }
+        if let Some(max) = self.cfg.clip_grad_norm {
+            if grad_norm > max {
+                acc.scale(max / (grad_norm + 1e-6))?;
+            }
+        }
+        let total = self.total_steps();
+        let warmup = (self.cfg.warmup_epochs * self.state.steps_per_epoch as f64).round() as u64;
+        let lr = lr_at(self.state.step, total, warmup, self.cfg.lr, self.cfg.min_lr);
+        self.opt.step(acc.grads(), lr)?;
+        self.state.step += 1;
+        self.state.step_in_epoch += 1;
+        self.state.samples += samples as u64;
+        Ok(StepReport {
+            step: self.state.step,
+            lr,
+            loss,
+            grad_norm,
+            samples,
+        })
+    }
+
+    /// Total optimiser steps of the run.
+    pub fn total_steps(&self) -> u64 {
+        let all = self.cfg.epochs as u64 * self.state.steps_per_epoch.max(1);
+        self.cfg.max_steps.map_or(all, |m| m.min(all))
+    }
+
+    /// Every tensor of the model as it stands (trainable and frozen), by checkpoint name. The
+    /// trainable ones are copies: a `Var` is updated in place, so a view would change with it.
+    pub fn tensors(&self) -> candle_core::Result<BTreeMap<String, Tensor>> {
+        let mut all = self.frozen.clone();
+        for (k, v) in &self.opt.vars {
+            all.insert(k.clone(), v.as_tensor().detach().copy()?);
+        }
+        Ok(all)
+    }
+
+    /// Replaces the optimiser state and the run position (resuming).
+    pub fn restore(
+        &mut self,
+        opt_state: &BTreeMap<String, Tensor>,
+        state: TrainState,
+    ) -> Result<()> {
+        self.opt.load_state(opt_state, state.step)?;
+        self.state = state;
+        Ok(())
+    }
+}

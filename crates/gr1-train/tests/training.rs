@@ -1,0 +1,435 @@
+//! Training honestly: losses fall on small data, pre-training lowers L_video, resuming gives the
+//! same run, an interrupted checkpoint leaves the previous one, frozen encoders stay frozen,
+//! autograd agrees with finite differences, and bad runs stop clearly.
+
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+use std::sync::Arc;
+
+use candle_core::{Device, Tensor};
+use gr1_data::calvin::CalvinSplit;
+use gr1_data::loader::SampleSource;
+use gr1_data::window::{load_window, windows, WindowConfig, WindowRef};
+use gr1_data::{Batch, Sample};
+use gr1_encoders::ClipTokenizer;
+use gr1_model::Gr1Config;
+use gr1_train::{checkpoint, run, Stage, TrainConfig, Trainer};
+
+fn calvin() -> CalvinSplit {
+    CalvinSplit::open(
+        &PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../tests/fixtures/calvin/training"),
+    )
+    .unwrap()
+}
+
+fn window_cfg() -> WindowConfig {
+    WindowConfig {
+        seq_len: 3,
+        delta_t: 1,
+        ..WindowConfig::calvin()
+    }
+}
+
+struct Windows(CalvinSplit, Vec<WindowRef>, WindowConfig);
+
+impl SampleSource for Windows {
+    fn len(&self) -> usize {
+        self.1.len()
+    }
+    fn load(&self, i: usize, seed: u64) -> gr1_data::Result<Sample> {
+        load_window(&self.0, self.1[i], &self.2, seed)
+    }
+}
+
+fn source(n: usize) -> Arc<Windows> {
+    let split = calvin();
+    let cfg = window_cfg();
+    let all: Vec<usize> = (0..split.segments.len()).collect();
+    let w: Vec<WindowRef> = windows(&split, &all, &cfg)
+        .into_iter()
+        .step_by(3)
+        .take(n)
+        .collect();
+    Arc::new(Windows(split, w, cfg))
+}
+
+fn batch(src: &Windows, items: std::ops::Range<usize>) -> Batch {
+    let samples: Vec<Sample> = items.map(|i| src.load(i, 0).unwrap()).collect();
+    Batch::collate(&samples, &Device::Cpu).unwrap()
+}
+
+fn cfg() -> TrainConfig {
+    TrainConfig {
+        lr: 3e-3,
+        warmup_epochs: 0.0,
+        epochs: 1000,
+        batch_size: 4,
+        augment: false,
+        checkpoint_every: 1_000_000,
+        image_every: 0,
+        ..TrainConfig::finetune()
+    }
+}
+
+fn trainer(c: TrainConfig) -> Trainer {
+    let mut t = Trainer::fresh(&Gr1Config::tiny(), c, ClipTokenizer::embedded()).unwrap();
+    t.state.steps_per_epoch = 1;
+    t
+}
+
+fn step(t: &mut Trainer, b: &Batch) -> gr1_train::StepReport {
+    let (acc, loss) = t.accumulate(&[(b.clone(), "test".into())]).unwrap();
+    t.apply(acc, loss, 4).unwrap()
+}
+
+#[test]
+fn finetuning_learns_the_training_actions() {
+    let src = source(2);
+    let b = batch(&src, 0..2);
+    let mut t = trainer(TrainConfig {
+        max_steps: Some(60),
+        ..cfg()
+    });
+    let first = t.evaluate(&b).unwrap().0;
+    for _ in 0..60 {
+        step(&mut t, &b);
+    }
+    let (last, out) = t.evaluate(&b).unwrap();
+    eprintln!(
+        "arm {:.4} -> {:.4}, gripper {:.4} -> {:.4}, video {:.4} -> {:.4}",
+        first.arm, last.arm, first.gripper, last.gripper, first.video, last.video
+    );
+    assert!(
+        last.arm < 0.4 * first.arm,
+        "arm loss {} -> {}",
+        first.arm,
+        last.arm
+    );
+    assert!(
+        last.gripper < 0.5 * first.gripper,
+        "gripper loss {} -> {}",
+        first.gripper,
+        last.gripper
+    );
+    assert!(last.video < first.video);
+    // Better than always predicting the mean action of the batch.
+    let target = b.arm_action.as_ref().unwrap();
+    let mask = b
+        .attention_mask
+        .to_dtype(candle_core::DType::F32)
+        .unwrap()
+        .unsqueeze(2)
+        .unwrap();
+    let n = mask.sum_all().unwrap().to_scalar::<f32>().unwrap() * 6.0;
+    let mean = (target
+        .broadcast_mul(&mask)
+        .unwrap()
+        .sum_keepdim(0)
+        .unwrap()
+        .sum_keepdim(1)
+        .unwrap()
+        / (n as f64 / 6.0))
+        .unwrap();
+    let mse = |p: &Tensor| {
+        (p.broadcast_sub(target)
+            .unwrap()
+            .sqr()
+            .unwrap()
+            .broadcast_mul(&mask)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap())
+            / n
+    };
+    let model_mse = mse(out.arm_action_preds.as_ref().unwrap());
+    let mean_mse = mse(&mean
+        .broadcast_as(target.shape())
+        .unwrap()
+        .contiguous()
+        .unwrap());
+    eprintln!("action MSE: model {model_mse:.4}, mean action {mean_mse:.4}");
+    assert!(model_mse < 0.5 * mean_mse);
+}
+
+#[test]
+fn pretraining_lowers_the_video_loss_and_trains_no_action_head() {
+    let (ds, _) = gr1_data::ego4d::ClipDataset::open(
+        &PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../tests/fixtures/ego4d"),
+        false,
+    )
+    .unwrap();
+    let samples: Vec<Sample> = (0..2)
+        .map(|c| ds.load_window(c, 0, 3, 1, 224).unwrap())
+        .collect();
+    let b = Batch::collate(&samples, &Device::Cpu).unwrap();
+    let mut t = trainer(TrainConfig {
+        stage: Stage::Pretrain,
+        delta_t: 1,
+        ..cfg()
+    });
+    assert_eq!(t.layout().tokens_per_step(), 21);
+    let head = t.tensors().unwrap()["pred_arm_act.weight"].clone();
+    let first = t.evaluate(&b).unwrap().0;
+    assert_eq!((first.arm, first.gripper), (0.0, 0.0));
+    for _ in 0..25 {
+        step(&mut t, &b);
+    }
+    let last = t.evaluate(&b).unwrap().0;
+    eprintln!(
+        "pre-training L_video {:.4} -> {:.4}",
+        first.video, last.video
+    );
+    assert!(
+        last.video < 0.7 * first.video,
+        "{} -> {}",
+        first.video,
+        last.video
+    );
+    let diff = (t.tensors().unwrap()["pred_arm_act.weight"].clone() - head)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .max_all()
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap();
+    assert_eq!(
+        diff, 0.0,
+        "the action head gets no gradient in pre-training"
+    );
+}
+
+#[test]
+fn frozen_encoders_are_untouched_and_every_trainable_tensor_moves() {
+    let src = source(4);
+    let b = batch(&src, 0..4);
+    let mut t = trainer(cfg());
+    let before = t.tensors().unwrap();
+    for _ in 0..2 {
+        step(&mut t, &b);
+    }
+    let after = t.tensors().unwrap();
+    let moved = |k: &str| {
+        (after[k].clone() - before[k].clone())
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap()
+            > 0.0
+    };
+    for k in before.keys() {
+        if k.starts_with("model_clip.") || k.starts_with("model_mae.") || k == "decoder_pos_embed" {
+            assert!(!moved(k), "{k} changed");
+        } else if k != "transformer.wte.weight" {
+            assert!(moved(k), "{k} did not train");
+        }
+    }
+    // 46M trainable parameters at full size; here only the tiny model's 369,511 get moments.
+    let n: usize = t.opt.vars.values().map(|v| v.elem_count()).sum();
+    assert_eq!(n, 369_511);
+}
+
+#[test]
+fn autograd_matches_finite_differences() {
+    let src = source(2);
+    let b = batch(&src, 0..2);
+    let t = trainer(TrainConfig {
+        video_prediction: false,
+        ..cfg()
+    });
+    let loss_of = |t: &Trainer| t.evaluate(&b).unwrap().0.total;
+    let (acc, _) = {
+        gr1_transformer::dropout::set_seed(0);
+        let out = t
+            .model
+            .forward(&t.inputs(&b).unwrap(), &t.layout(), false, None)
+            .unwrap();
+        let (loss, _) =
+            gr1_train::losses::gr1_loss(&out, &b, &t.cfg.loss, t.model.config()).unwrap();
+        let grads = loss.backward().unwrap();
+        let mut acc = gr1_train::optim::Accumulated::default();
+        acc.add(&t.opt.vars, &grads).unwrap();
+        (acc, ())
+    };
+    for (name, index) in [
+        ("pred_arm_act.bias", 2usize),
+        ("embed_state.weight", 7),
+        ("transformer.h.1.mlp.c_fc.weight", 100),
+    ] {
+        let var = &t.opt.vars[name];
+        let orig = var.as_tensor().detach().copy().unwrap();
+        let flat = orig.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let h = 1e-2f32;
+        let mut plus = flat.clone();
+        plus[index] += h;
+        var.set(&Tensor::from_vec(plus, orig.shape(), &Device::Cpu).unwrap())
+            .unwrap();
+        let lp = loss_of(&t);
+        let mut minus = flat.clone();
+        minus[index] -= h;
+        var.set(&Tensor::from_vec(minus, orig.shape(), &Device::Cpu).unwrap())
+            .unwrap();
+        let lm = loss_of(&t);
+        var.set(&orig).unwrap();
+        let numeric = (lp - lm) / (2.0 * h as f64);
+        let analytic = acc.grads()[name]
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap()[index] as f64;
+        eprintln!("{name}[{index}]: autograd {analytic:.6}, finite difference {numeric:.6}");
+        assert!(
+            (numeric - analytic).abs() <= 0.02 * analytic.abs().max(1e-3) + 2e-4,
+            "{name}: {analytic} vs {numeric}"
+        );
+    }
+}
+
+fn losses_of(run: &std::path::Path) -> Vec<f64> {
+    std::fs::read_to_string(run.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| {
+            serde_json::from_str::<serde_json::Value>(l).unwrap()["loss"]["total"]
+                .as_f64()
+                .unwrap()
+        })
+        .collect()
+}
+
+#[test]
+fn resuming_gives_the_same_losses_and_weights() {
+    let src: Arc<dyn SampleSource> = source(12);
+    let c = TrainConfig {
+        epochs: 2,
+        batch_size: 4,
+        checkpoint_every: 1000,
+        augment: true,
+        ..cfg()
+    };
+    // One run of 6 steps (2 epochs of 3).
+    let full = tempfile::tempdir().unwrap();
+    let mut t = Trainer::fresh(&Gr1Config::tiny(), c.clone(), ClipTokenizer::embedded()).unwrap();
+    run::train(&mut t, src.clone(), &[], full.path(), |_| true).unwrap();
+    let want = losses_of(full.path());
+    assert_eq!(want.len(), 6);
+    let want_w = t.tensors().unwrap();
+    // 3 steps, interrupted (the loop stops after its checkpoint), resumed from disk, 3 more.
+    let split = tempfile::tempdir().unwrap();
+    let mut a = Trainer::fresh(&Gr1Config::tiny(), c.clone(), ClipTokenizer::embedded()).unwrap();
+    run::train(&mut a, src.clone(), &[], split.path(), |p| {
+        p.report.step < 3
+    })
+    .unwrap();
+    drop(a);
+    let last = checkpoint::last(split.path()).unwrap();
+    let mut b = checkpoint::load(&last, ClipTokenizer::embedded()).unwrap();
+    assert_eq!(b.state.step, 3);
+    run::train(&mut b, src, &[], split.path(), |_| true).unwrap();
+    let got = losses_of(split.path());
+    assert_eq!(got.len(), 6);
+    for (i, (g, w)) in got.iter().zip(&want).enumerate() {
+        assert!((g - w).abs() <= 1e-6, "step {}: {g} vs {w}", i + 1);
+    }
+    let got_w = b.tensors().unwrap();
+    for (k, w) in &want_w {
+        let d = (got_w[k].clone() - w.clone())
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert!(d <= 1e-6, "{k}: {d}");
+    }
+}
+
+#[test]
+fn an_interrupted_checkpoint_leaves_the_previous_one_loadable() {
+    let run = tempfile::tempdir().unwrap();
+    let src = source(4);
+    let b = batch(&src, 0..4);
+    let mut t = trainer(cfg());
+    step(&mut t, &b);
+    checkpoint::save(&t, run.path(), None).unwrap();
+    step(&mut t, &b);
+    let e = checkpoint::save(&t, run.path(), Some(2))
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("interrupted"), "{e}");
+    let last = checkpoint::last(run.path()).unwrap();
+    assert!(last.ends_with("step_00000001"), "{}", last.display());
+    let back = checkpoint::load(&last, ClipTokenizer::embedded()).unwrap();
+    assert_eq!(back.state.step, 1);
+    // The checkpoint is a model folder gr1 can serve.
+    gr1_model::load_model_dir(&last, &Device::Cpu).unwrap();
+}
+
+#[test]
+fn non_finite_losses_stop_with_the_step_and_the_batch_named() {
+    let src = source(4);
+    let mut b = batch(&src, 0..4);
+    b.arm_action = Some((b.arm_action.unwrap() * f64::NAN).unwrap());
+    let t = trainer(cfg());
+    let e = t
+        .accumulate(&[(b, "episode_0000003.npz#3".into())])
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(
+        e.contains("non-finite loss")
+            && e.contains("step 1")
+            && e.contains("episode_0000003.npz#3"),
+        "{e}"
+    );
+}
+
+#[test]
+fn a_config_that_does_not_fit_the_checkpoint_is_refused() {
+    let tensors: BTreeMap<String, Tensor> = candle_core::safetensors::load(
+        PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+            .join("../../tests/fixtures/gr1-tiny/model.safetensors"),
+        &Device::Cpu,
+    )
+    .unwrap()
+    .into_iter()
+    .collect();
+    let mut wrong = Gr1Config::tiny();
+    wrong.transformer.n_inner = 128;
+    let e = Trainer::from_tensors(
+        &wrong,
+        tensors.clone(),
+        |_| false,
+        cfg(),
+        ClipTokenizer::embedded(),
+    )
+    .err()
+    .unwrap()
+    .to_string();
+    assert!(
+        e.contains("transformer.h.0.mlp.c_fc") && e.contains("does not fit"),
+        "{e}"
+    );
+    // Fine-tuning from a checkpoint re-initialises the state encoder and the action head only.
+    let (_, fresh) = Trainer::from_tensors(
+        &Gr1Config::tiny(),
+        tensors,
+        gr1_train::trainer::fresh_for_finetuning,
+        cfg(),
+        ClipTokenizer::embedded(),
+    )
+    .unwrap();
+    assert!(
+        fresh
+            .iter()
+            .all(|k| gr1_train::trainer::fresh_for_finetuning(k)),
+        "{fresh:?}"
+    );
+    assert!(fresh.iter().any(|k| k == "pred_arm_act.weight"));
+}
