@@ -31,6 +31,7 @@
 
 pub mod augment;
 pub mod calvin;
+pub mod calvin_writer;
 pub mod ego4d;
 pub mod error;
 pub mod inspect;

@@ -213,6 +213,11 @@ fn seeded_tensor(seed: u64, name: &str, shape: &Shape, init: Init) -> candle_cor
     let n = shape.elem_count();
     let mut unit = || (splitmix(&mut state) >> 11) as f64 / (1u64 << 53) as f64;
     let init = match init {
+        // Encoder biases start at zero (as OpenAI's CLIP and timm's ViT initialise them): with
+        // the default uniform bias init the residual stream of a fresh encoder is dominated by
+        // constants, and a fresh text encoder gives every instruction the same feature
+        // (cosine 1.000 between any two; 0.96-0.99 with zero biases).
+        _ if name.starts_with("model_") && name.ends_with("bias") => Init::Const(0.0),
         Init::Const(c)
             if c == 0.0
                 && !name.ends_with("bias")

@@ -69,6 +69,9 @@ pub struct TrainConfig {
     pub video_prediction: bool,
     /// Also train the image encoder (for small models without pre-trained MAE weights).
     pub train_image_encoder: bool,
+    /// Also train the CLIP text encoder (small models without pre-trained CLIP weights).
+    #[serde(default)]
+    pub train_text_encoder: bool,
     /// Random-shift augmentation of the robot frames.
     pub augment: bool,
     /// Seed of initialisation, shuffling, augmentation and dropout.
@@ -104,6 +107,7 @@ impl TrainConfig {
             delta_t: 3,
             video_prediction: true,
             train_image_encoder: false,
+            train_text_encoder: false,
             augment: true,
             seed: 0,
             max_steps: None,

@@ -25,6 +25,7 @@ pub mod losses;
 pub mod optim;
 pub mod run;
 pub mod schedule;
+pub mod sources;
 pub mod trainer;
 
 pub use config::{LossWeights, Stage, TrainConfig};

@@ -137,7 +137,9 @@ pub fn train(
     Ok(())
 }
 
-fn write_grid(trainer: &Trainer, batch: &Batch, run: &Path, step: u64) -> Result<()> {
+/// Writes the predicted-vs-true future frame grids of `batch` (static and, when predicted,
+/// gripper camera) as `run/images/step_<step>_<camera>.png`.
+pub fn write_grid(trainer: &Trainer, batch: &Batch, run: &Path, step: u64) -> Result<()> {
     let (_, out) = trainer.evaluate(batch)?;
     let Some(preds) = &out.obs_preds else {
         return Ok(());

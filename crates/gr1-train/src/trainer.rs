@@ -85,6 +85,14 @@ fn trainable_with_image_encoder(name: &str) -> bool {
     is_trainable(name) || name.starts_with("model_mae.")
 }
 
+fn trainable_with_text_encoder(name: &str) -> bool {
+    is_trainable(name) || name.starts_with("model_clip.")
+}
+
+fn trainable_with_both_encoders(name: &str) -> bool {
+    trainable_with_image_encoder(name) || name.starts_with("model_clip.")
+}
+
 /// Keys that start fresh when fine-tuning from a pre-trained checkpoint (paper 3.3: the state
 /// encoder, the [ACT] query and the action head are new).
 pub fn fresh_for_finetuning(name: &str) -> bool {
@@ -123,10 +131,11 @@ impl Trainer {
         tokenizer: ClipTokenizer,
     ) -> Result<Self> {
         let varmap = VarMap::new();
-        let pick: fn(&str) -> bool = if cfg.train_image_encoder {
-            trainable_with_image_encoder
-        } else {
-            is_trainable
+        let pick: fn(&str) -> bool = match (cfg.train_image_encoder, cfg.train_text_encoder) {
+            (true, true) => trainable_with_both_encoders,
+            (true, false) => trainable_with_image_encoder,
+            (false, true) => trainable_with_text_encoder,
+            (false, false) => is_trainable,
         };
         let (vb, recorder) =
             store.builder_with(DType::F32, &Device::Cpu, Some(&varmap), Some(pick));

@@ -260,6 +260,11 @@ fn autograd_matches_finite_differences() {
         ("pred_arm_act.bias", 2usize),
         ("embed_state.weight", 7),
         ("transformer.h.1.mlp.c_fc.weight", 100),
+        // Queries and keys: only the attention pattern depends on them.
+        ("transformer.h.0.attn.c_attn.weight", 3),
+        ("transformer.h.1.attn.c_attn.weight", 64 * 3 * 5 + 70),
+        ("transformer.h.0.ln_1.weight", 5),
+        ("embed_ln.weight", 9),
     ] {
         let var = &t.opt.vars[name];
         let orig = var.as_tensor().detach().copy().unwrap();

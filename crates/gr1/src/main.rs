@@ -17,6 +17,8 @@ struct Cli {
 
 #[derive(Debug, Subcommand)]
 enum Command {
+    /// Generate tabletop-world data, pre-train, fine-tune and evaluate GR-1 here, no downloads.
+    Demo(cmd::demo::Args),
     /// Turn an official GR-1 state dict and configuration into a gr1 model folder.
     Convert(cmd::convert::Args),
     /// Run a model folder on a batch of inputs and write every prediction.
@@ -54,6 +56,7 @@ fn main() -> ExitCode {
     }
     let cli = Cli::parse();
     let result = match cli.command {
+        Command::Demo(args) => cmd::demo::run(args),
         Command::Convert(args) => cmd::convert::run(args),
         Command::Predict(args) => cmd::predict::run(args),
         Command::Compare(args) => cmd::compare::run(args),

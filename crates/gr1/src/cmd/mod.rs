@@ -1,5 +1,6 @@
 //! One module per subcommand, plus what several share.
 
+pub mod demo;
 pub mod bench;
 pub mod compare;
 pub mod config;

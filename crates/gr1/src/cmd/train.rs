@@ -2,14 +2,9 @@
 
 use std::path::PathBuf;
 use std::process::ExitCode;
-use std::sync::Arc;
 
 use anyhow::{Context, Result};
-use gr1_data::loader::SampleSource;
-use gr1_data::source::FrameSource;
-use gr1_data::window::{load_window, windows, WindowConfig, WindowRef};
-use gr1_data::Sample;
-use gr1_model::Gr1Config;
+use gr1_train::sources::{open_source, validation_batches};
 use gr1_train::{checkpoint, run, Stage, TrainConfig, Trainer};
 
 #[derive(Debug, clap::Args)]
@@ -58,6 +53,9 @@ pub struct Args {
     /// Also train the MAE image encoder (small models without pre-trained MAE weights).
     #[arg(long)]
     train_image_encoder: bool,
+    /// Also train the CLIP text encoder (small models without pre-trained CLIP weights).
+    #[arg(long)]
+    train_text_encoder: bool,
     /// The 10% data setting: at most 66 annotations per task, drawn with this seed.
     #[arg(long)]
     ten_percent: Option<u64>,
@@ -67,90 +65,6 @@ pub struct Args {
     /// Validation data (same kind as --data): the loss on up to 4 batches of it is logged.
     #[arg(long)]
     val: Option<PathBuf>,
-}
-
-struct RobotWindows(Box<dyn FrameSource>, Vec<WindowRef>, WindowConfig);
-
-impl SampleSource for RobotWindows {
-    fn len(&self) -> usize {
-        self.1.len()
-    }
-    fn load(&self, i: usize, seed: u64) -> gr1_data::Result<Sample> {
-        load_window(self.0.as_ref(), self.1[i], &self.2, seed)
-    }
-}
-
-struct Clips(
-    gr1_data::ego4d::ClipDataset,
-    Vec<(usize, usize)>,
-    usize,
-    usize,
-    usize,
-);
-
-impl SampleSource for Clips {
-    fn len(&self) -> usize {
-        self.1.len()
-    }
-    fn load(&self, i: usize, _seed: u64) -> gr1_data::Result<Sample> {
-        let (c, s) = self.1[i];
-        self.0.load_window(c, s, self.2, self.3, self.4)
-    }
-}
-
-/// The sample source of `path` for `stage`.
-pub fn source(
-    path: &std::path::Path,
-    stage: Stage,
-    model: &Gr1Config,
-    cfg: &TrainConfig,
-    ten_percent: Option<u64>,
-) -> Result<Arc<dyn SampleSource>> {
-    let size = model.mae.img_size;
-    match stage {
-        Stage::Pretrain => {
-            let (ds, skipped) = gr1_data::ego4d::ClipDataset::open(path, true)?;
-            if skipped > 0 {
-                eprintln!("skipped {skipped} clips without frames");
-            }
-            let items: Vec<(usize, usize)> = (0..ds.clips.len()).map(|c| (c, 0)).collect();
-            Ok(Arc::new(Clips(ds, items, model.seq_len, cfg.delta_t, size)))
-        }
-        Stage::Finetune => {
-            let src: Box<dyn FrameSource> = if path.join("ep_start_end_ids.npy").exists() {
-                Box::new(gr1_data::calvin::CalvinSplit::open(path)?)
-            } else {
-                Box::new(gr1_data::mcap_log::RobotLogs::open(path, 20_000_000)?)
-            };
-            let segs: Vec<usize> = match ten_percent {
-                Some(seed) => {
-                    gr1_data::split::per_task_subset(
-                        src.segments(),
-                        gr1_data::split::TEN_PERCENT_PER_TASK,
-                        seed,
-                    )
-                    .segments
-                }
-                None => (0..src.segments().len()).collect(),
-            };
-            let wc = WindowConfig {
-                seq_len: model.seq_len,
-                delta_t: cfg.delta_t,
-                stride: 1,
-                image_size: size,
-                use_gripper: model.use_hand_rgb,
-                augment: cfg.augment.then(Default::default),
-            };
-            let w = windows(src.as_ref(), &segs, &wc);
-            if w.is_empty() {
-                anyhow::bail!(
-                    "{}: no annotated windows (lang_annotations lists no segment)",
-                    path.display()
-                );
-            }
-            Ok(Arc::new(RobotWindows(src, w, wc)))
-        }
-    }
 }
 
 pub fn run(args: Args, stage: Stage) -> Result<ExitCode> {
@@ -201,6 +115,7 @@ pub fn run(args: Args, stage: Stage) -> Result<ExitCode> {
         }
         cfg.video_prediction &= !args.no_video;
         cfg.train_image_encoder |= args.train_image_encoder;
+        cfg.train_text_encoder |= args.train_text_encoder;
         match (&args.init, &args.config) {
             (Some(dir), _) => {
                 let model_cfg = gr1_model::io::read_config(&dir.join("config.json"))?;
@@ -237,24 +152,20 @@ pub fn run(args: Args, stage: Stage) -> Result<ExitCode> {
         }
     };
     let model_cfg = trainer.model.config().clone();
-    let src = source(
+    let (src, skipped) = open_source(
         &args.data,
         trainer.cfg.stage,
         &model_cfg,
         &trainer.cfg,
         args.ten_percent,
     )?;
-    let val: Vec<gr1_data::Batch> = match &args.val {
+    if skipped > 0 {
+        eprintln!("skipped {skipped} clips without frames");
+    }
+    let val = match &args.val {
         Some(p) => {
-            let vs = source(p, trainer.cfg.stage, &model_cfg, &trainer.cfg, None)?;
-            let n = vs.len().min(4 * trainer.cfg.batch_size);
-            let samples: Vec<Sample> = (0..n)
-                .map(|i| vs.load(i, 0))
-                .collect::<gr1_data::Result<_>>()?;
-            samples
-                .chunks(trainer.cfg.batch_size.max(1))
-                .map(|c| gr1_data::Batch::collate(c, &candle_core::Device::Cpu))
-                .collect::<candle_core::Result<_>>()?
+            let (vs, _) = open_source(p, trainer.cfg.stage, &model_cfg, &trainer.cfg, None)?;
+            validation_batches(vs.as_ref(), 4, trainer.cfg.batch_size)?
         }
         None => Vec::new(),
     };

@@ -1,0 +1,91 @@
+//! The demo's settings: how much data, how many steps, how many chains. `quick()` is sized to
+//! finish within 5 minutes on a 2-core machine, `full()` within 30.
+
+use gr1_sim::lang::Phrasing;
+use gr1_sim::Scene;
+use serde::{Deserialize, Serialize};
+
+/// The model configuration of the demo (`models/gr1-demo.json`): 48-pixel cameras, patch 8,
+/// a 2-layer image encoder and a 2-layer text encoder trained from scratch (no CLIP or MAE
+/// weights are downloaded), a 3-layer trunk of width 64 over windows of 4 steps.
+pub const MODEL_JSON: &str = include_str!("../../../models/gr1-demo.json");
+
+/// What the demo does.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DemoConfig {
+    /// Seed of everything (data, initialisation, shuffles, dropout, chains).
+    pub seed: u64,
+    /// Desks of the training data (CALVIN's D->D by default; `ABC` asks ABC->D).
+    pub train_scenes: Vec<Scene>,
+    /// Desk of the evaluation.
+    pub eval_scene: Scene,
+    /// Training episodes (each a few tasks back to back).
+    pub episodes: usize,
+    /// Validation episodes (written as CALVIN and converted to MCAP logs).
+    pub val_episodes: usize,
+    /// Tasks per episode.
+    pub tasks_per_episode: usize,
+    /// Pre-training videos (each cut into several clips).
+    pub videos: usize,
+    /// Pre-training optimiser steps.
+    pub pretrain_steps: u64,
+    /// Fine-tuning optimiser steps.
+    pub finetune_steps: u64,
+    /// Samples per step.
+    pub batch_size: usize,
+    /// Peak learning rate of pre-training.
+    pub pretrain_lr: f64,
+    /// Peak learning rate of fine-tuning.
+    pub finetune_lr: f64,
+    /// Evaluation chains.
+    pub chains: usize,
+    /// Step budget per subtask.
+    pub max_steps: usize,
+    /// Instructions of the evaluation.
+    pub phrasing: Phrasing,
+    /// Also train and evaluate Table 4's ablations (no pre-training; no video prediction).
+    pub ablation: bool,
+}
+
+impl DemoConfig {
+    /// About 4 minutes on a 2-core machine.
+    pub fn quick() -> Self {
+        Self {
+            seed: 0,
+            train_scenes: vec![Scene::D],
+            eval_scene: Scene::D,
+            episodes: 60,
+            val_episodes: 4,
+            tasks_per_episode: 4,
+            videos: 120,
+            pretrain_steps: 60,
+            finetune_steps: 360,
+            batch_size: 16,
+            pretrain_lr: 1e-3,
+            finetune_lr: 1e-3,
+            chains: 20,
+            max_steps: 90,
+            phrasing: Phrasing::Eval,
+            ablation: false,
+        }
+    }
+
+    /// The default run: about 25 minutes on a 2-core machine.
+    pub fn full() -> Self {
+        Self {
+            episodes: 240,
+            val_episodes: 10,
+            videos: 500,
+            pretrain_steps: 400,
+            finetune_steps: 2000,
+            chains: 100,
+            max_steps: 80,
+            ..Self::quick()
+        }
+    }
+
+    /// The demo's model configuration.
+    pub fn model() -> gr1_model::Gr1Config {
+        serde_json::from_str(MODEL_JSON).expect("models/gr1-demo.json is a gr1 config")
+    }
+}

@@ -1,0 +1,109 @@
+//! Closed-loop evaluation of trained policies in the world, through `gr1 serve`'s server and
+//! its openpi-style WebSocket client: the same wire format a robot or the CALVIN script uses.
+
+use std::collections::BTreeMap;
+use std::sync::Arc;
+
+use gr1_encoders::ClipTokenizer;
+use gr1_model::Gr1;
+use gr1_policy::client::{actions, observation, PolicyClient};
+use gr1_policy::server::{PolicyServer, ServerConfig};
+use gr1_sim::chain::Chain;
+use gr1_sim::rollout::{run_chain, ChainResult, Controller, EvalConfig, Observation};
+
+use crate::error::{DemoError, Result};
+use crate::Ui;
+
+/// A GR-1 policy behind a local `gr1 serve` server, driven over WebSocket.
+pub struct ServedPolicy {
+    client: PolicyClient,
+    prompt: String,
+    reset: bool,
+    _server: Arc<PolicyServer>,
+}
+
+impl ServedPolicy {
+    /// Starts a server for `model` on a free local port and connects to it.
+    pub fn start(model: Arc<Gr1>, tokenizer: Arc<ClipTokenizer>) -> std::io::Result<Self> {
+        let server = PolicyServer::new(model, tokenizer, ServerConfig::default());
+        let addr = server.spawn("127.0.0.1:0")?;
+        let client = PolicyClient::connect(&format!("ws://{addr}"))
+            .map_err(|e| std::io::Error::other(e.to_string()))?;
+        Ok(Self {
+            client,
+            prompt: String::new(),
+            reset: true,
+            _server: server,
+        })
+    }
+}
+
+impl Controller for ServedPolicy {
+    fn reset(&mut self, instruction: &str) -> std::result::Result<(), String> {
+        self.prompt = instruction.to_string();
+        self.reset = true;
+        Ok(())
+    }
+
+    fn act(&mut self, obs: &Observation) -> std::result::Result<[f32; 7], String> {
+        let msg = observation(
+            &obs.rgb_static,
+            Some(&obs.rgb_gripper),
+            &obs.robot_obs,
+            &self.prompt,
+            self.reset,
+        );
+        self.reset = false;
+        let reply = self.client.infer(&msg).map_err(|e| e.to_string())?;
+        actions(&reply).map_err(|e| e.to_string())
+    }
+}
+
+/// Evaluates `policy` on every chain; `keep_frames` chains keep their static-camera frames
+/// (for the rollout strips).
+pub fn evaluate(
+    name: &str,
+    policy: &mut dyn Controller,
+    chains: &[Chain],
+    cfg: &EvalConfig,
+    keep_frames: usize,
+    ui: &mut dyn Ui,
+) -> Result<(Vec<ChainResult>, Vec<Vec<(usize, gr1_encoders::preprocess::Image)>>)> {
+    ui.stage(&format!("evaluating `{name}`"), chains.len() as u64);
+    let mut results = Vec::new();
+    let mut frames = Vec::new();
+    let mut done = 0usize;
+    for (i, chain) in chains.iter().enumerate() {
+        let mut kept = Vec::new();
+        let r = run_chain(chain, policy, cfg, |k, o| {
+            if i < keep_frames {
+                kept.push((k, o.rgb_static.clone()));
+            }
+        })
+        .map_err(|message| DemoError::Eval {
+            policy: name.to_string(),
+            message,
+        })?;
+        done += r.completed;
+        results.push(r);
+        if i < keep_frames {
+            frames.push(kept);
+        }
+        ui.progress(
+            (i + 1) as u64,
+            &format!("avg len {:.2}", done as f64 / (i + 1) as f64),
+        );
+    }
+    Ok((results, frames))
+}
+
+/// Per-task attempts of a set of results (how often each task came up).
+pub fn attempts(results: &[ChainResult]) -> BTreeMap<String, usize> {
+    let mut m = BTreeMap::new();
+    for r in results {
+        for t in r.tasks.iter().take(r.steps.len()) {
+            *m.entry(t.clone()).or_default() += 1;
+        }
+    }
+    m
+}

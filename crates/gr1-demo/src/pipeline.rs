@@ -1,0 +1,362 @@
+//! The whole demo: generate data, pre-train on the clips, fine-tune on the robot data,
+//! evaluate in closed loop through the policy server, write the report.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Instant;
+
+use candle_core::Device;
+use gr1_encoders::ClipTokenizer;
+use gr1_model::weights::WeightStore;
+use gr1_model::{Gr1, Gr1Config};
+use gr1_sim::chain::draw_chains;
+use gr1_sim::rollout::{summarize, EvalConfig, EvalSummary, ZeroPolicy};
+use gr1_train::sources::{open_source, validation_batches};
+use gr1_train::{run, Stage, TrainConfig, Trainer};
+use serde::{Deserialize, Serialize};
+
+use crate::config::DemoConfig;
+use crate::error::{io, Result};
+use crate::eval::{evaluate, ServedPolicy};
+use crate::generate::{generate, DataSummary};
+use crate::report::{write_markdown, write_rollout_strips};
+use crate::Ui;
+
+/// How a training stage went.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct StageSummary {
+    /// Optimiser steps.
+    pub steps: u64,
+    /// Mean loss of the first 10 steps.
+    pub first_loss: f64,
+    /// Mean loss of the last 10 steps.
+    pub last_loss: f64,
+    /// Last validation loss, if computed.
+    pub val_loss: Option<f64>,
+    /// Wall time, seconds.
+    pub seconds: f64,
+    /// Samples per second.
+    pub samples_per_s: f64,
+}
+
+/// `report.json`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DemoReport {
+    /// Per policy, evaluated on the same chains.
+    pub policies: BTreeMap<String, EvalSummary>,
+    /// Wall time of the whole demo, seconds.
+    pub wall_s: f64,
+    /// Wall time per stage, seconds.
+    pub stage_seconds: BTreeMap<String, f64>,
+    /// Training stages (pretrain, finetune, and the ablations').
+    pub training: BTreeMap<String, StageSummary>,
+    /// The generated data.
+    pub data: DataSummary,
+    /// The demo settings.
+    pub config: DemoConfig,
+    /// The model configuration.
+    pub model: Gr1Config,
+    /// Where the trained checkpoint is (a model folder `gr1 serve --model` loads).
+    pub model_dir: PathBuf,
+    /// What differs from the paper's setting.
+    pub notes: Vec<String>,
+}
+
+fn train_config(cfg: &DemoConfig, stage: Stage, steps: u64, items: usize) -> TrainConfig {
+    let base = match stage {
+        Stage::Pretrain => TrainConfig::pretrain(),
+        Stage::Finetune => TrainConfig::finetune(),
+    };
+    let per_epoch = items.div_ceil(cfg.batch_size).max(1) as f64;
+    TrainConfig {
+        lr: match stage {
+            Stage::Pretrain => cfg.pretrain_lr,
+            Stage::Finetune => cfg.finetune_lr,
+        },
+        min_lr: 1e-5,
+        epochs: (steps as f64 / per_epoch).ceil() as usize + 1,
+        // 5% of the run, in epochs.
+        warmup_epochs: 0.05 * steps as f64 / per_epoch,
+        batch_size: cfg.batch_size,
+        grad_accum: 1,
+        max_steps: Some(steps),
+        train_image_encoder: true,
+        train_text_encoder: true,
+        // Frames are 48 pixels: a 5% shift would be 2 pixels; the world's data is plentiful.
+        augment: false,
+        seed: cfg.seed,
+        checkpoint_every: u64::MAX,
+        keep_checkpoints: 1,
+        val_every: 100,
+        image_every: 0,
+        ..base
+    }
+}
+
+fn train(
+    name: &str,
+    trainer: &mut Trainer,
+    data: &Path,
+    val: Option<&Path>,
+    run_dir: &Path,
+    ui: &mut dyn Ui,
+) -> Result<(StageSummary, Vec<gr1_data::Batch>)> {
+    let model_cfg = trainer.model.config().clone();
+    let (source, _) = open_source(data, trainer.cfg.stage, &model_cfg, &trainer.cfg, None)?;
+    let val_batches = match val {
+        Some(v) => {
+            let (vs, _) = open_source(v, trainer.cfg.stage, &model_cfg, &trainer.cfg, None)?;
+            validation_batches(vs.as_ref(), 2, trainer.cfg.batch_size)?
+        }
+        None => Vec::new(),
+    };
+    let total = trainer.cfg.max_steps.unwrap_or(0);
+    ui.stage(name, total);
+    let t0 = Instant::now();
+    let mut losses = Vec::new();
+    let mut val_loss = None;
+    let mut samples = 0u64;
+    run::train(trainer, source, &val_batches, run_dir, |p| {
+        losses.push(p.report.loss.total);
+        samples += p.report.samples as u64;
+        if p.val_loss.is_some() {
+            val_loss = p.val_loss;
+        }
+        let l = p.report.loss;
+        ui.progress(
+            p.report.step,
+            &format!(
+                "loss {:.3} (arm {:.3} grip {:.3} video {:.3}+{:.3}) {:.1} samples/s",
+                l.total, l.arm, l.gripper, l.video, l.video_hand, p.samples_per_s
+            ),
+        );
+        true
+    })?;
+    let seconds = t0.elapsed().as_secs_f64();
+    let mean = |s: &[f64]| s.iter().sum::<f64>() / s.len().max(1) as f64;
+    let k = losses.len().min(10);
+    Ok((
+        StageSummary {
+            steps: losses.len() as u64,
+            first_loss: mean(&losses[..k]),
+            last_loss: mean(&losses[losses.len() - k..]),
+            val_loss,
+            seconds,
+            samples_per_s: samples as f64 / seconds.max(1e-9),
+        },
+        val_batches,
+    ))
+}
+
+fn eval_model(trainer: &Trainer) -> Result<(Gr1, gr1_model::weights::LoadedWeights)> {
+    let store = WeightStore::from_tensors("trained weights", trainer.tensors()?.into_iter().collect());
+    Ok(gr1_model::build_model(
+        trainer.model.config(),
+        &store,
+        &Device::Cpu,
+    )?)
+}
+
+/// Runs the demo into `out` and returns (and writes) its report.
+pub fn run_demo(cfg: &DemoConfig, out: &Path, ui: &mut dyn Ui) -> Result<DemoReport> {
+    let t_all = Instant::now();
+    let mut stage_seconds = BTreeMap::new();
+    let mut training = BTreeMap::new();
+    std::fs::create_dir_all(out).map_err(|e| io(out, e))?;
+    // A fresh run: the demo's own folders from an earlier run go (the data would otherwise keep
+    // episodes beyond this run's count, and the metrics logs would append).
+    for sub in ["data", "runs", "model", "rollouts", "images"] {
+        let p = out.join(sub);
+        if p.exists() {
+            std::fs::remove_dir_all(&p).map_err(|e| io(&p, e))?;
+        }
+    }
+    let model_cfg = DemoConfig::model();
+    let tokenizer = ClipTokenizer::embedded();
+
+    let t = Instant::now();
+    let data = generate(cfg, &out.join("data"), ui)?;
+    stage_seconds.insert("data".into(), t.elapsed().as_secs_f64());
+    ui.note(&format!(
+        "data: {} training frames in {} annotated segments, {} validation frames, {} clips",
+        data.train_frames, data.train_segments, data.val_frames, data.clip_count
+    ));
+
+    // Video generative pre-training on the clips.
+    let t = Instant::now();
+    let pre_cfg = train_config(cfg, Stage::Pretrain, cfg.pretrain_steps, data.clip_count);
+    let mut pre = Trainer::fresh(&model_cfg, pre_cfg, ClipTokenizer::embedded())?;
+    let (s, _) = train(
+        "pre-training on clips",
+        &mut pre,
+        &data.clips,
+        None,
+        &out.join("runs").join("pretrain"),
+        ui,
+    )?;
+    training.insert("pretrain".to_string(), s);
+    stage_seconds.insert("pretrain".into(), t.elapsed().as_secs_f64());
+
+    // Fine-tuning from the pre-trained weights (state, [ACT] and action head fresh).
+    let windows = open_source(
+        &data.calvin_training,
+        Stage::Finetune,
+        &model_cfg,
+        &train_config(cfg, Stage::Finetune, 1, 1),
+        None,
+    )?
+    .0
+    .len();
+    let ft_cfg = train_config(cfg, Stage::Finetune, cfg.finetune_steps, windows);
+    let finetune = |name: &str,
+                    key: &str,
+                    mut trainer: Trainer,
+                    ui: &mut dyn Ui,
+                    training: &mut BTreeMap<String, StageSummary>,
+                    stage_seconds: &mut BTreeMap<String, f64>|
+     -> Result<(Trainer, Vec<gr1_data::Batch>)> {
+        let t = Instant::now();
+        let (s, val) = train(
+            name,
+            &mut trainer,
+            &data.calvin_training,
+            Some(&data.mcap_validation),
+            &out.join("runs").join(key),
+            ui,
+        )?;
+        training.insert(key.to_string(), s);
+        stage_seconds.insert(key.to_string(), t.elapsed().as_secs_f64());
+        Ok((trainer, val))
+    };
+    let (ft, _) = Trainer::from_tensors(
+        &model_cfg,
+        pre.tensors()?,
+        gr1_train::trainer::fresh_for_finetuning,
+        ft_cfg.clone(),
+        ClipTokenizer::embedded(),
+    )?;
+    drop(pre);
+    let (ft, val) = finetune(
+        "fine-tuning on robot data",
+        "finetune",
+        ft,
+        ui,
+        &mut training,
+        &mut stage_seconds,
+    )?;
+    if let Some(b) = val.first() {
+        run::write_grid(&ft, b, out, ft.state.step)?;
+    }
+    let (model, weights) = eval_model(&ft)?;
+    let model_dir = out.join("model");
+    gr1_model::io::save_model_dir(
+        &model_dir,
+        &model_cfg,
+        &weights,
+        Some(&crate::report::model_card(cfg)),
+    )?;
+    drop(ft);
+    let mut models = vec![("gr1".to_string(), Arc::new(model))];
+
+    if cfg.ablation {
+        let fresh = Trainer::fresh(&model_cfg, ft_cfg.clone(), ClipTokenizer::embedded())?;
+        let (t1, _) = finetune(
+            "ablation: no pre-training",
+            "no_pretraining",
+            fresh,
+            ui,
+            &mut training,
+            &mut stage_seconds,
+        )?;
+        models.push(("no_pretraining".into(), Arc::new(eval_model(&t1)?.0)));
+        drop(t1);
+        let no_video = TrainConfig {
+            video_prediction: false,
+            ..ft_cfg.clone()
+        };
+        let fresh = Trainer::fresh(&model_cfg, no_video, ClipTokenizer::embedded())?;
+        let (t2, _) = finetune(
+            "ablation: no video prediction",
+            "no_video_prediction",
+            fresh,
+            ui,
+            &mut training,
+            &mut stage_seconds,
+        )?;
+        models.push(("no_video_prediction".into(), Arc::new(eval_model(&t2)?.0)));
+    }
+
+    // Closed-loop evaluation on the same chains for every policy.
+    let t = Instant::now();
+    let chains = draw_chains(cfg.eval_scene, cfg.seed ^ 0xc4a1_7, cfg.chains);
+    let size = model_cfg.mae.img_size;
+    let ecfg = EvalConfig {
+        max_steps: cfg.max_steps,
+        static_size: size,
+        gripper_size: size,
+        phrasing: cfg.phrasing,
+    };
+    let mut policies = BTreeMap::new();
+    let tok = Arc::new(tokenizer);
+    let mut gr1_results = Vec::new();
+    for (name, model) in &models {
+        let mut served = ServedPolicy::start(model.clone(), tok.clone()).map_err(|e| io(out, e))?;
+        let keep = if name == "gr1" { 3 } else { 0 };
+        let (results, frames) = evaluate(name, &mut served, &chains, &ecfg, keep, ui)?;
+        if name == "gr1" {
+            write_rollout_strips(out, &chains, &results, &frames)?;
+            gr1_results = results.clone();
+        }
+        policies.insert(name.clone(), summarize(&results));
+    }
+    let (zero, _) = evaluate("zero", &mut ZeroPolicy, &chains, &ecfg, 0, ui)?;
+    policies.insert("zero".into(), summarize(&zero));
+    stage_seconds.insert("evaluation".into(), t.elapsed().as_secs_f64());
+
+    let report = DemoReport {
+        policies,
+        wall_s: t_all.elapsed().as_secs_f64(),
+        stage_seconds,
+        training,
+        data,
+        config: cfg.clone(),
+        model: model_cfg,
+        model_dir,
+        notes: crate::report::notes(cfg),
+    };
+    let json = serde_json::to_string_pretty(&report).expect("report serialises");
+    let p = out.join("report.json");
+    std::fs::write(&p, json).map_err(|e| io(&p, e))?;
+    let chains_json = serde_json::to_string_pretty(&gr1_results).expect("results serialise");
+    let p = out.join("chains_gr1.json");
+    std::fs::write(&p, chains_json).map_err(|e| io(&p, e))?;
+    write_markdown(out, &report)?;
+    Ok(report)
+}
+
+/// Evaluates a model folder (e.g. a demo's `model/`) in the world with `cfg`'s chains, step
+/// budget and phrasings, through the policy server; the zero policy on the same chains too.
+pub fn evaluate_model_dir(
+    dir: &Path,
+    cfg: &DemoConfig,
+    ui: &mut dyn Ui,
+) -> Result<BTreeMap<String, EvalSummary>> {
+    let (model, _) = gr1_model::io::load_model_dir(dir, &Device::Cpu)?;
+    let size = model.config().mae.img_size;
+    let chains = draw_chains(cfg.eval_scene, cfg.seed ^ 0xc4a1_7, cfg.chains);
+    let ecfg = EvalConfig {
+        max_steps: cfg.max_steps,
+        static_size: size,
+        gripper_size: size,
+        phrasing: cfg.phrasing,
+    };
+    let mut served = ServedPolicy::start(Arc::new(model), Arc::new(ClipTokenizer::embedded()))
+        .map_err(|e| io(dir, e))?;
+    let (results, _) = evaluate("gr1", &mut served, &chains, &ecfg, 0, ui)?;
+    let (zero, _) = evaluate("zero", &mut ZeroPolicy, &chains, &ecfg, 0, ui)?;
+    Ok(BTreeMap::from([
+        ("gr1".to_string(), summarize(&results)),
+        ("zero".to_string(), summarize(&zero)),
+    ]))
+}

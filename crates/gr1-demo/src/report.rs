@@ -1,0 +1,144 @@
+//! The report folder: `report.json` (written by the pipeline), `report.md` with the paper's
+//! Table 1 row per policy and per-task success, rollout strips, the model card.
+
+use std::fmt::Write as _;
+use std::path::Path;
+
+use gr1_data::sheet::contact_sheet;
+use gr1_encoders::preprocess::Image;
+use gr1_sim::chain::Chain;
+use gr1_sim::rollout::ChainResult;
+
+use crate::config::DemoConfig;
+use crate::error::{io, Result};
+use crate::pipeline::DemoReport;
+
+/// What the demo's setting changes against the paper's, recorded in the report.
+pub fn notes(cfg: &DemoConfig) -> Vec<String> {
+    let scenes: String = cfg.train_scenes.iter().map(|s| s.letter()).collect();
+    vec![
+        "No CLIP or MAE weights are downloaded: the small image encoder (MAE ViT layout, 48 px, patch 8) and the CLIP text encoder are trained from scratch, on the clips during pre-training and on the robot data during fine-tuning; the paper freezes pre-trained CLIP and MAE.".into(),
+        "Pre-training is language-conditioned video prediction on gr1-sim clips of a human hand seen from other viewpoints, in all four desks, with Ego4D-style narrations and no robot state or actions (the paper: Ego4D).".into(),
+        format!(
+            "Training data from desk(s) {scenes}, evaluation on desk {} ({scenes}->{}); windows of 4 steps (the paper: 10); no random-shift augmentation (48-pixel frames).",
+            cfg.eval_scene.letter(),
+            cfg.eval_scene.letter()
+        ),
+        format!(
+            "Evaluation: CALVIN's long-horizon protocol on {} chains of 5 tasks, {} steps per subtask, {:?} instructions, through gr1 serve's WebSocket server (openpi wire format).",
+            cfg.chains, cfg.max_steps, cfg.phrasing
+        ),
+    ]
+}
+
+/// The model card of the trained checkpoint.
+pub fn model_card(cfg: &DemoConfig) -> String {
+    format!(
+        "# gr1-demo checkpoint\n\nGR-1 (`models/gr1-demo.json`) trained by `gr1 demo` in the gr1-sim tabletop world \
+         (seed {}, {} pre-training and {} fine-tuning steps). Encoders trained from scratch: not for real robots.\n\n\
+         Serve it with `gr1 serve --model <this folder>`; observations are 48x48 RGB from the static and gripper cameras \
+         and CALVIN's 15-value `robot_obs`.\n",
+        cfg.seed, cfg.pretrain_steps, cfg.finetune_steps
+    )
+}
+
+/// Strips of the first chains: one row per attempted subtask, up to 10 frames each.
+pub fn write_rollout_strips(
+    out: &Path,
+    chains: &[Chain],
+    results: &[ChainResult],
+    frames: &[Vec<(usize, Image)>],
+) -> Result<()> {
+    let dir = out.join("rollouts");
+    std::fs::create_dir_all(&dir).map_err(|e| io(&dir, e))?;
+    for (i, f) in frames.iter().enumerate() {
+        let r = &results[i];
+        let mut rows = Vec::new();
+        for (k, task) in chains[i].tasks.iter().enumerate().take(r.steps.len()) {
+            let sub: Vec<&Image> = f.iter().filter(|(s, _)| *s == k).map(|(_, im)| im).collect();
+            let n = sub.len().min(10);
+            let picked: Vec<Image> = (0..n)
+                .map(|j| sub[j * (sub.len() - 1) / (n - 1).max(1)].clone())
+                .collect();
+            let verdict = if k < r.completed { "done" } else { "failed" };
+            rows.push((format!("{} {task}: {verdict} in {} steps", k + 1, r.steps[k]), picked));
+        }
+        contact_sheet(&rows, 1).save_png(&dir.join(format!("chain_{i:02}.png")))?;
+    }
+    Ok(())
+}
+
+/// `report.md`.
+pub fn write_markdown(out: &Path, r: &DemoReport) -> Result<()> {
+    let mut md = String::new();
+    let _ = writeln!(md, "# gr1 demo report\n");
+    let _ = writeln!(
+        md,
+        "Wall time {:.0} s. {} chains of 5 tasks on desk {}, seed {}.\n",
+        r.wall_s,
+        r.config.chains,
+        r.config.eval_scene.letter(),
+        r.config.seed
+    );
+    let _ = writeln!(md, "| policy | 1 | 2 | 3 | 4 | 5 | Avg. Len. |");
+    let _ = writeln!(md, "| --- | --- | --- | --- | --- | --- | --- |");
+    for (name, p) in &r.policies {
+        let row: Vec<String> = p
+            .success_in_a_row
+            .iter()
+            .map(|v| format!("{:.1}%", 100.0 * v))
+            .collect();
+        let _ = writeln!(md, "| {name} | {} | {:.2} |", row.join(" | "), p.avg_len);
+    }
+    let _ = writeln!(md, "\n## Per-task success (successes / attempts)\n");
+    let names: Vec<&String> = r.policies.keys().collect();
+    let _ = writeln!(
+        md,
+        "| task | {} |",
+        names.iter().map(|s| s.as_str()).collect::<Vec<_>>().join(" | ")
+    );
+    let _ = writeln!(md, "| --- |{}", " --- |".repeat(names.len()));
+    let mut tasks: Vec<&String> = r.policies.values().flat_map(|p| p.per_task.keys()).collect();
+    tasks.sort();
+    tasks.dedup();
+    for t in tasks {
+        let cells: Vec<String> = names
+            .iter()
+            .map(|n| {
+                r.policies[*n]
+                    .per_task
+                    .get(t)
+                    .map_or("-".into(), |v| format!("{:.0}%", 100.0 * v))
+            })
+            .collect();
+        let _ = writeln!(md, "| {t} | {} |", cells.join(" | "));
+    }
+    let _ = writeln!(md, "\n## Training\n");
+    let _ = writeln!(md, "| stage | steps | first loss | last loss | val loss | samples/s | s |");
+    let _ = writeln!(md, "| --- | --- | --- | --- | --- | --- | --- |");
+    for (k, s) in &r.training {
+        let _ = writeln!(
+            md,
+            "| {k} | {} | {:.4} | {:.4} | {} | {:.1} | {:.0} |",
+            s.steps,
+            s.first_loss,
+            s.last_loss,
+            s.val_loss.map_or("-".into(), |v| format!("{v:.4}")),
+            s.samples_per_s,
+            s.seconds
+        );
+    }
+    let _ = writeln!(md, "\n## Notes\n");
+    for n in &r.notes {
+        let _ = writeln!(md, "- {n}");
+    }
+    let _ = writeln!(
+        md,
+        "\nRollout strips: `rollouts/`. Predicted vs. true future frames (fine-tuned model, validation data; \
+         predictions de-normalised with the true patch's mean and std, as MAE shows them): `images/`. \
+         Checkpoint: `model/` (`gr1 serve --model {}`).",
+        r.model_dir.display()
+    );
+    let p = out.join("report.md");
+    std::fs::write(&p, md).map_err(|e| io(&p, e))
+}

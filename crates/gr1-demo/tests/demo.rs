@@ -1,0 +1,80 @@
+//! The demo end to end on a tiny setting: the report has its documented shape, the checkpoint
+//! loads, and the same seed gives the same data, losses and evaluation.
+
+use gr1_demo::config::DemoConfig;
+use gr1_demo::pipeline::run_demo;
+use gr1_demo::Quiet;
+
+fn tiny() -> DemoConfig {
+    DemoConfig {
+        episodes: 3,
+        val_episodes: 1,
+        videos: 6,
+        pretrain_steps: 2,
+        finetune_steps: 3,
+        batch_size: 4,
+        chains: 3,
+        max_steps: 8,
+        ..DemoConfig::quick()
+    }
+}
+
+fn file_digest(dir: &std::path::Path) -> u64 {
+    let mut paths: Vec<_> = std::fs::read_dir(dir)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|e| e == "npz"))
+        .collect();
+    paths.sort();
+    let mut h = 0xcbf2_9ce4_8422_2325u64;
+    for p in paths {
+        for b in std::fs::read(p).unwrap() {
+            h = (h ^ b as u64).wrapping_mul(0x100_0000_01b3);
+        }
+    }
+    h
+}
+
+#[test]
+fn the_same_seed_gives_the_same_data_losses_and_evaluation() {
+    let a = tempfile::tempdir().unwrap();
+    let b = tempfile::tempdir().unwrap();
+    let ra = run_demo(&tiny(), a.path(), &mut Quiet).unwrap();
+    let rb = run_demo(&tiny(), b.path(), &mut Quiet).unwrap();
+    assert_eq!(ra.policies, rb.policies);
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(a.path().join("report.json")).unwrap())
+            .unwrap();
+    for name in ["gr1", "zero"] {
+        let p = &json["policies"][name];
+        assert_eq!(p["success_in_a_row"].as_array().unwrap().len(), 5, "{name}");
+        assert!(p["avg_len"].is_number() && p["per_task"].is_object(), "{name}");
+    }
+    assert!(json["wall_s"].as_f64().unwrap() > 0.0);
+    for f in ["report.md", "chains_gr1.json", "rollouts/chain_00.png", "model/config.json"] {
+        assert!(a.path().join(f).exists(), "{f} missing");
+    }
+    assert!(std::fs::read_dir(a.path().join("images")).unwrap().count() >= 2);
+    gr1_model::io::load_model_dir(&a.path().join("model"), &candle_core::Device::Cpu).unwrap();
+    assert_eq!(ra.data.train_frames, rb.data.train_frames);
+    for k in ["pretrain", "finetune"] {
+        assert_eq!(ra.training[k].first_loss, rb.training[k].first_loss, "{k}");
+        assert_eq!(ra.training[k].last_loss, rb.training[k].last_loss, "{k}");
+    }
+    let split = |d: &std::path::Path| d.join("data/calvin/training");
+    assert_eq!(file_digest(&split(a.path())), file_digest(&split(b.path())));
+    // A different seed gives different data.
+    let c = tempfile::tempdir().unwrap();
+    let rc = run_demo(
+        &DemoConfig {
+            seed: 1,
+            ..tiny()
+        },
+        c.path(),
+        &mut Quiet,
+    )
+    .unwrap();
+    assert_ne!(file_digest(&split(a.path())), file_digest(&split(c.path())));
+    assert_ne!(ra.training["finetune"].first_loss, rc.training["finetune"].first_loss);
+}
+

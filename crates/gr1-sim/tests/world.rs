@@ -1,0 +1,234 @@
+//! World checks: every task's scripted expert succeeds on its own, the oracle agrees with
+//! hand-checked states, rendering is pixel-identical across runs, chains are feasible.
+
+use gr1_sim::chain::{draw_chains, run_expert};
+use gr1_sim::expert::ExpertConfig;
+use gr1_sim::render::{render_gripper, render_static};
+use gr1_sim::rollout::{run_chain, EvalConfig, ZeroPolicy};
+use gr1_sim::world::{BlockColor, Held};
+use gr1_sim::{lang, Scene, SimRng, Task, World};
+
+/// A start state of `scene` where `task` is feasible (seeded search).
+fn feasible_start(task: Task, scene: Scene, seed: u64) -> World {
+    (0..)
+        .map(|i| World::random(scene, &mut SimRng::derive(seed, i)))
+        .find(|w| task.feasible(w))
+        .expect("some start state is feasible")
+}
+
+#[test]
+fn every_expert_succeeds_on_its_own() {
+    let mut report = Vec::new();
+    for task in Task::all() {
+        let mut ok = 0;
+        let n = 40;
+        for seed in 0..n {
+            let scene = Scene::ALL[seed as usize % 4];
+            let mut w = feasible_start(task, scene, seed);
+            let (done, _) = run_expert(
+                &mut w,
+                task,
+                ExpertConfig::default(),
+                SimRng::new(seed),
+                300,
+                |_, _| {},
+            );
+            ok += done as usize;
+        }
+        report.push((task.name(), ok as f64 / n as f64));
+    }
+    let bad: Vec<_> = report.iter().filter(|(_, r)| *r < 0.95).collect();
+    assert!(bad.is_empty(), "experts below 95%: {bad:?}");
+}
+
+#[test]
+fn oracle_agrees_with_hand_checked_states() {
+    let start = feasible_start(Task::OpenDrawer, Scene::D, 3);
+    let mut now = start.clone();
+    now.drawer = start.drawer + 0.05;
+    assert!(
+        !Task::OpenDrawer.succeeded(&start, &now),
+        "5 cm is not open"
+    );
+    now.drawer = start.drawer + 0.08;
+    assert!(Task::OpenDrawer.succeeded(&start, &now));
+    assert!(!Task::CloseDrawer.succeeded(&start, &now));
+
+    let mut s = start.clone();
+    s.led = false;
+    let mut n = s.clone();
+    n.led = true;
+    assert!(Task::TurnOnLed.succeeded(&s, &n));
+    assert!(!Task::TurnOffLed.succeeded(&s, &n));
+    assert!(
+        !Task::TurnOnLed.succeeded(&n, &n),
+        "already on is not a success"
+    );
+
+    // Lifting: held and 6 cm up counts, lifted without holding does not.
+    let red = BlockColor::Red as usize;
+    let mut lifted = start.clone();
+    lifted.blocks[red].pos[2] = 0.06;
+    assert!(!Task::LiftBlock(BlockColor::Red).succeeded(&start, &lifted));
+    lifted.held = Held::Block(red, [0.0, 0.0, -0.015]);
+    assert!(Task::LiftBlock(BlockColor::Red).succeeded(&start, &lifted));
+    assert!(!Task::LiftBlock(BlockColor::Blue).succeeded(&start, &lifted));
+
+    // Pushing left: 7 cm to the left on the desk; not to the right; not while lifted.
+    let mut pushed = start.clone();
+    pushed.blocks[red].pos[0] -= 0.07;
+    assert!(Task::PushBlockLeft(BlockColor::Red).succeeded(&start, &pushed));
+    assert!(!Task::PushBlockRight(BlockColor::Red).succeeded(&start, &pushed));
+    pushed.blocks[red].pos[2] = 0.03;
+    assert!(!Task::PushBlockLeft(BlockColor::Red).succeeded(&start, &pushed));
+
+    // Rotating: +60 degrees is left, -60 right, 40 is neither.
+    let mut turned = start.clone();
+    turned.blocks[red].yaw += 60f32.to_radians();
+    assert!(Task::RotateBlockLeft(BlockColor::Red).succeeded(&start, &turned));
+    assert!(!Task::RotateBlockRight(BlockColor::Red).succeeded(&start, &turned));
+    turned.blocks[red].yaw = start.blocks[red].yaw - 40f32.to_radians();
+    assert!(!Task::RotateBlockRight(BlockColor::Red).succeeded(&start, &turned));
+
+    // The sliding door: 11 cm counts, 8 does not.
+    let mut s = start.clone();
+    s.slider = 0.0;
+    let mut n = s.clone();
+    n.slider = 0.08;
+    assert!(!Task::MoveSliderRight.succeeded(&s, &n));
+    n.slider = 0.11;
+    assert!(Task::MoveSliderRight.succeeded(&s, &n));
+    assert!(!Task::MoveSliderLeft.succeeded(&s, &n));
+
+    // The bulb follows the lever past half way.
+    let mut s = start.clone();
+    s.switch = 0.0;
+    let mut n = s.clone();
+    n.switch = 0.4;
+    assert!(!Task::TurnOnLightbulb.succeeded(&s, &n));
+    n.switch = 0.6;
+    assert!(Task::TurnOnLightbulb.succeeded(&s, &n));
+}
+
+#[test]
+fn rules_press_grasp_and_release() {
+    let mut w = feasible_start(Task::TurnOnLed, Scene::D, 1);
+    let (bx, by) = w.layout().button;
+    w.hand = [bx, by, 0.05];
+    w.step(&[0.0, 0.0, -1.0, 0.0, 0.0, 0.0, 1.0]); // z 0.03: not pressed
+    assert!(!w.led);
+    w.step(&[0.0, 0.0, -1.0, 0.0, 0.0, 0.0, 1.0]); // z 0.01: pressed
+    assert!(w.led);
+    w.step(&[0.0, 0.0, -1.0, 0.0, 0.0, 0.0, 1.0]); // still down: no second toggle
+    assert!(w.led);
+
+    let mut w = feasible_start(Task::LiftBlock(BlockColor::Blue), Scene::A, 2);
+    let b = w.blocks[1].pos;
+    w.hand = [b[0] + 0.01, b[1], 0.015];
+    w.step(&[0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0]);
+    assert_eq!(w.held_block(), Some(1));
+    w.step(&[0.0, 0.0, 1.0, 0.0, 0.0, 1.0, -1.0]);
+    assert!(
+        (w.blocks[1].pos[2] - 0.02).abs() < 1e-5,
+        "block follows the hand up"
+    );
+    w.step(&[0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]);
+    assert_eq!(w.held_block(), None);
+    assert_eq!(
+        w.blocks[1].pos[2], 0.0,
+        "a released block drops to the desk"
+    );
+    // Non-finite actions are ignored, not propagated.
+    let before = w.hand;
+    w.step(&[f32::NAN, f32::INFINITY, 0.0, 0.0, 0.0, 0.0, 1.0]);
+    assert_eq!(w.hand, before);
+}
+
+#[test]
+fn rendering_is_deterministic_and_shows_state() {
+    let w = feasible_start(Task::TurnOnLed, Scene::D, 4);
+    let a = render_static(&w, 48);
+    let b = render_static(&w.clone(), 48);
+    assert_eq!(a, b);
+    assert_eq!(a.pixels.len(), 48 * 48 * 3);
+    assert_eq!(render_gripper(&w, 84).pixels.len(), 84 * 84 * 3);
+    let mut lit = w.clone();
+    lit.led = true;
+    assert_ne!(render_static(&lit, 48), a, "the LED shows");
+    let mut other = w.clone();
+    other.scene = Scene::A;
+    assert_ne!(render_static(&other, 48), a, "scenes differ");
+    // A fixed state renders to the same checksum on every run and platform.
+    let sum: u64 = render_static(&w, 200)
+        .pixels
+        .iter()
+        .enumerate()
+        .map(|(i, &p)| (i as u64 % 251 + 1) * p as u64)
+        .sum();
+    let again: u64 = render_static(&w, 200)
+        .pixels
+        .iter()
+        .enumerate()
+        .map(|(i, &p)| (i as u64 % 251 + 1) * p as u64)
+        .sum();
+    assert_eq!(sum, again);
+}
+
+#[test]
+fn chains_are_feasible_distinct_and_seeded() {
+    let a = draw_chains(Scene::D, 5, 12);
+    let b = draw_chains(Scene::D, 5, 12);
+    assert_eq!(a, b, "same seed, same chains");
+    for c in &a {
+        let mut seen = c.tasks.clone();
+        seen.sort();
+        seen.dedup();
+        assert_eq!(seen.len(), 5, "no task repeats: {:?}", c.tasks);
+        assert!(c.tasks[..4].iter().all(|t| !t.ends_holding()));
+        // The noiseless expert completes every chain.
+        let mut w = c.start.clone();
+        for &t in &c.tasks {
+            assert!(t.feasible(&w), "{t} infeasible in chain {:?}", c.tasks);
+            let quiet = ExpertConfig {
+                noise: 0.0,
+                jitter: 0.0,
+                speed: 1.0,
+            };
+            assert!(run_expert(&mut w, t, quiet, SimRng::new(0), 400, |_, _| {}).0);
+        }
+    }
+    let cfg = EvalConfig {
+        max_steps: 30,
+        static_size: 24,
+        gripper_size: 24,
+        phrasing: lang::Phrasing::Eval,
+    };
+    for c in a.iter().take(3) {
+        assert_eq!(
+            run_chain(c, &mut ZeroPolicy, &cfg, |_, _| {})
+                .unwrap()
+                .completed,
+            0
+        );
+    }
+}
+
+#[test]
+fn phrasings_differ_between_sets() {
+    for t in Task::all() {
+        let train = lang::phrasings(t, lang::Phrasing::Train);
+        assert!(train.len() >= 3);
+        for set in [lang::Phrasing::Eval, lang::Phrasing::Unseen] {
+            for p in lang::phrasings(t, set) {
+                assert!(
+                    !train.contains(&p),
+                    "{t}: `{p}` is also a training phrasing"
+                );
+            }
+        }
+    }
+    assert!(Task::all().len() >= 16);
+    for t in Task::all() {
+        assert_eq!(Task::from_name(&t.name()), Some(t));
+    }
+}

@@ -1,0 +1,137 @@
+//! The sample source of a training data folder: a CALVIN split or a folder of MCAP robot logs
+//! for fine-tuning (windows over the annotated segments), an Ego4D-style clip folder for
+//! pre-training.
+
+use std::path::Path;
+use std::sync::Arc;
+
+use gr1_data::loader::SampleSource;
+use gr1_data::source::FrameSource;
+use gr1_data::window::{load_window, windows, WindowConfig, WindowRef};
+use gr1_data::{DataError, Sample};
+use gr1_model::Gr1Config;
+
+use crate::config::{Stage, TrainConfig};
+use crate::trainer::Result;
+
+/// Windows over the annotated segments of a robot data source.
+pub struct RobotWindows {
+    source: Box<dyn FrameSource>,
+    windows: Vec<WindowRef>,
+    cfg: WindowConfig,
+}
+
+impl SampleSource for RobotWindows {
+    fn len(&self) -> usize {
+        self.windows.len()
+    }
+    fn load(&self, i: usize, seed: u64) -> gr1_data::Result<Sample> {
+        load_window(self.source.as_ref(), self.windows[i], &self.cfg, seed)
+    }
+}
+
+/// One window per clip of a clip folder.
+pub struct Clips {
+    data: gr1_data::ego4d::ClipDataset,
+    seq_len: usize,
+    delta_t: usize,
+    size: usize,
+}
+
+impl SampleSource for Clips {
+    fn len(&self) -> usize {
+        self.data.clips.len()
+    }
+    fn load(&self, i: usize, _seed: u64) -> gr1_data::Result<Sample> {
+        self.data
+            .load_window(i, 0, self.seq_len, self.delta_t, self.size)
+    }
+}
+
+/// Opens `path` as the training data of `stage` for `model` (windows of `model.seq_len`, frames
+/// at the image encoder's size, `cfg.delta_t`, `cfg.augment`); `ten_percent` draws the paper's
+/// 10% split (66 annotations per task) with that seed. Clips without frames are skipped and
+/// counted in the second value.
+pub fn open_source(
+    path: &Path,
+    stage: Stage,
+    model: &Gr1Config,
+    cfg: &TrainConfig,
+    ten_percent: Option<u64>,
+) -> Result<(Arc<dyn SampleSource>, usize)> {
+    let size = model.mae.img_size;
+    match stage {
+        Stage::Pretrain => {
+            let (data, skipped) = gr1_data::ego4d::ClipDataset::open(path, true)?;
+            Ok((
+                Arc::new(Clips {
+                    data,
+                    seq_len: model.seq_len,
+                    delta_t: cfg.delta_t,
+                    size,
+                }),
+                skipped,
+            ))
+        }
+        Stage::Finetune => {
+            let source: Box<dyn FrameSource> = if path.join("ep_start_end_ids.npy").exists() {
+                Box::new(gr1_data::calvin::CalvinSplit::open(path)?)
+            } else {
+                Box::new(gr1_data::mcap_log::RobotLogs::open(path, 20_000_000)?)
+            };
+            let segments: Vec<usize> = match ten_percent {
+                Some(seed) => {
+                    gr1_data::split::per_task_subset(
+                        source.segments(),
+                        gr1_data::split::TEN_PERCENT_PER_TASK,
+                        seed,
+                    )
+                    .segments
+                }
+                None => (0..source.segments().len()).collect(),
+            };
+            let wc = WindowConfig {
+                seq_len: model.seq_len,
+                delta_t: cfg.delta_t,
+                stride: 1,
+                image_size: size,
+                use_gripper: model.use_hand_rgb,
+                augment: cfg.augment.then(Default::default),
+            };
+            let w = windows(source.as_ref(), &segments, &wc);
+            if w.is_empty() {
+                return Err(DataError::Dataset {
+                    path: path.to_path_buf(),
+                    message: "no annotated windows (the language annotations list no segment)"
+                        .into(),
+                }
+                .into());
+            }
+            Ok((
+                Arc::new(RobotWindows {
+                    source,
+                    windows: w,
+                    cfg: wc,
+                }),
+                0,
+            ))
+        }
+    }
+}
+
+/// Up to `batches` batches of `batch_size` from the start of `source` (no augmentation draw:
+/// seed 0), for validation losses.
+pub fn validation_batches(
+    source: &dyn SampleSource,
+    batches: usize,
+    batch_size: usize,
+) -> Result<Vec<gr1_data::Batch>> {
+    let n = source.len().min(batches * batch_size.max(1));
+    let samples: Vec<Sample> = (0..n)
+        .map(|i| source.load(i, 0))
+        .collect::<gr1_data::Result<_>>()?;
+    Ok(samples
+        .chunks(batch_size.max(1))
+        .map(|c| gr1_data::Batch::collate(c, &candle_core::Device::Cpu))
+        .collect::<candle_core::Result<_>>()?)
+}

@@ -1,0 +1,184 @@
+//! `gr1 demo`: the whole of GR-1 in the embedded tabletop world, with progress bars.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::time::Instant;
+
+use anyhow::{Context, Result};
+use gr1_demo::config::DemoConfig;
+use gr1_sim::lang::Phrasing;
+use gr1_sim::Scene;
+
+#[derive(Debug, clap::Args)]
+pub struct Args {
+    /// Report folder (report.json, report.md, rollouts/, images/, model/, data/, runs/).
+    #[arg(long, default_value = "gr1-demo")]
+    out: PathBuf,
+    /// The small run (about 4 minutes on 2 cores) instead of the default (about 25).
+    #[arg(long)]
+    quick: bool,
+    /// Also train and evaluate Table 4's ablations: no pre-training, no video prediction.
+    #[arg(long)]
+    ablation: bool,
+    /// Seed of the data, the training and the chains.
+    #[arg(long)]
+    seed: Option<u64>,
+    /// Desks of the training data, e.g. `ABC` for CALVIN's ABC->D.
+    #[arg(long)]
+    scenes: Option<String>,
+    /// Desk of the evaluation.
+    #[arg(long)]
+    eval_scene: Option<char>,
+    /// Evaluation chains.
+    #[arg(long)]
+    chains: Option<usize>,
+    /// Evaluate with the unseen-language paraphrases instead of the validation phrasings.
+    #[arg(long)]
+    unseen_language: bool,
+    /// Fine-tuning steps.
+    #[arg(long)]
+    finetune_steps: Option<u64>,
+    /// Pre-training steps.
+    #[arg(long)]
+    pretrain_steps: Option<u64>,
+    /// Training episodes to generate.
+    #[arg(long)]
+    episodes: Option<usize>,
+    /// Only evaluate this model folder (e.g. an earlier demo's `model/`) in the world.
+    #[arg(long)]
+    evaluate: Option<PathBuf>,
+    /// Evaluate with the training phrasings (a check of the policy without language transfer).
+    #[arg(long, conflicts_with = "unseen_language")]
+    train_language: bool,
+    /// Step budget per subtask.
+    #[arg(long)]
+    max_steps: Option<usize>,
+}
+
+fn print_table(policies: &std::collections::BTreeMap<String, gr1_sim::rollout::EvalSummary>) {
+    println!("\n| policy | 1 | 2 | 3 | 4 | 5 | Avg. Len. |\n| --- | --- | --- | --- | --- | --- | --- |");
+    for (name, p) in policies {
+        let row: Vec<String> = p
+            .success_in_a_row
+            .iter()
+            .map(|v| format!("{:.1}%", 100.0 * v))
+            .collect();
+        println!("| {name} | {} | {:.2} |", row.join(" | "), p.avg_len);
+    }
+    println!("\nper-task success of gr1:");
+    if let Some(p) = policies.get("gr1") {
+        for (t, v) in &p.per_task {
+            println!("  {t:28} {:5.1}%", 100.0 * v);
+        }
+    }
+}
+
+struct Bars {
+    bar: Option<indicatif::ProgressBar>,
+    start: Instant,
+}
+
+impl gr1_demo::Ui for Bars {
+    fn stage(&mut self, name: &str, total: u64) {
+        if let Some(b) = self.bar.take() {
+            b.finish();
+        }
+        let bar = indicatif::ProgressBar::new(total);
+        bar.set_style(
+            indicatif::ProgressStyle::with_template(
+                "{prefix:32} {bar:25} {pos}/{len} {elapsed_precise} (eta {eta}) {msg}",
+            )
+            .expect("template"),
+        );
+        bar.set_prefix(name.to_string());
+        self.bar = Some(bar);
+    }
+    fn progress(&mut self, done: u64, message: &str) {
+        if let Some(b) = &self.bar {
+            b.set_position(done);
+            b.set_message(message.to_string());
+        }
+    }
+    fn note(&mut self, text: &str) {
+        let line = format!("[{:>5.0} s] {text}", self.start.elapsed().as_secs_f64());
+        match &self.bar {
+            Some(b) => b.println(line),
+            None => eprintln!("{line}"),
+        }
+    }
+}
+
+pub fn run(args: Args) -> Result<ExitCode> {
+    let mut cfg = if args.quick {
+        DemoConfig::quick()
+    } else {
+        DemoConfig::full()
+    };
+    cfg.ablation = args.ablation;
+    if let Some(v) = args.seed {
+        cfg.seed = v
+    }
+    if let Some(s) = &args.scenes {
+        cfg.train_scenes = Scene::parse_set(s).map_err(anyhow::Error::msg)?;
+    }
+    if let Some(c) = args.eval_scene {
+        cfg.eval_scene = Scene::from_letter(c)
+            .with_context(|| format!("--eval-scene {c}: expected A, B, C or D"))?;
+    }
+    if let Some(v) = args.chains {
+        cfg.chains = v
+    }
+    if args.unseen_language {
+        cfg.phrasing = Phrasing::Unseen
+    }
+    if args.train_language {
+        cfg.phrasing = Phrasing::Train
+    }
+    if let Some(v) = args.max_steps {
+        cfg.max_steps = v
+    }
+    if let Some(v) = args.finetune_steps {
+        cfg.finetune_steps = v
+    }
+    if let Some(v) = args.pretrain_steps {
+        cfg.pretrain_steps = v
+    }
+    if let Some(v) = args.episodes {
+        cfg.episodes = v
+    }
+    let mut ui = Bars {
+        bar: None,
+        start: Instant::now(),
+    };
+    if let Some(dir) = &args.evaluate {
+        let policies = gr1_demo::pipeline::evaluate_model_dir(dir, &cfg, &mut ui)
+            .with_context(|| format!("evaluating {}", dir.display()))?;
+        if let Some(b) = ui.bar.take() {
+            b.finish();
+        }
+        print_table(&policies);
+        return Ok(ExitCode::SUCCESS);
+    }
+    let stages = if cfg.ablation { "3 trainings" } else { "1 training" };
+    eprintln!(
+        "gr1 demo{}: data, pre-training, {stages} of fine-tuning, {} chains; measured on a 2-core machine: \
+         about {} minutes{} (each bar shows its own estimate)",
+        if args.quick { " --quick" } else { "" },
+        cfg.chains,
+        if args.quick { 4 } else { 25 },
+        if cfg.ablation { ", plus about 2/3 of that per ablation" } else { "" },
+    );
+    let report = gr1_demo::pipeline::run_demo(&cfg, &args.out, &mut ui)
+        .with_context(|| format!("gr1 demo into {}", args.out.display()))?;
+    if let Some(b) = ui.bar.take() {
+        b.finish();
+    }
+    print_table(&report.policies);
+    println!(
+        "\nwall time {:.0} s; report in {} (report.md, report.json), checkpoint in {}",
+        report.wall_s,
+        args.out.display(),
+        report.model_dir.display()
+    );
+    Ok(ExitCode::SUCCESS)
+}
