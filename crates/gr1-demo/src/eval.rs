@@ -59,6 +59,9 @@ impl Controller for ServedPolicy {
     }
 }
 
+/// The static-camera frames of one chain, tagged with their subtask.
+pub type ChainFrames = Vec<(usize, gr1_encoders::preprocess::Image)>;
+
 /// Evaluates `policy` on every chain; `keep_frames` chains keep their static-camera frames
 /// (for the rollout strips).
 pub fn evaluate(
@@ -68,7 +71,7 @@ pub fn evaluate(
     cfg: &EvalConfig,
     keep_frames: usize,
     ui: &mut dyn Ui,
-) -> Result<(Vec<ChainResult>, Vec<Vec<(usize, gr1_encoders::preprocess::Image)>>)> {
+) -> Result<(Vec<ChainResult>, Vec<ChainFrames>)> {
     ui.stage(&format!("evaluating `{name}`"), chains.len() as u64);
     let mut results = Vec::new();
     let mut frames = Vec::new();

@@ -70,7 +70,11 @@ fn write_split(
                 .frames
                 .iter()
                 .map(|f| CalvinFrame {
-                    rgb_static: (&f.rgb_static.pixels, f.rgb_static.height, f.rgb_static.width),
+                    rgb_static: (
+                        &f.rgb_static.pixels,
+                        f.rgb_static.height,
+                        f.rgb_static.width,
+                    ),
                     rgb_gripper: (
                         &f.rgb_gripper.pixels,
                         f.rgb_gripper.height,

@@ -149,8 +149,14 @@ fn train(
     ))
 }
 
+/// The evaluation chains of `cfg` (the same for every policy and every run with its seed).
+pub fn eval_chains(cfg: &DemoConfig) -> Vec<gr1_sim::chain::Chain> {
+    draw_chains(cfg.eval_scene, cfg.seed ^ 0x000c_4a17, cfg.chains)
+}
+
 fn eval_model(trainer: &Trainer) -> Result<(Gr1, gr1_model::weights::LoadedWeights)> {
-    let store = WeightStore::from_tensors("trained weights", trainer.tensors()?.into_iter().collect());
+    let store =
+        WeightStore::from_tensors("trained weights", trainer.tensors()?.into_iter().collect());
     Ok(gr1_model::build_model(
         trainer.model.config(),
         &store,
@@ -289,7 +295,7 @@ pub fn run_demo(cfg: &DemoConfig, out: &Path, ui: &mut dyn Ui) -> Result<DemoRep
 
     // Closed-loop evaluation on the same chains for every policy.
     let t = Instant::now();
-    let chains = draw_chains(cfg.eval_scene, cfg.seed ^ 0xc4a1_7, cfg.chains);
+    let chains = eval_chains(cfg);
     let size = model_cfg.mae.img_size;
     let ecfg = EvalConfig {
         max_steps: cfg.max_steps,
@@ -344,7 +350,7 @@ pub fn evaluate_model_dir(
 ) -> Result<BTreeMap<String, EvalSummary>> {
     let (model, _) = gr1_model::io::load_model_dir(dir, &Device::Cpu)?;
     let size = model.config().mae.img_size;
-    let chains = draw_chains(cfg.eval_scene, cfg.seed ^ 0xc4a1_7, cfg.chains);
+    let chains = eval_chains(cfg);
     let ecfg = EvalConfig {
         max_steps: cfg.max_steps,
         static_size: size,

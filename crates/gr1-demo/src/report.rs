@@ -55,13 +55,20 @@ pub fn write_rollout_strips(
         let r = &results[i];
         let mut rows = Vec::new();
         for (k, task) in chains[i].tasks.iter().enumerate().take(r.steps.len()) {
-            let sub: Vec<&Image> = f.iter().filter(|(s, _)| *s == k).map(|(_, im)| im).collect();
+            let sub: Vec<&Image> = f
+                .iter()
+                .filter(|(s, _)| *s == k)
+                .map(|(_, im)| im)
+                .collect();
             let n = sub.len().min(10);
             let picked: Vec<Image> = (0..n)
                 .map(|j| sub[j * (sub.len() - 1) / (n - 1).max(1)].clone())
                 .collect();
             let verdict = if k < r.completed { "done" } else { "failed" };
-            rows.push((format!("{} {task}: {verdict} in {} steps", k + 1, r.steps[k]), picked));
+            rows.push((
+                format!("{} {task}: {verdict} in {} steps", k + 1, r.steps[k]),
+                picked,
+            ));
         }
         contact_sheet(&rows, 1).save_png(&dir.join(format!("chain_{i:02}.png")))?;
     }
@@ -95,10 +102,18 @@ pub fn write_markdown(out: &Path, r: &DemoReport) -> Result<()> {
     let _ = writeln!(
         md,
         "| task | {} |",
-        names.iter().map(|s| s.as_str()).collect::<Vec<_>>().join(" | ")
+        names
+            .iter()
+            .map(|s| s.as_str())
+            .collect::<Vec<_>>()
+            .join(" | ")
     );
     let _ = writeln!(md, "| --- |{}", " --- |".repeat(names.len()));
-    let mut tasks: Vec<&String> = r.policies.values().flat_map(|p| p.per_task.keys()).collect();
+    let mut tasks: Vec<&String> = r
+        .policies
+        .values()
+        .flat_map(|p| p.per_task.keys())
+        .collect();
     tasks.sort();
     tasks.dedup();
     for t in tasks {
@@ -114,7 +129,10 @@ pub fn write_markdown(out: &Path, r: &DemoReport) -> Result<()> {
         let _ = writeln!(md, "| {t} | {} |", cells.join(" | "));
     }
     let _ = writeln!(md, "\n## Training\n");
-    let _ = writeln!(md, "| stage | steps | first loss | last loss | val loss | samples/s | s |");
+    let _ = writeln!(
+        md,
+        "| stage | steps | first loss | last loss | val loss | samples/s | s |"
+    );
     let _ = writeln!(md, "| --- | --- | --- | --- | --- | --- | --- |");
     for (k, s) in &r.training {
         let _ = writeln!(

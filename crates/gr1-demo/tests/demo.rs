@@ -48,10 +48,18 @@ fn the_same_seed_gives_the_same_data_losses_and_evaluation() {
     for name in ["gr1", "zero"] {
         let p = &json["policies"][name];
         assert_eq!(p["success_in_a_row"].as_array().unwrap().len(), 5, "{name}");
-        assert!(p["avg_len"].is_number() && p["per_task"].is_object(), "{name}");
+        assert!(
+            p["avg_len"].is_number() && p["per_task"].is_object(),
+            "{name}"
+        );
     }
     assert!(json["wall_s"].as_f64().unwrap() > 0.0);
-    for f in ["report.md", "chains_gr1.json", "rollouts/chain_00.png", "model/config.json"] {
+    for f in [
+        "report.md",
+        "chains_gr1.json",
+        "rollouts/chain_00.png",
+        "model/config.json",
+    ] {
         assert!(a.path().join(f).exists(), "{f} missing");
     }
     assert!(std::fs::read_dir(a.path().join("images")).unwrap().count() >= 2);
@@ -65,16 +73,10 @@ fn the_same_seed_gives_the_same_data_losses_and_evaluation() {
     assert_eq!(file_digest(&split(a.path())), file_digest(&split(b.path())));
     // A different seed gives different data.
     let c = tempfile::tempdir().unwrap();
-    let rc = run_demo(
-        &DemoConfig {
-            seed: 1,
-            ..tiny()
-        },
-        c.path(),
-        &mut Quiet,
-    )
-    .unwrap();
+    let rc = run_demo(&DemoConfig { seed: 1, ..tiny() }, c.path(), &mut Quiet).unwrap();
     assert_ne!(file_digest(&split(a.path())), file_digest(&split(c.path())));
-    assert_ne!(ra.training["finetune"].first_loss, rc.training["finetune"].first_loss);
+    assert_ne!(
+        ra.training["finetune"].first_loss,
+        rc.training["finetune"].first_loss
+    );
 }
-

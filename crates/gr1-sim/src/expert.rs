@@ -196,7 +196,7 @@ impl Expert {
             ];
             let yaw_err = p.yaw.map_or(0.0, |y| y - w.yaw);
             let near = err.iter().all(|e| e.abs() < TOL) && yaw_err.abs() < 0.02;
-            let gripper_done = (p.gripper < 0.0) == !w.open;
+            let gripper_done = (p.gripper < 0.0) != w.open;
             if near && gripper_done && self.dwelt >= p.dwell {
                 self.at += 1;
                 self.dwelt = 0;

@@ -56,7 +56,9 @@ pub struct Args {
 }
 
 fn print_table(policies: &std::collections::BTreeMap<String, gr1_sim::rollout::EvalSummary>) {
-    println!("\n| policy | 1 | 2 | 3 | 4 | 5 | Avg. Len. |\n| --- | --- | --- | --- | --- | --- | --- |");
+    println!(
+        "\n| policy | 1 | 2 | 3 | 4 | 5 | Avg. Len. |\n| --- | --- | --- | --- | --- | --- | --- |"
+    );
     for (name, p) in policies {
         let row: Vec<String> = p
             .success_in_a_row
@@ -159,7 +161,11 @@ pub fn run(args: Args) -> Result<ExitCode> {
         print_table(&policies);
         return Ok(ExitCode::SUCCESS);
     }
-    let stages = if cfg.ablation { "3 trainings" } else { "1 training" };
+    let stages = if cfg.ablation {
+        "3 trainings"
+    } else {
+        "1 training"
+    };
     eprintln!(
         "gr1 demo{}: data, pre-training, {stages} of fine-tuning, {} chains; measured on a 2-core machine: \
          about {} minutes{} (each bar shows its own estimate)",

@@ -1,11 +1,11 @@
 //! One module per subcommand, plus what several share.
 
-pub mod demo;
 pub mod bench;
 pub mod compare;
 pub mod config;
 pub mod convert;
 pub mod data;
+pub mod demo;
 pub mod export;
 pub mod predict;
 pub mod serve;
