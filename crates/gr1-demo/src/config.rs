@@ -1,5 +1,6 @@
 //! The demo's settings: how much data, how many steps, how many chains. `quick()` is sized to
-//! finish within 5 minutes on a 2-core machine, `full()` within 30.
+//! finish within 5 minutes on a 2-core machine (about 1.2 s per fine-tuning step of 16
+//! samples, 0.7 s per pre-training step), `full()` within 30.
 
 use gr1_sim::lang::Phrasing;
 use gr1_sim::Scene;
@@ -37,6 +38,8 @@ pub struct DemoConfig {
     pub pretrain_lr: f64,
     /// Peak learning rate of fine-tuning.
     pub finetune_lr: f64,
+    /// Weight of L_arm (the paper: 1).
+    pub arm_loss_weight: f64,
     /// Evaluation chains.
     pub chains: usize,
     /// Step budget per subtask.
@@ -48,7 +51,7 @@ pub struct DemoConfig {
 }
 
 impl DemoConfig {
-    /// About 4 minutes on a 2-core machine.
+    /// About 5 minutes on a 2-core machine.
     pub fn quick() -> Self {
         Self {
             seed: 0,
@@ -59,10 +62,11 @@ impl DemoConfig {
             tasks_per_episode: 4,
             videos: 120,
             pretrain_steps: 60,
-            finetune_steps: 360,
+            finetune_steps: 200,
             batch_size: 16,
             pretrain_lr: 1e-3,
             finetune_lr: 1e-3,
+            arm_loss_weight: 1.0,
             chains: 20,
             max_steps: 90,
             phrasing: Phrasing::Eval,
@@ -70,14 +74,14 @@ impl DemoConfig {
         }
     }
 
-    /// The default run: about 25 minutes on a 2-core machine.
+    /// The default run: about 30 minutes on a 2-core machine.
     pub fn full() -> Self {
         Self {
             episodes: 240,
             val_episodes: 10,
             videos: 500,
             pretrain_steps: 400,
-            finetune_steps: 2000,
+            finetune_steps: 1200,
             chains: 100,
             max_steps: 80,
             ..Self::quick()

@@ -86,6 +86,10 @@ fn train_config(cfg: &DemoConfig, stage: Stage, steps: u64, items: usize) -> Tra
         // Frames are 48 pixels: a 5% shift would be 2 pixels; the world's data is plentiful.
         augment: false,
         seed: cfg.seed,
+        loss: gr1_train::LossWeights {
+            arm: cfg.arm_loss_weight,
+            ..Default::default()
+        },
         checkpoint_every: u64::MAX,
         keep_checkpoints: 1,
         val_every: 100,

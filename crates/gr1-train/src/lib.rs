@@ -18,6 +18,7 @@
 //! # }
 //! ```
 
+pub mod bench;
 pub mod checkpoint;
 pub mod config;
 pub mod images;

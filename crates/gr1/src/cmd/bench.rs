@@ -21,6 +21,9 @@ pub enum What {
     /// GELU, softmax, LayerNorm, attention, matmuls and the MAE encoder: gr1's kernels
     /// against candle's, on GR-1's shapes.
     Kernels,
+    /// Training steps (forward + backward + AdamW) of a fresh model at `--batch` sizes, with
+    /// the peak memory.
+    Train,
 }
 
 #[derive(Debug, clap::Args)]
@@ -37,6 +40,9 @@ pub struct Args {
     /// Timed repeats per workload (after one warm-up run), or timed steps for `step`.
     #[arg(long, default_value_t = 7)]
     repeats: usize,
+    /// Batch sizes of `train`, comma-separated.
+    #[arg(long, default_value = "4,8", value_delimiter = ',')]
+    batch: Vec<usize>,
     /// Clients of the `serve` load test.
     #[arg(long, default_value_t = 4)]
     clients: usize,
@@ -76,6 +82,30 @@ pub fn run(args: Args) -> Result<ExitCode> {
                 t.candle_ms / t.gr1_ms
             );
         })?;
+        return Ok(ExitCode::SUCCESS);
+    }
+    if args.what == What::Train {
+        let cfg = match &args.model {
+            Some(dir) => gr1_model::io::read_config(&dir.join("config.json"))?,
+            None => super::config::preset(&args.preset)?,
+        };
+        println!(
+            "gr1 bench train: fresh model, synthetic fine-tuning batches (both cameras, every loss), \
+             encoders frozen, f32, {} timed steps after a warm-up, medians",
+            args.repeats
+        );
+        for &b in &args.batch {
+            let t = gr1_train::bench::time_training(&cfg, b, args.repeats)?;
+            println!(
+                "batch {b:3}: step {:9.0} ms (forward+backward {:.0} ms, optimizer {:.0} ms), {:.3} samples/s, peak RSS so far {}",
+                t.step_ms(),
+                median(&t.forward_backward_ms),
+                median(&t.optimizer_ms),
+                t.samples_per_s(),
+                t.peak_rss_bytes
+                    .map_or("n/a".into(), |b| format!("{:.2} GiB", b as f64 / (1u64 << 30) as f64))
+            );
+        }
         return Ok(ExitCode::SUCCESS);
     }
     let model = Arc::new(load(&args)?);
@@ -128,7 +158,7 @@ pub fn run(args: Args) -> Result<ExitCode> {
             );
             println!("{:55} {:9.2}x", "speed-up of caching", mu / mc);
         }
-        What::Kernels => unreachable!("handled above"),
+        What::Kernels | What::Train => unreachable!("handled above"),
         What::Serve => {
             let tok = Arc::new(gr1_model::sources::load_tokenizer(&super::hub_options()));
             let server = PolicyServer::new(Arc::clone(&model), tok, ServerConfig::default());

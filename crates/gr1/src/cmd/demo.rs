@@ -14,7 +14,7 @@ pub struct Args {
     /// Report folder (report.json, report.md, rollouts/, images/, model/, data/, runs/).
     #[arg(long, default_value = "gr1-demo")]
     out: PathBuf,
-    /// The small run (about 4 minutes on 2 cores) instead of the default (about 25).
+    /// The small run (about 5 minutes on 2 cores) instead of the default (about 30).
     #[arg(long)]
     quick: bool,
     /// Also train and evaluate Table 4's ablations: no pre-training, no video prediction.
@@ -53,6 +53,15 @@ pub struct Args {
     /// Step budget per subtask.
     #[arg(long)]
     max_steps: Option<usize>,
+    /// Peak learning rate of fine-tuning.
+    #[arg(long)]
+    finetune_lr: Option<f64>,
+    /// Peak learning rate of pre-training.
+    #[arg(long)]
+    pretrain_lr: Option<f64>,
+    /// Weight of the arm loss (the paper: 1).
+    #[arg(long)]
+    arm_loss_weight: Option<f64>,
 }
 
 fn print_table(policies: &std::collections::BTreeMap<String, gr1_sim::rollout::EvalSummary>) {
@@ -139,6 +148,15 @@ pub fn run(args: Args) -> Result<ExitCode> {
     if let Some(v) = args.max_steps {
         cfg.max_steps = v
     }
+    if let Some(v) = args.finetune_lr {
+        cfg.finetune_lr = v
+    }
+    if let Some(v) = args.pretrain_lr {
+        cfg.pretrain_lr = v
+    }
+    if let Some(v) = args.arm_loss_weight {
+        cfg.arm_loss_weight = v
+    }
     if let Some(v) = args.finetune_steps {
         cfg.finetune_steps = v
     }
@@ -171,7 +189,7 @@ pub fn run(args: Args) -> Result<ExitCode> {
          about {} minutes{} (each bar shows its own estimate)",
         if args.quick { " --quick" } else { "" },
         cfg.chains,
-        if args.quick { 4 } else { 25 },
+        if args.quick { 5 } else { 30 },
         if cfg.ablation { ", plus about 2/3 of that per ablation" } else { "" },
     );
     let report = gr1_demo::pipeline::run_demo(&cfg, &args.out, &mut ui)
