@@ -207,3 +207,22 @@ pub fn load_window(
         origin: format!("{}#{}", split.location().display(), w.start),
     })
 }
+
+/// The windows of a robot data source as a [`crate::loader::SampleSource`] for training.
+pub struct WindowSource {
+    /// Where the frames come from.
+    pub source: Box<dyn FrameSource>,
+    /// The windows, in order.
+    pub windows: Vec<WindowRef>,
+    /// How they are cut and pre-processed.
+    pub cfg: WindowConfig,
+}
+
+impl crate::loader::SampleSource for WindowSource {
+    fn len(&self) -> usize {
+        self.windows.len()
+    }
+    fn load(&self, i: usize, seed: u64) -> Result<Sample> {
+        load_window(self.source.as_ref(), self.windows[i], &self.cfg, seed)
+    }
+}

@@ -1,15 +1,15 @@
 //! CALVIN-layout reading, windowing, splits and bad input, on the fixture written with numpy
 //! by scripts/make_calvin_fixture.py (tests/fixtures/calvin).
 
-use std::io::Write as _;
 use std::path::{Path, PathBuf};
 
 use gr1_data::calvin::CalvinSplit;
+use gr1_data::calvin_writer::{npy_bytes as npy, write_npz};
 use gr1_data::lang_ann::Segment;
-use gr1_data::loader::{spawn_epoch, LoaderConfig, SampleSource};
+use gr1_data::loader::{spawn_epoch, LoaderConfig};
 use gr1_data::split::{paraphrase, per_task_subset, TEN_PERCENT_PER_TASK};
-use gr1_data::window::{load_window, windows, WindowConfig, WindowRef};
-use gr1_data::{Batch, DataError, Sample};
+use gr1_data::window::{load_window, windows, WindowConfig, WindowRef, WindowSource};
+use gr1_data::{Batch, DataError};
 
 fn fixture(split: &str) -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
@@ -188,31 +188,6 @@ fn the_ten_percent_split_takes_66_per_task() {
 
 // ---- bad input ----
 
-fn npy(descr: &str, shape: &[usize], data: &[u8]) -> Vec<u8> {
-    let shape_s = match shape.len() {
-        1 => format!("({},)", shape[0]),
-        _ => format!(
-            "({})",
-            shape
-                .iter()
-                .map(|d| d.to_string())
-                .collect::<Vec<_>>()
-                .join(", ")
-        ),
-    };
-    let mut header =
-        format!("{{'descr': '{descr}', 'fortran_order': False, 'shape': {shape_s}, }}");
-    while (10 + header.len() + 1) % 64 != 0 {
-        header.push(' ');
-    }
-    header.push('\n');
-    let mut out = b"\x93NUMPY\x01\x00".to_vec();
-    out.extend((header.len() as u16).to_le_bytes());
-    out.extend(header.as_bytes());
-    out.extend(data);
-    out
-}
-
 /// A copy of the training split with frame 3 replaced by `entries`.
 fn broken_split(entries: &[(&str, Vec<u8>)]) -> (tempfile::TempDir, CalvinSplit) {
     let dir = tempfile::tempdir().unwrap();
@@ -229,17 +204,7 @@ fn broken_split(entries: &[(&str, Vec<u8>)]) -> (tempfile::TempDir, CalvinSplit)
         }
     }
     if !entries.is_empty() {
-        let mut z =
-            zip::ZipWriter::new(std::fs::File::create(dst.join("episode_0000003.npz")).unwrap());
-        for (name, bytes) in entries {
-            z.start_file(
-                format!("{name}.npy"),
-                zip::write::SimpleFileOptions::default(),
-            )
-            .unwrap();
-            z.write_all(bytes).unwrap();
-        }
-        z.finish().unwrap();
+        write_npz(&dst.join("episode_0000003.npz"), entries).unwrap();
     }
     let split = CalvinSplit::open(&dst).unwrap();
     (dir, split)
@@ -344,17 +309,6 @@ fn bad_annotation_files_are_reported() {
     assert!(matches!(e, DataError::Dataset { .. }));
 }
 
-struct Windows(CalvinSplit, Vec<WindowRef>, WindowConfig);
-
-impl SampleSource for Windows {
-    fn len(&self) -> usize {
-        self.1.len()
-    }
-    fn load(&self, i: usize, seed: u64) -> gr1_data::Result<Sample> {
-        load_window(&self.0, self.1[i], &self.2, seed)
-    }
-}
-
 #[test]
 fn the_loader_prefetches_and_skips_bad_samples_when_asked() {
     let (d, split) = broken_split(&[]); // frame 3 missing
@@ -362,7 +316,11 @@ fn the_loader_prefetches_and_skips_bad_samples_when_asked() {
     let all: Vec<usize> = (0..split.segments.len()).collect();
     let w = windows(&split, &all, &cfg);
     let n = w.len();
-    let source = std::sync::Arc::new(Windows(split, w, cfg));
+    let source = std::sync::Arc::new(WindowSource {
+        source: Box::new(split),
+        windows: w,
+        cfg,
+    });
     let lc = LoaderConfig {
         batch_size: 8,
         prefetch: 2,

@@ -7,6 +7,7 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use candle_core::Device;
+use gr1_data::loader::SampleSource;
 use gr1_encoders::ClipTokenizer;
 use gr1_model::weights::WeightStore;
 use gr1_model::{Gr1, Gr1Config};
@@ -101,27 +102,18 @@ fn train_config(cfg: &DemoConfig, stage: Stage, steps: u64, items: usize) -> Tra
 fn train(
     name: &str,
     trainer: &mut Trainer,
-    data: &Path,
-    val: Option<&Path>,
+    source: Arc<dyn SampleSource>,
+    val_batches: &[gr1_data::Batch],
     run_dir: &Path,
     ui: &mut dyn Ui,
-) -> Result<(StageSummary, Vec<gr1_data::Batch>)> {
-    let model_cfg = trainer.model.config().clone();
-    let (source, _) = open_source(data, trainer.cfg.stage, &model_cfg, &trainer.cfg, None)?;
-    let val_batches = match val {
-        Some(v) => {
-            let (vs, _) = open_source(v, trainer.cfg.stage, &model_cfg, &trainer.cfg, None)?;
-            validation_batches(vs.as_ref(), 2, trainer.cfg.batch_size)?
-        }
-        None => Vec::new(),
-    };
+) -> Result<StageSummary> {
     let total = trainer.cfg.max_steps.unwrap_or(0);
     ui.stage(name, total);
     let t0 = Instant::now();
     let mut losses = Vec::new();
     let mut val_loss = None;
     let mut samples = 0u64;
-    run::train(trainer, source, &val_batches, run_dir, |p| {
+    run::train(trainer, source, val_batches, run_dir, |p| {
         losses.push(p.report.loss.total);
         samples += p.report.samples as u64;
         if p.val_loss.is_some() {
@@ -140,17 +132,14 @@ fn train(
     let seconds = t0.elapsed().as_secs_f64();
     let mean = |s: &[f64]| s.iter().sum::<f64>() / s.len().max(1) as f64;
     let k = losses.len().min(10);
-    Ok((
-        StageSummary {
-            steps: losses.len() as u64,
-            first_loss: mean(&losses[..k]),
-            last_loss: mean(&losses[losses.len() - k..]),
-            val_loss,
-            seconds,
-            samples_per_s: samples as f64 / seconds.max(1e-9),
-        },
-        val_batches,
-    ))
+    Ok(StageSummary {
+        steps: losses.len() as u64,
+        first_loss: mean(&losses[..k]),
+        last_loss: mean(&losses[losses.len() - k..]),
+        val_loss,
+        seconds,
+        samples_per_s: samples as f64 / seconds.max(1e-9),
+    })
 }
 
 /// The evaluation chains of `cfg` (the same for every policy and every run with its seed).
@@ -196,12 +185,13 @@ pub fn run_demo(cfg: &DemoConfig, out: &Path, ui: &mut dyn Ui) -> Result<DemoRep
     // Video generative pre-training on the clips.
     let t = Instant::now();
     let pre_cfg = train_config(cfg, Stage::Pretrain, cfg.pretrain_steps, data.clip_count);
+    let (clips, _) = open_source(&data.clips, Stage::Pretrain, &model_cfg, &pre_cfg, None)?;
     let mut pre = Trainer::fresh(&model_cfg, pre_cfg, ClipTokenizer::embedded())?;
-    let (s, _) = train(
+    let s = train(
         "pre-training on clips",
         &mut pre,
-        &data.clips,
-        None,
+        clips,
+        &[],
         &out.join("runs").join("pretrain"),
         ui,
     )?;
@@ -209,35 +199,44 @@ pub fn run_demo(cfg: &DemoConfig, out: &Path, ui: &mut dyn Ui) -> Result<DemoRep
     stage_seconds.insert("pretrain".into(), t.elapsed().as_secs_f64());
 
     // Fine-tuning from the pre-trained weights (state, [ACT] and action head fresh).
-    let windows = open_source(
+    // The windows do not depend on the step count or the ablation switches: opened once, shared
+    // by every fine-tuning run, like the validation batches.
+    let ft_cfg = train_config(cfg, Stage::Finetune, cfg.finetune_steps, 1);
+    let (windows, _) = open_source(
         &data.calvin_training,
         Stage::Finetune,
         &model_cfg,
-        &train_config(cfg, Stage::Finetune, 1, 1),
+        &ft_cfg,
         None,
-    )?
-    .0
-    .len();
-    let ft_cfg = train_config(cfg, Stage::Finetune, cfg.finetune_steps, windows);
+    )?;
+    let (val_source, _) = open_source(
+        &data.mcap_validation,
+        Stage::Finetune,
+        &model_cfg,
+        &ft_cfg,
+        None,
+    )?;
+    let val = validation_batches(val_source.as_ref(), 2, cfg.batch_size)?;
+    let ft_cfg = train_config(cfg, Stage::Finetune, cfg.finetune_steps, windows.len());
     let finetune = |name: &str,
                     key: &str,
                     mut trainer: Trainer,
                     ui: &mut dyn Ui,
                     training: &mut BTreeMap<String, StageSummary>,
                     stage_seconds: &mut BTreeMap<String, f64>|
-     -> Result<(Trainer, Vec<gr1_data::Batch>)> {
+     -> Result<Trainer> {
         let t = Instant::now();
-        let (s, val) = train(
+        let s = train(
             name,
             &mut trainer,
-            &data.calvin_training,
-            Some(&data.mcap_validation),
+            windows.clone(),
+            &val,
             &out.join("runs").join(key),
             ui,
         )?;
         training.insert(key.to_string(), s);
         stage_seconds.insert(key.to_string(), t.elapsed().as_secs_f64());
-        Ok((trainer, val))
+        Ok(trainer)
     };
     let (ft, _) = Trainer::from_tensors(
         &model_cfg,
@@ -247,7 +246,7 @@ pub fn run_demo(cfg: &DemoConfig, out: &Path, ui: &mut dyn Ui) -> Result<DemoRep
         ClipTokenizer::embedded(),
     )?;
     drop(pre);
-    let (ft, val) = finetune(
+    let ft = finetune(
         "fine-tuning on robot data",
         "finetune",
         ft,
@@ -271,7 +270,7 @@ pub fn run_demo(cfg: &DemoConfig, out: &Path, ui: &mut dyn Ui) -> Result<DemoRep
 
     if cfg.ablation {
         let fresh = Trainer::fresh(&model_cfg, ft_cfg.clone(), ClipTokenizer::embedded())?;
-        let (t1, _) = finetune(
+        let t1 = finetune(
             "ablation: no pre-training",
             "no_pretraining",
             fresh,
@@ -286,7 +285,7 @@ pub fn run_demo(cfg: &DemoConfig, out: &Path, ui: &mut dyn Ui) -> Result<DemoRep
             ..ft_cfg.clone()
         };
         let fresh = Trainer::fresh(&model_cfg, no_video, ClipTokenizer::embedded())?;
-        let (t2, _) = finetune(
+        let t2 = finetune(
             "ablation: no video prediction",
             "no_video_prediction",
             fresh,

@@ -7,28 +7,12 @@ use std::sync::Arc;
 
 use gr1_data::loader::SampleSource;
 use gr1_data::source::FrameSource;
-use gr1_data::window::{load_window, windows, WindowConfig, WindowRef};
+use gr1_data::window::{windows, WindowConfig, WindowSource};
 use gr1_data::{DataError, Sample};
 use gr1_model::Gr1Config;
 
 use crate::config::{Stage, TrainConfig};
 use crate::trainer::Result;
-
-/// Windows over the annotated segments of a robot data source.
-pub struct RobotWindows {
-    source: Box<dyn FrameSource>,
-    windows: Vec<WindowRef>,
-    cfg: WindowConfig,
-}
-
-impl SampleSource for RobotWindows {
-    fn len(&self) -> usize {
-        self.windows.len()
-    }
-    fn load(&self, i: usize, seed: u64) -> gr1_data::Result<Sample> {
-        load_window(self.source.as_ref(), self.windows[i], &self.cfg, seed)
-    }
-}
 
 /// One window per clip of a clip folder.
 pub struct Clips {
@@ -108,7 +92,7 @@ pub fn open_source(
                 .into());
             }
             Ok((
-                Arc::new(RobotWindows {
+                Arc::new(WindowSource {
                     source,
                     windows: w,
                     cfg: wc,

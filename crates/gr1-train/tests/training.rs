@@ -9,7 +9,7 @@ use std::sync::Arc;
 use candle_core::{Device, Tensor};
 use gr1_data::calvin::CalvinSplit;
 use gr1_data::loader::SampleSource;
-use gr1_data::window::{load_window, windows, WindowConfig, WindowRef};
+use gr1_data::window::{windows, WindowConfig, WindowRef, WindowSource};
 use gr1_data::{Batch, Sample};
 use gr1_encoders::ClipTokenizer;
 use gr1_model::Gr1Config;
@@ -30,18 +30,7 @@ fn window_cfg() -> WindowConfig {
     }
 }
 
-struct Windows(CalvinSplit, Vec<WindowRef>, WindowConfig);
-
-impl SampleSource for Windows {
-    fn len(&self) -> usize {
-        self.1.len()
-    }
-    fn load(&self, i: usize, seed: u64) -> gr1_data::Result<Sample> {
-        load_window(&self.0, self.1[i], &self.2, seed)
-    }
-}
-
-fn source(n: usize) -> Arc<Windows> {
+fn source(n: usize) -> Arc<WindowSource> {
     let split = calvin();
     let cfg = window_cfg();
     let all: Vec<usize> = (0..split.segments.len()).collect();
@@ -50,10 +39,14 @@ fn source(n: usize) -> Arc<Windows> {
         .step_by(3)
         .take(n)
         .collect();
-    Arc::new(Windows(split, w, cfg))
+    Arc::new(WindowSource {
+        source: Box::new(split),
+        windows: w,
+        cfg,
+    })
 }
 
-fn batch(src: &Windows, items: std::ops::Range<usize>) -> Batch {
+fn batch(src: &WindowSource, items: std::ops::Range<usize>) -> Batch {
     let samples: Vec<Sample> = items.map(|i| src.load(i, 0).unwrap()).collect();
     Batch::collate(&samples, &Device::Cpu).unwrap()
 }
