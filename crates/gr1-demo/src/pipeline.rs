@@ -84,6 +84,8 @@ fn train_config(cfg: &DemoConfig, stage: Stage, steps: u64, items: usize) -> Tra
         max_steps: Some(steps),
         train_image_encoder: true,
         train_text_encoder: true,
+        // A fresh small model sees raw metres and near-parallel text features as constants.
+        standardise_inputs: true,
         // Frames are 48 pixels: a 5% shift would be 2 pixels; the world's data is plentiful.
         augment: false,
         seed: cfg.seed,

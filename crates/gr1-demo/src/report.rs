@@ -25,6 +25,10 @@ pub fn notes(cfg: &DemoConfig) -> Vec<String> {
             cfg.eval_scene.letter()
         ),
         format!(
+            "Training recipe: the data's input statistics are folded into the fresh arm-state and language projections before the first step, and a fresh timestep embedding starts at a spread of 0.3 (gr1_train::standardise; the paper trains far longer and does not); loss weights arm {} / gripper 1 / video 1 (the paper: 1/1/1).",
+            cfg.arm_loss_weight
+        ),
+        format!(
             "Evaluation: CALVIN's long-horizon protocol on {} chains of 5 tasks, {} steps per subtask, {:?} instructions, through gr1 serve's WebSocket server (openpi wire format).",
             cfg.chains, cfg.max_steps, cfg.phrasing
         ),

@@ -72,6 +72,10 @@ pub struct TrainConfig {
     /// Also train the CLIP text encoder (small models without pre-trained CLIP weights).
     #[serde(default)]
     pub train_text_encoder: bool,
+    /// Fold the data's input statistics into the fresh input layers before the first step
+    /// ([`crate::standardise`]); not in the paper, which trains far longer.
+    #[serde(default)]
+    pub standardise_inputs: bool,
     /// Random-shift augmentation of the robot frames.
     pub augment: bool,
     /// Seed of initialisation, shuffling, augmentation and dropout.
@@ -108,6 +112,7 @@ impl TrainConfig {
             video_prediction: true,
             train_image_encoder: false,
             train_text_encoder: false,
+            standardise_inputs: false,
             augment: true,
             seed: 0,
             max_steps: None,

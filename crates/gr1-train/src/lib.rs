@@ -4,7 +4,8 @@
 //! training code): video generative pre-training on clips ([`Stage::Pretrain`]) and fine-tuning
 //! on robot data ([`Stage::Finetune`]), with the losses of [`losses`], AdamW with decay groups
 //! and gradient clipping ([`optim`]), warm-up + cosine schedule ([`schedule`]), gradient
-//! accumulation, reproducible dropout, and atomic, resumable checkpoints ([`checkpoint`]).
+//! accumulation, reproducible dropout, atomic, resumable checkpoints ([`checkpoint`]), and input
+//! standardisation folded into the layers of a fresh model ([`standardise`]).
 //!
 //! ```
 //! use gr1_encoders::ClipTokenizer;
@@ -27,6 +28,7 @@ pub mod optim;
 pub mod run;
 pub mod schedule;
 pub mod sources;
+pub mod standardise;
 pub mod trainer;
 
 pub use config::{LossWeights, Stage, TrainConfig};

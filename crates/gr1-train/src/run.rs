@@ -66,6 +66,9 @@ pub fn train(
         ));
     }
     trainer.state.steps_per_epoch = source.len().div_ceil(per_step) as u64;
+    if cfg.standardise_inputs && trainer.state.step == 0 {
+        standardise(trainer, source.as_ref(), run)?;
+    }
     let total = trainer.total_steps();
     let lc = LoaderConfig {
         batch_size: cfg.batch_size.max(1),
@@ -135,6 +138,23 @@ pub fn train(
     }
     checkpoint::save(trainer, run, None)?;
     Ok(())
+}
+
+/// Samples measured for [`crate::standardise`]: spread evenly over the source.
+const STAT_SAMPLES: usize = 512;
+
+/// Folds the input statistics of (up to) 512 evenly spaced windows into the fresh input layers
+/// and records them in `run/input_stats.json`.
+fn standardise(trainer: &mut Trainer, source: &dyn SampleSource, run: &Path) -> Result<()> {
+    let n = source.len();
+    let k = n.min(STAT_SAMPLES);
+    let samples = (0..k)
+        .map(|i| source.load(i * n / k, 0))
+        .collect::<std::result::Result<Vec<_>, _>>()?;
+    let stats = trainer.standardise_inputs(&samples)?;
+    let path = run.join("input_stats.json");
+    std::fs::write(&path, serde_json::to_string_pretty(&stats).expect("stats"))
+        .map_err(|e| TrainError::Checkpoint(format!("{}: {e}", path.display())))
 }
 
 /// Writes the predicted-vs-true future frame grids of `batch` (static and, when predicted,

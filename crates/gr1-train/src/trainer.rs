@@ -3,7 +3,7 @@
 //! combined ([`Trainer::apply`]); an all-reduce of the accumulated gradients across GPUs slots
 //! in between the two (docs/ARCHITECTURE.md, "Multi-GPU").
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, BTreeSet};
 
 use candle_core::{DType, Device, Tensor, Var};
 use candle_nn::VarMap;
@@ -121,6 +121,8 @@ pub struct Trainer {
     pub state: TrainState,
     frozen: BTreeMap<String, Tensor>,
     tokenizer: ClipTokenizer,
+    /// Trainable tensors that were initialised fresh in this run (not loaded).
+    fresh: BTreeSet<String>,
 }
 
 impl Trainer {
@@ -153,6 +155,7 @@ impl Trainer {
             .into_iter()
             .filter(|(k, _)| !vars.contains_key(k))
             .collect();
+        let fresh = vars.keys().cloned().collect();
         let opt = AdamW::new(vars, cfg.betas, cfg.eps, cfg.weight_decay)?;
         Ok(Self {
             model,
@@ -161,6 +164,7 @@ impl Trainer {
             state: TrainState::default(),
             frozen,
             tokenizer,
+            fresh,
         })
     }
 
@@ -202,7 +206,9 @@ impl Trainer {
             }
         }
         let store = WeightStore::from_tensors("initial weights", all.into_iter().collect());
-        Ok((Self::build(model_cfg, &store, cfg, tokenizer)?, fresh))
+        let mut trainer = Self::build(model_cfg, &store, cfg, tokenizer)?;
+        trainer.fresh = fresh.iter().cloned().collect();
+        Ok((trainer, fresh))
     }
 
     /// The token layout the stage trains.
@@ -218,13 +224,22 @@ impl Trainer {
         }
     }
 
-    /// The model inputs of a batch (instructions tokenised with CLIP's tokenizer).
-    pub fn inputs(&self, b: &Batch) -> Result<Gr1Inputs> {
-        let mut ids = Vec::with_capacity(b.instructions.len() * 77);
-        for text in &b.instructions {
+    /// Was the trainable tensor `name` initialised fresh in this run (rather than loaded)?
+    pub fn starts_fresh(&self, name: &str) -> bool {
+        self.fresh.contains(name)
+    }
+
+    /// `(n, 77)` CLIP token ids of `texts`.
+    pub fn token_ids(&self, texts: &[String]) -> Result<Tensor> {
+        let mut ids = Vec::with_capacity(texts.len() * 77);
+        for text in texts {
             ids.extend(self.tokenizer.encode(text, true)?);
         }
-        let n = b.instructions.len();
+        Ok(Tensor::from_vec(ids, (texts.len(), 77), &Device::Cpu)?)
+    }
+
+    /// The model inputs of a batch (instructions tokenised with CLIP's tokenizer).
+    pub fn inputs(&self, b: &Batch) -> Result<Gr1Inputs> {
         let layout = self.layout();
         let state = match (&b.arm_state, &b.gripper_state, layout.state) {
             (Some(arm), Some(gripper), true) => Some(RobotState {
@@ -246,7 +261,7 @@ impl Trainer {
                 None
             },
             state,
-            language: Tensor::from_vec(ids, (n, 77), b.rgb.device())?,
+            language: self.token_ids(&b.instructions)?.to_device(b.rgb.device())?,
             attention_mask: b.attention_mask.clone(),
         })
     }

@@ -180,14 +180,7 @@ fn pretraining_lowers_the_video_loss_and_trains_no_action_head() {
         first.video,
         last.video
     );
-    let diff = (t.tensors().unwrap()["pred_arm_act.weight"].clone() - head)
-        .unwrap()
-        .abs()
-        .unwrap()
-        .max_all()
-        .unwrap()
-        .to_scalar::<f32>()
-        .unwrap();
+    let diff = max_diff(&t.tensors().unwrap()["pred_arm_act.weight"], &head);
     assert_eq!(
         diff, 0.0,
         "the action head gets no gradient in pre-training"
@@ -204,17 +197,7 @@ fn frozen_encoders_are_untouched_and_every_trainable_tensor_moves() {
         step(&mut t, &b);
     }
     let after = t.tensors().unwrap();
-    let moved = |k: &str| {
-        (after[k].clone() - before[k].clone())
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap()
-            > 0.0
-    };
+    let moved = |k: &str| max_diff(&after[k], &before[k]) > 0.0;
     for k in before.keys() {
         if k.starts_with("model_clip.") || k.starts_with("model_mae.") || k == "decoder_pos_embed" {
             assert!(!moved(k), "{k} changed");
@@ -336,14 +319,7 @@ fn resuming_gives_the_same_losses_and_weights() {
     }
     let got_w = b.tensors().unwrap();
     for (k, w) in &want_w {
-        let d = (got_w[k].clone() - w.clone())
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
+        let d = max_diff(&got_w[k], w);
         assert!(d <= 1e-6, "{k}: {d}");
     }
 }
@@ -430,4 +406,142 @@ fn a_config_that_does_not_fit_the_checkpoint_is_refused() {
         "{fresh:?}"
     );
     assert!(fresh.iter().any(|k| k == "pred_arm_act.weight"));
+}
+
+/// Largest absolute difference between two tensors of the same shape.
+fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
+    (a - b)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .max_all()
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap()
+}
+
+/// The state tokens of `samples`' valid steps, `(k, H)`.
+fn state_tokens(t: &Trainer, samples: &[Sample]) -> Tensor {
+    let (mut arm, mut grip) = (Vec::new(), Vec::new());
+    for s in samples {
+        let r = s.robot.as_ref().unwrap();
+        for i in 0..s.seq_len {
+            if s.attention_mask[i] == 1 {
+                arm.extend_from_slice(&r.arm_state[i * 6..i * 6 + 6]);
+                grip.extend_from_slice(&r.gripper_state[i * 2..i * 2 + 2]);
+            }
+        }
+    }
+    let k = arm.len() / 6;
+    let state = gr1_model::RobotState {
+        arm: Tensor::from_vec(arm, (k, 1, 6), &Device::Cpu).unwrap(),
+        gripper: Tensor::from_vec(grip, (k, 1, 2), &Device::Cpu).unwrap(),
+    };
+    t.model
+        .core
+        .embed_state(&state)
+        .unwrap()
+        .squeeze(1)
+        .unwrap()
+}
+
+/// Mean over dimensions of the standard deviation across rows.
+fn spread(x: &Tensor) -> f32 {
+    let c = x.broadcast_sub(&x.mean_keepdim(0).unwrap()).unwrap();
+    c.sqr()
+        .unwrap()
+        .mean(0)
+        .unwrap()
+        .sqrt()
+        .unwrap()
+        .mean_all()
+        .unwrap()
+        .to_scalar()
+        .unwrap()
+}
+
+#[test]
+fn standardising_inputs_folds_data_statistics_into_fresh_layers_only() {
+    let src = source(12);
+    let samples: Vec<Sample> = (0..src.len()).map(|i| src.load(i, 0).unwrap()).collect();
+    let mut t = trainer(cfg());
+    let before = spread(&state_tokens(&t, &samples));
+    let stats = t.standardise_inputs(&samples).unwrap();
+    assert_eq!(stats.folded, ["embed_arm_state", "embed_lang"]);
+    // The folded layer sees standardised inputs: embed_arm_state(m) is its old bias.
+    let arm = stats.arm_state.as_ref().unwrap();
+    assert!(arm.count > 0 && arm.std.iter().all(|s| *s > 0.0));
+    let w = t.opt.vars["embed_arm_state.weight"].as_tensor().clone();
+    let b = t.opt.vars["embed_arm_state.bias"].as_tensor().clone();
+    let m = Tensor::from_vec(arm.mean.clone(), (6, 1), &Device::Cpu).unwrap();
+    let at_mean = (w.matmul(&m).unwrap().squeeze(1).unwrap() + &b).unwrap();
+    let fresh = Trainer::fresh(&Gr1Config::tiny(), cfg(), ClipTokenizer::embedded()).unwrap();
+    let b0 = fresh.opt.vars["embed_arm_state.bias"].as_tensor();
+    let diff = max_diff(&at_mean, b0);
+    assert!(diff < 1e-4, "embed_arm_state(mean) - old bias = {diff}");
+    // The state token now varies across the data by about 1 per dimension.
+    let after = spread(&state_tokens(&t, &samples));
+    assert!(
+        (after - 1.0).abs() < 1e-3 && before < 0.5,
+        "state token spread {before} -> {after}"
+    );
+    // Loaded layers are never touched: fine-tuning from a checkpoint whose embed_lang is kept
+    // folds only the fresh state encoder.
+    let (mut ft, _) = Trainer::from_tensors(
+        &Gr1Config::tiny(),
+        fresh.tensors().unwrap(),
+        gr1_train::trainer::fresh_for_finetuning,
+        cfg(),
+        ClipTokenizer::embedded(),
+    )
+    .unwrap();
+    let lang_before = ft.opt.vars["embed_lang.weight"].as_tensor().copy().unwrap();
+    let stats = ft.standardise_inputs(&samples).unwrap();
+    assert_eq!(stats.folded, ["embed_arm_state"]);
+    let lang_after = ft.opt.vars["embed_lang.weight"].as_tensor();
+    let same = max_diff(lang_after, &lang_before);
+    assert_eq!(same, 0.0);
+}
+
+#[test]
+fn a_run_standardises_once_and_a_resumed_run_does_not_again() {
+    let src = source(8);
+    let c = TrainConfig {
+        standardise_inputs: true,
+        max_steps: Some(2),
+        ..cfg()
+    };
+    let full = tempfile::tempdir().unwrap();
+    let mut t = trainer(c.clone());
+    run::train(&mut t, src.clone(), &[], full.path(), |_| true).unwrap();
+    let stats: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(full.path().join("input_stats.json")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(stats["folded"][0], "embed_arm_state");
+    assert!(stats["timestep_scale"].as_f64().unwrap() < 1.0);
+    // Interrupted after step 1 and resumed: the resumed run does not fold again, and ends
+    // with the uninterrupted run's weights.
+    let split = tempfile::tempdir().unwrap();
+    let mut a = trainer(c);
+    run::train(&mut a, src.clone(), &[], split.path(), |p| {
+        p.report.step < 1
+    })
+    .unwrap();
+    drop(a);
+    std::fs::remove_file(split.path().join("input_stats.json")).unwrap();
+    let last = checkpoint::last(split.path()).unwrap();
+    let mut b = checkpoint::load(&last, ClipTokenizer::embedded()).unwrap();
+    assert_eq!(b.state.step, 1);
+    run::train(&mut b, src, &[], split.path(), |_| true).unwrap();
+    assert!(!split.path().join("input_stats.json").exists());
+    let (want, got) = (t.tensors().unwrap(), b.tensors().unwrap());
+    for k in [
+        "embed_arm_state.weight",
+        "embed_state.weight",
+        "embed_lang.bias",
+    ] {
+        let d = max_diff(&got[k], &want[k]);
+        assert!(d <= 1e-6, "{k}: {d}");
+    }
 }

@@ -56,6 +56,10 @@ pub struct Args {
     /// Also train the CLIP text encoder (small models without pre-trained CLIP weights).
     #[arg(long)]
     train_text_encoder: bool,
+    /// Fold the data's input statistics into the layers that start fresh (the arm-state and
+    /// language projections) before the first step; see gr1_train::standardise.
+    #[arg(long)]
+    standardise_inputs: bool,
     /// The 10% data setting: at most 66 annotations per task, drawn with this seed.
     #[arg(long)]
     ten_percent: Option<u64>,
@@ -116,6 +120,7 @@ pub fn run(args: Args, stage: Stage) -> Result<ExitCode> {
         cfg.video_prediction &= !args.no_video;
         cfg.train_image_encoder |= args.train_image_encoder;
         cfg.train_text_encoder |= args.train_text_encoder;
+        cfg.standardise_inputs |= args.standardise_inputs;
         match (&args.init, &args.config) {
             (Some(dir), _) => {
                 let model_cfg = gr1_model::io::read_config(&dir.join("config.json"))?;
