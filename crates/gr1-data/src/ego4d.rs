@@ -156,6 +156,7 @@ impl ClipDataset {
             frame_valid,
             robot: None,
             origin: format!("{}#{}", meta.clip_id, start),
+            frame_ids: vec![None; seq_len],
         })
     }
 }

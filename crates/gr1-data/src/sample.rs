@@ -51,6 +51,10 @@ pub struct Sample {
     pub robot: Option<RobotData>,
     /// Where the window comes from (for messages): `file#frame`.
     pub origin: String,
+    /// `(seq_len,)`: the source's global index of each input frame (robot data), None where the
+    /// step is padding past the episode or the source has no frame indices (clips). A feature
+    /// cache looks frames up by it.
+    pub frame_ids: Vec<Option<u64>>,
 }
 
 impl Sample {
@@ -87,6 +91,8 @@ pub struct Batch {
     pub arm_action: Option<Tensor>,
     /// `(b, l)` f32.
     pub gripper_action: Option<Tensor>,
+    /// `b` x `l` source frame indices of the input frames ([`Sample::frame_ids`]).
+    pub frame_ids: Vec<Vec<Option<u64>>>,
 }
 
 impl Batch {
@@ -157,6 +163,7 @@ impl Batch {
             gripper_state: robot(&|r| &r.gripper_state, 2)?,
             arm_action: robot(&|r| &r.arm_action, 6)?,
             gripper_action: robot(&|r| &r.gripper_action, 1)?,
+            frame_ids: samples.iter().map(|x| x.frame_ids.clone()).collect(),
         })
     }
 }

@@ -89,6 +89,30 @@ fn prep(
     .to_vec1()
 }
 
+/// Frame `index` of `split` pre-processed as windows of `cfg` have it without augmentation:
+/// `(static, gripper)` frames `(3, S, S)`, the gripper one when `cfg` uses that camera.
+pub fn preprocess_frame(
+    split: &dyn FrameSource,
+    index: u64,
+    cfg: &WindowConfig,
+) -> Result<(Vec<f32>, Option<Vec<f32>>)> {
+    let raw = split.read_frame(index)?;
+    let err = |e: candle_core::Error| {
+        DataError::field(
+            std::path::Path::new(&split.frame_label(index)),
+            "<pre-processing>",
+            e.to_string(),
+        )
+    };
+    let st = prep(&raw.rgb_static, cfg.image_size, 0, None).map_err(err)?;
+    let gr = if cfg.use_gripper {
+        Some(prep(&raw.rgb_gripper, cfg.image_size, 0, None).map_err(err)?)
+    } else {
+        None
+    };
+    Ok((st, gr))
+}
+
 /// Loads window `w`; `seed` drives the augmentation draw (the same seed, the same shift).
 pub fn load_window(
     split: &dyn FrameSource,
@@ -193,6 +217,9 @@ pub fn load_window(
             robot.gripper_action[t] = if raw.rel_actions[6] > 0.0 { 1.0 } else { 0.0 };
         }
     }
+    let frame_ids = (0..l)
+        .map(|t| (frame_valid[t] == 1).then_some(w.start + t as u64))
+        .collect();
     Ok(Sample {
         instruction: seg.instruction.clone(),
         task: Some(seg.task.clone()),
@@ -205,6 +232,7 @@ pub fn load_window(
         frame_valid,
         robot: Some(robot),
         origin: format!("{}#{}", split.location().display(), w.start),
+        frame_ids,
     })
 }
 

@@ -158,6 +158,17 @@ impl Gr1Outputs {
     }
 }
 
+/// The frozen encoders' outputs for one batch: what a feature cache stores.
+#[derive(Debug, Clone)]
+pub struct EncodedInputs {
+    /// `(b, clip.embed_dim)`: the normalised CLIP sentence feature.
+    pub language: Tensor,
+    /// MAE features of the static-camera frames, `b * l` of them (sample-major).
+    pub rgb: MaeFeatures,
+    /// The same for the gripper camera, when the layout uses it.
+    pub hand: Option<MaeFeatures>,
+}
+
 /// Everything GR-1 trains: resampler, embeddings, query tokens, trunk and heads.
 #[derive(Debug, Clone)]
 pub struct Gr1Core {
@@ -433,13 +444,64 @@ impl Gr1 {
         train: bool,
         mut trace: Option<&mut Trace>,
     ) -> Result<Gr1Outputs> {
+        let encoded = self.encode_inputs(inputs, layout, trace.as_deref_mut())?;
+        self.forward_encoded(inputs, &encoded, layout, train, trace)
+    }
+
+    /// What the frozen encoders make of `inputs`: the normalised CLIP feature and the MAE
+    /// features of every frame of the cameras `layout` uses.
+    pub fn encode_inputs(
+        &self,
+        inputs: &Gr1Inputs,
+        layout: &TokenLayout,
+        mut trace: Option<&mut Trace>,
+    ) -> Result<EncodedInputs> {
         let (b, l, c, hh, ww) = inputs.rgb.dims5()?;
-        let cfg = self.config();
         let raw = self.encoders.clip.forward(&inputs.language)?;
         record(&mut trace, "inter.lang_clip_raw", &raw);
-        let lang_feat = normalize_text_features(&raw)?;
-        record(&mut trace, "inter.lang_clip_normalized", &lang_feat);
-        let language = self.core.embed_language(&lang_feat)?;
+        let language = normalize_text_features(&raw)?;
+        record(&mut trace, "inter.lang_clip_normalized", &language);
+        let mut camera = |images: &Tensor, tag: &str| -> Result<MaeFeatures> {
+            let feats = self
+                .encoders
+                .encode_images(&images.reshape((b * l, c, hh, ww))?)?;
+            record(&mut trace, &format!("inter.mae_{tag}_cls"), &feats.cls);
+            record(
+                &mut trace,
+                &format!("inter.mae_{tag}_patches"),
+                &feats.patches,
+            );
+            Ok(feats)
+        };
+        let rgb = camera(&inputs.rgb, "rgb")?;
+        let hand = if layout.hand {
+            let hand = inputs.hand_rgb.as_ref().ok_or_else(|| {
+                candle_core::Error::Msg("the layout uses the hand camera, no hand_rgb given".into())
+            })?;
+            Some(camera(hand, "hand")?)
+        } else {
+            None
+        };
+        Ok(EncodedInputs {
+            language,
+            rgb,
+            hand,
+        })
+    }
+
+    /// The forward pass from the encoders' outputs (computed by [`Self::encode_inputs`] or read
+    /// from a feature cache); `inputs` gives the state, the mask and the video targets.
+    pub fn forward_encoded(
+        &self,
+        inputs: &Gr1Inputs,
+        encoded: &EncodedInputs,
+        layout: &TokenLayout,
+        train: bool,
+        mut trace: Option<&mut Trace>,
+    ) -> Result<Gr1Outputs> {
+        let (b, l, _, _, _) = inputs.rgb.dims5()?;
+        let cfg = self.config();
+        let language = self.core.embed_language(&encoded.language)?;
         let state = match (&inputs.state, layout.state) {
             (Some(s), true) => Some(self.core.embed_state(s)?),
             (None, true) => {
@@ -447,35 +509,31 @@ impl Gr1 {
             }
             (_, false) => None,
         };
-        let camera =
-            |images: &Tensor, cam: Camera, trace: &mut Option<&mut Trace>| -> Result<FrameTokens> {
-                let tag = match cam {
-                    Camera::Static => "rgb",
-                    Camera::Hand => "hand",
-                };
-                let feats = self
-                    .encoders
-                    .encode_images(&images.reshape((b * l, c, hh, ww))?)?;
-                record(trace, &format!("inter.mae_{tag}_cls"), &feats.cls);
-                record(trace, &format!("inter.mae_{tag}_patches"), &feats.patches);
-                let latents = self.core.resample(&feats)?;
-                record(
-                    trace,
-                    &format!("inter.resampler_{tag}"),
-                    &latents.unsqueeze(1)?,
-                );
-                self.core
-                    .embed_resampled(cam, &feats.cls, &latents)?
-                    .unflatten(b, l)
+        let camera = |feats: &MaeFeatures,
+                      cam: Camera,
+                      trace: &mut Option<&mut Trace>|
+         -> Result<FrameTokens> {
+            let tag = match cam {
+                Camera::Static => "rgb",
+                Camera::Hand => "hand",
             };
-        let frames = camera(&inputs.rgb, Camera::Static, &mut trace)?;
-        let hand_frames = if layout.hand {
-            let hand = inputs.hand_rgb.as_ref().ok_or_else(|| {
-                candle_core::Error::Msg("the layout uses the hand camera, no hand_rgb given".into())
-            })?;
-            Some(camera(hand, Camera::Hand, &mut trace)?)
-        } else {
-            None
+            let latents = self.core.resample(feats)?;
+            record(
+                trace,
+                &format!("inter.resampler_{tag}"),
+                &latents.unsqueeze(1)?,
+            );
+            self.core
+                .embed_resampled(cam, &feats.cls, &latents)?
+                .unflatten(b, l)
+        };
+        let frames = camera(&encoded.rgb, Camera::Static, &mut trace)?;
+        let hand_frames = match (layout.hand, &encoded.hand) {
+            (true, Some(h)) => Some(camera(h, Camera::Hand, &mut trace)?),
+            (true, None) => candle_core::bail!(
+                "the layout uses the hand camera, the encoded inputs have no hand features"
+            ),
+            (false, _) => None,
         };
         let tokens = TokenInputs {
             language: &language,

@@ -49,8 +49,8 @@ pub mod weights;
 pub use config::{Gr1Config, TrainingTargets};
 pub use error::{Error, Result};
 pub use gr1::{
-    Camera, FrameTokens, FrozenEncoders, Gr1, Gr1Core, Gr1Inputs, Gr1Outputs, RobotState,
-    TokenInputs, Trace,
+    Camera, EncodedInputs, FrameTokens, FrozenEncoders, Gr1, Gr1Core, Gr1Inputs, Gr1Outputs,
+    RobotState, TokenInputs, Trace,
 };
 /// The CPU kernels and precision switches (re-exported from `gr1-transformer`).
 pub use gr1_transformer::kernels;

@@ -28,6 +28,7 @@ pub fn synthetic_batch(cfg: &Gr1Config, b: usize) -> Result<Batch> {
         gripper_state: Some(Tensor::ones((b, l, 2), DType::F32, &dev)?.affine(0.5, 0.0)?),
         arm_action: Some(Tensor::randn(0f32, 0.5, (b, l, 6), &dev)?),
         gripper_action: Some(Tensor::ones((b, l), DType::F32, &dev)?),
+        frame_ids: vec![vec![None; l]; b],
     })
 }
 
@@ -70,9 +71,64 @@ pub fn peak_rss_bytes() -> Option<u64> {
     Some(kb * 1024)
 }
 
+/// Writes a feature cache of `batch`'s input frames (ids `0..b*l`, sample-major) into `dir`
+/// with `trainer`'s encoders, points the batch at it and the trainer to it.
+fn cache_batch(trainer: &mut Trainer, batch: &mut Batch, dir: &std::path::Path) -> Result<()> {
+    use crate::feature_cache::{encoder_fingerprint, write_extra, write_shard, CacheManifest};
+    let (b, l, _, s, _) = batch.rgb.dims5()?;
+    let ids: Vec<u64> = (0..(b * l) as u64).collect();
+    let px = |t: &Tensor| t.flatten_all()?.to_vec1::<f32>();
+    let hand = batch.hand_rgb.as_ref().map(px).transpose()?;
+    std::fs::create_dir_all(dir)
+        .map_err(|e| crate::trainer::TrainError::Checkpoint(e.to_string()))?;
+    let shard = "frames-00000.safetensors".to_string();
+    write_shard(
+        &dir.join(&shard),
+        &ids,
+        px(&batch.rgb)?,
+        hand.clone(),
+        &trainer.model,
+        s,
+    )?;
+    write_extra(dir, &trainer.model, s, &batch.instructions[..1])?;
+    let manifest = CacheManifest {
+        format: crate::feature_cache::FORMAT.into(),
+        data: dir.to_path_buf(),
+        frames: ids.len() as u64,
+        image_size: s,
+        hand: hand.is_some(),
+        encoders: encoder_fingerprint(&trainer.frozen_tensors())?,
+        shards: vec![shard],
+        instructions: batch.instructions[..1].to_vec(),
+    };
+    std::fs::write(
+        dir.join("cache.json"),
+        serde_json::to_string(&manifest).expect("manifest"),
+    )
+    .map_err(|e| crate::trainer::TrainError::Checkpoint(e.to_string()))?;
+    let cache = crate::feature_cache::FeatureCache::open(dir)?;
+    trainer.use_feature_cache(std::sync::Arc::new(cache))?;
+    batch.frame_ids = ids
+        .chunks(l)
+        .map(|c| c.iter().map(|&f| Some(f)).collect())
+        .collect();
+    Ok(())
+}
+
 /// Times `repeats` training steps (after one warm-up step) of a fresh `model` at `batch_size`,
 /// encoders frozen (the paper's fine-tuning).
 pub fn time_training(model: &Gr1Config, batch_size: usize, repeats: usize) -> Result<TrainTiming> {
+    time_training_with(model, batch_size, repeats, None)
+}
+
+/// As [`time_training`]; with `cache_dir`, the encoders' outputs are first written to a feature
+/// cache there and every step reads them from it (memory-mapped) instead of running CLIP/MAE.
+pub fn time_training_with(
+    model: &Gr1Config,
+    batch_size: usize,
+    repeats: usize,
+    cache_dir: Option<&std::path::Path>,
+) -> Result<TrainTiming> {
     let cfg = TrainConfig {
         batch_size,
         augment: false,
@@ -80,7 +136,10 @@ pub fn time_training(model: &Gr1Config, batch_size: usize, repeats: usize) -> Re
     };
     let mut trainer = Trainer::fresh(model, cfg, gr1_encoders::ClipTokenizer::embedded())?;
     trainer.state.steps_per_epoch = 1000;
-    let batch = synthetic_batch(model, batch_size)?;
+    let mut batch = synthetic_batch(model, batch_size)?;
+    if let Some(dir) = cache_dir {
+        cache_batch(&mut trainer, &mut batch, dir)?;
+    }
     let mut timing = TrainTiming {
         batch_size,
         forward_backward_ms: Vec::new(),

@@ -5,7 +5,8 @@
 //! on robot data ([`Stage::Finetune`]), with the losses of [`losses`], AdamW with decay groups
 //! and gradient clipping ([`optim`]), warm-up + cosine schedule ([`schedule`]), gradient
 //! accumulation, reproducible dropout, atomic, resumable checkpoints ([`checkpoint`]), and input
-//! standardisation folded into the layers of a fresh model ([`standardise`]).
+//! standardisation folded into the layers of a fresh model ([`standardise`]), and a cache of the
+//! frozen encoders' outputs so that training runs the trunk only ([`feature_cache`]).
 //!
 //! ```
 //! use gr1_encoders::ClipTokenizer;
@@ -22,6 +23,7 @@
 pub mod bench;
 pub mod checkpoint;
 pub mod config;
+pub mod feature_cache;
 pub mod images;
 pub mod losses;
 pub mod optim;

@@ -58,11 +58,7 @@ pub fn open_source(
             ))
         }
         Stage::Finetune => {
-            let source: Box<dyn FrameSource> = if path.join("ep_start_end_ids.npy").exists() {
-                Box::new(gr1_data::calvin::CalvinSplit::open(path)?)
-            } else {
-                Box::new(gr1_data::mcap_log::RobotLogs::open(path, 20_000_000)?)
-            };
+            let source = open_frames(path)?;
             let segments: Vec<usize> = match ten_percent {
                 Some(seed) => {
                     gr1_data::split::per_task_subset(
@@ -101,6 +97,16 @@ pub fn open_source(
             ))
         }
     }
+}
+
+/// The robot frames of a data folder: a CALVIN split (it has `ep_start_end_ids.npy`) or a
+/// folder of MCAP robot logs.
+pub fn open_frames(path: &Path) -> Result<Box<dyn FrameSource>> {
+    Ok(if path.join("ep_start_end_ids.npy").exists() {
+        Box::new(gr1_data::calvin::CalvinSplit::open(path)?)
+    } else {
+        Box::new(gr1_data::mcap_log::RobotLogs::open(path, 20_000_000)?)
+    })
 }
 
 /// Up to `batches` batches of `batch_size` from the start of `source` (no augmentation draw:

@@ -123,6 +123,8 @@ pub struct Trainer {
     tokenizer: ClipTokenizer,
     /// Trainable tensors that were initialised fresh in this run (not loaded).
     fresh: BTreeSet<String>,
+    /// Frozen-encoder outputs read instead of computed ([`Trainer::use_feature_cache`]).
+    pub(crate) cache: Option<std::sync::Arc<crate::feature_cache::FeatureCache>>,
 }
 
 impl Trainer {
@@ -165,6 +167,7 @@ impl Trainer {
             frozen,
             tokenizer,
             fresh,
+            cache: None,
         })
     }
 
@@ -222,6 +225,11 @@ impl Trainer {
                 fwd_pred_hand: self.cfg.video_prediction && mc.use_hand_rgb,
             }),
         }
+    }
+
+    /// The frozen (not trained) tensors, by checkpoint name.
+    pub fn frozen_tensors(&self) -> BTreeMap<String, Tensor> {
+        self.frozen.clone()
     }
 
     /// Was the trainable tensor `name` initialised fresh in this run (rather than loaded)?
@@ -284,10 +292,13 @@ impl Trainer {
         let mut acc = Accumulated::default();
         let mut mean = LossParts::default();
         let k = micro.len().max(1) as f64;
+        let layout = self.layout();
         for (batch, origins) in micro {
+            let inputs = self.inputs(batch)?;
+            let encoded = self.encoded(batch, &inputs)?;
             let out = self
                 .model
-                .forward(&self.inputs(batch)?, &self.layout(), true, None)?;
+                .forward_encoded(&inputs, &encoded, &layout, true, None)?;
             let (loss, parts) = gr1_loss(&out, batch, &self.cfg.loss, self.model.config())?;
             if !parts.total.is_finite() {
                 return Err(TrainError::NonFinite {

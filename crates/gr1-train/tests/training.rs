@@ -545,3 +545,70 @@ fn a_run_standardises_once_and_a_resumed_run_does_not_again() {
         assert!(d <= 1e-6, "{k}: {d}");
     }
 }
+
+#[test]
+fn training_from_the_feature_cache_gives_the_same_losses_and_weights() {
+    use gr1_train::feature_cache::{build, encoder_fingerprint, FeatureCache};
+    let split = calvin();
+    let frames = gr1_data::source::FrameSource::num_frames(&split);
+    let dir = tempfile::tempdir().unwrap();
+    let at = dir.path().join("cache");
+    let mut plain = trainer(cfg());
+    let mut cached = trainer(cfg());
+    let fp = encoder_fingerprint(&plain.frozen_tensors()).unwrap();
+    let mut shards = 0;
+    let m = build(&split, &window_cfg(), &plain.model, &fp, &at, |_, _| {
+        shards += 1
+    })
+    .unwrap();
+    assert_eq!((m.frames, shards), (frames, m.shards.len()));
+    assert!(!m.instructions.is_empty() && m.hand);
+    let cache = Arc::new(FeatureCache::open(&at).unwrap());
+    cached.use_feature_cache(cache.clone()).unwrap();
+    let src = source(8);
+    for range in [0..4, 4..8, 0..4] {
+        let b = batch(&src, range);
+        let (p, c) = (step(&mut plain, &b), step(&mut cached, &b));
+        assert!(
+            (p.loss.total - c.loss.total).abs() < 1e-5,
+            "{:?} vs {:?}",
+            p.loss,
+            c.loss
+        );
+    }
+    let (want, got) = (plain.tensors().unwrap(), cached.tensors().unwrap());
+    for (k, w) in &want {
+        assert!(max_diff(&got[k], w) < 1e-5, "{k}");
+    }
+    // A second build into the same folder is refused; nothing is overwritten.
+    let e = build(&split, &window_cfg(), &plain.model, &fp, &at, |_, _| {})
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(e.contains("already exists"), "{e}");
+    // Trained encoders, augmentation and other encoder weights are refused, with the reason.
+    for (c, want) in [
+        (
+            TrainConfig {
+                train_image_encoder: true,
+                ..cfg()
+            },
+            "an encoder is being trained",
+        ),
+        (
+            TrainConfig {
+                augment: true,
+                ..cfg()
+            },
+            "augmentation is on",
+        ),
+        (TrainConfig { seed: 7, ..cfg() }, "other encoder weights"),
+    ] {
+        let e = trainer(c)
+            .use_feature_cache(cache.clone())
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(e.contains(want) && e.contains("cache"), "{e}");
+    }
+}

@@ -33,6 +33,8 @@ enum Command {
     Finetune(cmd::train::Args),
     /// Pre-train GR-1 on language-conditioned video prediction (Ego4D-style clips).
     Pretrain(cmd::train::Args),
+    /// Store the frozen CLIP/MAE outputs of a robot data folder for `finetune --feature-cache`.
+    CacheFeatures(cmd::cache::Args),
     /// Datasets: inspect, convert CALVIN to MCAP, prepare Ego4D clips, time the pipeline.
     #[command(subcommand)]
     Data(cmd::data::DataCommand),
@@ -65,6 +67,7 @@ fn main() -> ExitCode {
         Command::Data(cmd) => cmd::data::run(cmd),
         Command::Finetune(args) => cmd::train::run(args, gr1_train::Stage::Finetune),
         Command::Pretrain(args) => cmd::train::run(args, gr1_train::Stage::Pretrain),
+        Command::CacheFeatures(args) => cmd::cache::run(args),
         Command::Config(args) => cmd::config::run(args),
         Command::Tokenize(args) => cmd::tokenize::run(args),
         Command::Export(args) => cmd::export::export(args),

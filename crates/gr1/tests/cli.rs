@@ -372,3 +372,56 @@ fn data_inspect_prints_the_dataset_as_json() {
     let (ok, text) = gr1(&["data", "inspect", "/nonexistent", "--json"]);
     assert!(!ok && text.contains("/nonexistent"), "{text}");
 }
+
+#[test]
+fn cache_features_then_finetune_from_the_cache() {
+    let dir = tempfile::tempdir().unwrap();
+    let data =
+        PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../tests/fixtures/calvin/training");
+    let tiny = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../models/gr1-tiny.json");
+    let cache = dir.path().join("cache");
+    let (ok, text) = gr1(&[
+        "cache-features",
+        "--config",
+        tiny.to_str().unwrap(),
+        "--data",
+        data.to_str().unwrap(),
+        "--out",
+        cache.to_str().unwrap(),
+    ]);
+    assert!(ok, "{text}");
+    assert!(
+        text.contains("cached") && cache.join("cache.json").exists(),
+        "{text}"
+    );
+    let finetune = |extra: &[&str], out: &str| {
+        let out = dir.path().join(out);
+        let mut args = vec![
+            "finetune",
+            "--data",
+            data.to_str().unwrap(),
+            "--config",
+            tiny.to_str().unwrap(),
+            "--feature-cache",
+            cache.to_str().unwrap(),
+            "--max-steps",
+            "2",
+            "--batch-size",
+            "2",
+            "--out",
+            out.to_str().unwrap(),
+        ];
+        args.extend_from_slice(extra);
+        (gr1(&args), out.clone())
+    };
+    // Augmentation (the fine-tuning default) is refused, with the way out named.
+    let ((ok, text), _) = finetune(&[], "a");
+    assert!(!ok && text.contains("augmentation is on"), "{text}");
+    let ((ok, text), out) = finetune(&["--no-augment"], "b");
+    assert!(ok, "{text}");
+    assert!(text.contains("reading encoder features from"), "{text}");
+    assert!(out.join("metrics.jsonl").exists());
+    // Another seed means other encoder weights: refused.
+    let ((ok, text), _) = finetune(&["--no-augment", "--seed", "3"], "c");
+    assert!(!ok && text.contains("other encoder weights"), "{text}");
+}

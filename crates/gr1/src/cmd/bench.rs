@@ -94,16 +94,32 @@ pub fn run(args: Args) -> Result<ExitCode> {
              encoders frozen, f32, {} timed steps after a warm-up, medians",
             args.repeats
         );
+        let gib = |b: Option<u64>| {
+            b.map_or("n/a".into(), |b| {
+                format!("{:.2} GiB", b as f64 / (1u64 << 30) as f64)
+            })
+        };
         for &b in &args.batch {
+            // The cached variant first, so that its peak memory is its own.
+            let dir =
+                std::env::temp_dir().join(format!("gr1-bench-cache-{}-{b}", std::process::id()));
+            let cached = gr1_train::bench::time_training_with(&cfg, b, args.repeats, Some(&dir));
+            let _ = std::fs::remove_dir_all(&dir);
+            let cached = cached?;
             let t = gr1_train::bench::time_training(&cfg, b, args.repeats)?;
+            for (what, t) in [("encoders in the loop", &t), ("feature cache", &cached)] {
+                println!(
+                    "batch {b:3}, {what:20}: step {:9.0} ms (forward+backward {:.0} ms, optimizer {:.0} ms), {:.3} samples/s, peak RSS so far {}",
+                    t.step_ms(),
+                    median(&t.forward_backward_ms),
+                    median(&t.optimizer_ms),
+                    t.samples_per_s(),
+                    gib(t.peak_rss_bytes)
+                );
+            }
             println!(
-                "batch {b:3}: step {:9.0} ms (forward+backward {:.0} ms, optimizer {:.0} ms), {:.3} samples/s, peak RSS so far {}",
-                t.step_ms(),
-                median(&t.forward_backward_ms),
-                median(&t.optimizer_ms),
-                t.samples_per_s(),
-                t.peak_rss_bytes
-                    .map_or("n/a".into(), |b| format!("{:.2} GiB", b as f64 / (1u64 << 30) as f64))
+                "batch {b:3}: the feature cache is {:.2}x the speed of encoders in the loop",
+                cached.samples_per_s() / t.samples_per_s()
             );
         }
         return Ok(ExitCode::SUCCESS);

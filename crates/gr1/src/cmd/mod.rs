@@ -1,6 +1,7 @@
 //! One module per subcommand, plus what several share.
 
 pub mod bench;
+pub mod cache;
 pub mod compare;
 pub mod config;
 pub mod convert;

@@ -60,6 +60,13 @@ pub struct Args {
     /// language projections) before the first step; see gr1_train::standardise.
     #[arg(long)]
     standardise_inputs: bool,
+    /// No random-shift augmentation of the robot frames (needed with --feature-cache).
+    #[arg(long)]
+    no_augment: bool,
+    /// Read the frozen encoders' outputs from this cache (`gr1 cache-features` of the same
+    /// --data and the same encoders) instead of running them; needs no augmentation.
+    #[arg(long)]
+    feature_cache: Option<std::path::PathBuf>,
     /// The 10% data setting: at most 66 annotations per task, drawn with this seed.
     #[arg(long)]
     ten_percent: Option<u64>,
@@ -121,6 +128,7 @@ pub fn run(args: Args, stage: Stage) -> Result<ExitCode> {
         cfg.train_image_encoder |= args.train_image_encoder;
         cfg.train_text_encoder |= args.train_text_encoder;
         cfg.standardise_inputs |= args.standardise_inputs;
+        cfg.augment &= !args.no_augment;
         match (&args.init, &args.config) {
             (Some(dir), _) => {
                 let model_cfg = gr1_model::io::read_config(&dir.join("config.json"))?;
@@ -174,6 +182,23 @@ pub fn run(args: Args, stage: Stage) -> Result<ExitCode> {
         }
         None => Vec::new(),
     };
+    if let Some(dir) = &args.feature_cache {
+        let cache = gr1_train::feature_cache::FeatureCache::open(dir)?;
+        let (a, b) = (
+            std::fs::canonicalize(&cache.manifest.data).ok(),
+            std::fs::canonicalize(&args.data).ok(),
+        );
+        if a.is_none() || a != b {
+            anyhow::bail!(
+                "{}: the feature cache was built for {}, not for --data {}",
+                dir.display(),
+                cache.manifest.data.display(),
+                args.data.display()
+            );
+        }
+        trainer.use_feature_cache(std::sync::Arc::new(cache))?;
+        eprintln!("reading encoder features from {}", dir.display());
+    }
     std::fs::create_dir_all(&args.out)?;
     eprintln!(
         "{}: {} windows, {:?} layout of {} tokens per step",
