@@ -4,7 +4,7 @@
 //! training code): video generative pre-training on clips ([`Stage::Pretrain`]) and fine-tuning
 //! on robot data ([`Stage::Finetune`]), with the losses of [`losses`], AdamW with decay groups
 //! and gradient clipping ([`optim`]), warm-up + cosine schedule ([`schedule`]), gradient
-//! accumulation, reproducible dropout, atomic, resumable checkpoints ([`checkpoint`]), and input
+//! accumulation, reproducible dropout, atomic, resumable checkpoints ([`checkpoint`]), input
 //! standardisation folded into the layers of a fresh model ([`standardise`]), and a cache of the
 //! frozen encoders' outputs so that training runs the trunk only ([`feature_cache`]).
 //!
