@@ -188,24 +188,13 @@ impl World {
     /// (this arm has none: the hand pose repeated), gripper action.
     pub fn robot_obs(&self) -> [f32; 15] {
         let width = if self.open { 0.08 } else { 0.0 };
-        let wrapped = wrap(self.yaw);
-        [
-            self.hand[0],
-            self.hand[1],
-            self.hand[2],
-            0.0,
-            0.0,
-            wrapped,
-            width,
-            self.hand[0],
-            self.hand[1],
-            self.hand[2],
-            0.0,
-            0.0,
-            wrapped,
-            width,
-            self.gripper_action,
-        ]
+        let [x, y, z] = self.hand;
+        let pose = [x, y, z, 0.0, 0.0, wrap(self.yaw), width];
+        let mut obs = [0.0; 15];
+        obs[..7].copy_from_slice(&pose);
+        obs[7..14].copy_from_slice(&pose);
+        obs[14] = self.gripper_action;
+        obs
     }
 
     /// CALVIN's `scene_obs` (24): sliding door, drawer, button, switch, lightbulb, green light,

@@ -101,11 +101,7 @@ fn cache_batch(trainer: &mut Trainer, batch: &mut Batch, dir: &std::path::Path) 
         shards: vec![shard],
         instructions: batch.instructions[..1].to_vec(),
     };
-    std::fs::write(
-        dir.join("cache.json"),
-        serde_json::to_string(&manifest).expect("manifest"),
-    )
-    .map_err(|e| crate::trainer::TrainError::Checkpoint(e.to_string()))?;
+    manifest.write(dir)?;
     let cache = crate::feature_cache::FeatureCache::open(dir)?;
     trainer.use_feature_cache(std::sync::Arc::new(cache))?;
     batch.frame_ids = ids

@@ -62,6 +62,14 @@ pub struct CacheManifest {
     pub instructions: Vec<String>,
 }
 
+impl CacheManifest {
+    /// Writes `dir/cache.json`.
+    pub fn write(&self, dir: &Path) -> Result<()> {
+        let json = serde_json::to_string_pretty(self).expect("manifest");
+        std::fs::write(dir.join("cache.json"), json).map_err(|e| err(dir, e))
+    }
+}
+
 /// SHA-256 over the names, shapes and f32 values of the `model_clip.*` and `model_mae.*`
 /// tensors of `tensors`, in name order.
 pub fn encoder_fingerprint(tensors: &BTreeMap<String, Tensor>) -> Result<String> {
@@ -145,8 +153,7 @@ pub fn build(
         shards,
         instructions,
     };
-    let json = serde_json::to_string_pretty(&manifest).expect("manifest");
-    std::fs::write(tmp.join("cache.json"), json).map_err(|e| err(&tmp, e))?;
+    manifest.write(&tmp)?;
     std::fs::rename(&tmp, out).map_err(|e| err(out, e))?;
     Ok(manifest)
 }
@@ -219,7 +226,11 @@ pub struct FeatureCache {
     pub manifest: CacheManifest,
     shards: Vec<MmapedSafetensors>,
     rows: HashMap<u64, (usize, usize)>,
-    pad: MaeFeatures,
+    /// The padding frame's CLS `(D)` and patch tokens `(P * D)`.
+    pad_cls: Vec<f32>,
+    pad_patches: Vec<f32>,
+    /// `(D, P)`.
+    dims: (usize, usize),
     language: HashMap<String, Tensor>,
 }
 
@@ -269,10 +280,8 @@ impl FeatureCache {
                 .cloned()
                 .ok_or_else(|| err(&epath, format!("no tensor `{n}`")))
         };
-        let pad = MaeFeatures {
-            cls: get("pad.cls")?,
-            patches: get("pad.patches")?,
-        };
+        let (pad_cls, pad_patches) = (get("pad.cls")?, get("pad.patches")?);
+        let dims = (pad_cls.dim(1)?, pad_patches.dim(1)?);
         let mut language = HashMap::new();
         if !manifest.instructions.is_empty() {
             let l = get("language")?;
@@ -285,24 +294,23 @@ impl FeatureCache {
             manifest,
             shards,
             rows,
-            pad,
+            pad_cls: pad_cls.flatten_all()?.to_vec1()?,
+            pad_patches: pad_patches.flatten_all()?.to_vec1()?,
+            dims,
             language,
         })
     }
 
     fn camera(&self, cam: &str, ids: &[Vec<Option<u64>>]) -> Result<MaeFeatures> {
-        let (d, p) = (self.pad.cls.dim(1)?, self.pad.patches.dim(1)?);
+        let (d, p) = self.dims;
         let n: usize = ids.iter().map(Vec::len).sum();
         let (mut cls, mut patches) = (Vec::with_capacity(n * d), Vec::with_capacity(n * p * d));
-        let (pad_cls, pad_patches) = (
-            self.pad.cls.flatten_all()?.to_vec1::<f32>()?,
-            self.pad.patches.flatten_all()?.to_vec1::<f32>()?,
-        );
+        let (cls_name, patches_name) = (format!("{cam}.cls"), format!("{cam}.patches"));
         for id in ids.iter().flatten() {
             match id {
                 None => {
-                    cls.extend_from_slice(&pad_cls);
-                    patches.extend_from_slice(&pad_patches);
+                    cls.extend_from_slice(&self.pad_cls);
+                    patches.extend_from_slice(&self.pad_patches);
                 }
                 Some(f) => {
                     let &(k, r) = self
@@ -314,8 +322,8 @@ impl FeatureCache {
                         m.get(n)
                             .map_err(|e| err(&self.dir.join(&self.manifest.shards[k]), e))
                     };
-                    row(&view(&format!("{cam}.cls"))?, r, &mut cls);
-                    row(&view(&format!("{cam}.patches"))?, r, &mut patches);
+                    row(&view(&cls_name)?, r, &mut cls);
+                    row(&view(&patches_name)?, r, &mut patches);
                 }
             }
         }

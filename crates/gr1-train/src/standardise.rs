@@ -96,25 +96,49 @@ pub struct InputStats {
     pub timestep_scale: Option<f32>,
 }
 
-impl InputStats {
-    /// Measures the inputs of `samples` with the trainer's own text encoder.
-    pub fn measure(trainer: &Trainer, samples: &[Sample]) -> Result<Self> {
-        let (arm, _) = valid_states(samples);
-        let arm: Vec<Vec<f32>> = arm.chunks(6).map(<[f32]>::to_vec).collect();
+/// The inputs of a set of samples: arm `(k*6)` and gripper `(k*2)` states of the valid steps,
+/// and the CLIP features `(m, d)` of the distinct instructions (None for fewer than two).
+struct Inputs {
+    arm: Vec<f32>,
+    gripper: Vec<f32>,
+    language: Option<Tensor>,
+}
+
+impl Inputs {
+    fn of(trainer: &Trainer, samples: &[Sample]) -> Result<Self> {
+        let (arm, gripper) = valid_states(samples);
         let texts = distinct_instructions(samples);
         let language = if texts.len() < 2 {
             None
         } else {
             let ids = trainer.token_ids(&texts)?;
-            let f = trainer.model.encoders.encode_language(&ids)?;
-            let rows: Vec<Vec<f32>> = f.to_vec2()?;
-            Moments::of(&rows, f.dim(1)?)
+            Some(trainer.model.encoders.encode_language(&ids)?)
         };
         Ok(Self {
+            arm,
+            gripper,
+            language,
+        })
+    }
+
+    fn stats(&self) -> Result<InputStats> {
+        let arm: Vec<Vec<f32>> = self.arm.chunks(6).map(<[f32]>::to_vec).collect();
+        let language = match &self.language {
+            Some(f) => Moments::of(&f.to_vec2()?, f.dim(1)?),
+            None => None,
+        };
+        Ok(InputStats {
             arm_state: Moments::of(&arm, 6),
             language,
             ..Default::default()
         })
+    }
+}
+
+impl InputStats {
+    /// Measures the inputs of `samples` with the trainer's own text encoder.
+    pub fn measure(trainer: &Trainer, samples: &[Sample]) -> Result<Self> {
+        Inputs::of(trainer, samples)?.stats()
     }
 }
 
@@ -172,7 +196,8 @@ impl Trainer {
     /// so that the state and language tokens vary across the data by about 1 per dimension
     /// (the timestep embedding's scale); returns what was measured and done.
     pub fn standardise_inputs(&mut self, samples: &[Sample]) -> Result<InputStats> {
-        let mut stats = InputStats::measure(self, samples)?;
+        let inputs = Inputs::of(self, samples)?;
+        let mut stats = inputs.stats()?;
         let fresh = |t: &Self, layer: &str| t.starts_fresh(&format!("{layer}.weight"));
         if let Some(m) = stats.arm_state.clone() {
             if fresh(self, "embed_arm_state") {
@@ -180,23 +205,20 @@ impl Trainer {
                 stats.folded.push("embed_arm_state".into());
             }
             if fresh(self, "embed_state") {
-                let (arm, gripper) = valid_states(samples);
-                let k = arm.len() / 6;
+                let k = inputs.arm.len() / 6;
                 let state = gr1_model::RobotState {
-                    arm: Tensor::from_vec(arm, (k, 1, 6), &Device::Cpu)?,
-                    gripper: Tensor::from_vec(gripper, (k, 1, 2), &Device::Cpu)?,
+                    arm: Tensor::from_vec(inputs.arm.clone(), (k, 1, 6), &Device::Cpu)?,
+                    gripper: Tensor::from_vec(inputs.gripper.clone(), (k, 1, 2), &Device::Cpu)?,
                 };
                 let out = self.model.core.embed_state(&state)?.squeeze(1)?;
                 stats.state_token_scale = Some(unit_output(self, "embed_state", &out)?);
             }
         }
-        if let Some(m) = stats.language.clone() {
+        if let (Some(m), Some(f)) = (stats.language.clone(), &inputs.language) {
             if fresh(self, "embed_lang") {
                 fold(self, "embed_lang", &m)?;
                 stats.folded.push("embed_lang".into());
-                let ids = self.token_ids(&distinct_instructions(samples))?;
-                let f = self.model.encoders.encode_language(&ids)?;
-                let out = self.model.core.embed_language(&f)?;
+                let out = self.model.core.embed_language(f)?;
                 stats.language_token_scale = Some(unit_output(self, "embed_lang", &out)?);
             }
         }
