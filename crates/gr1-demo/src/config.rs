@@ -1,14 +1,15 @@
 //! The demo's settings: how much data, how many steps, how many chains. `quick()` is sized to
-//! finish within 5 minutes on a 2-core machine (about 1.2 s per fine-tuning step of 16
-//! samples, 0.7 s per pre-training step), `full()` within 30.
+//! finish within 5 minutes on a 2-core machine (about 0.8 s per fine-tuning step of 16
+//! samples from the feature cache, 0.5 s per pre-training step), `full()` within 30.
 
 use gr1_sim::lang::Phrasing;
 use gr1_sim::Scene;
 use serde::{Deserialize, Serialize};
 
 /// The model configuration of the demo (`models/gr1-demo.json`): 48-pixel cameras, patch 8,
-/// a 2-layer image encoder and a 2-layer text encoder trained from scratch (no CLIP or MAE
-/// weights are downloaded), a 3-layer trunk of width 64 over windows of 4 steps.
+/// a 2-layer image encoder trained from scratch in pre-training and a frozen 2-layer
+/// bag-of-words text tower of width 128 (no CLIP or MAE weights are downloaded), a 3-layer
+/// trunk of width 64 over windows of 4 steps.
 pub const MODEL_JSON: &str = include_str!("../../../models/gr1-demo.json");
 
 /// What the demo does.

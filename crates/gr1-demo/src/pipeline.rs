@@ -82,8 +82,13 @@ fn train_config(cfg: &DemoConfig, stage: Stage, steps: u64, items: usize) -> Tra
         batch_size: cfg.batch_size,
         grad_accum: 1,
         max_steps: Some(steps),
-        train_image_encoder: true,
-        train_text_encoder: true,
+        // No MAE weights: pre-training trains the small image encoder on the clips;
+        // fine-tuning keeps it frozen, as the paper keeps MAE, and reads cached features.
+        train_image_encoder: stage == Stage::Pretrain,
+        // No CLIP weights: a frozen bag-of-words tower stands in (new phrasings of known
+        // words land near the known ones, which a random or a from-scratch tower does not do).
+        train_text_encoder: false,
+        text_encoder_init: gr1_train::TextEncoderInit::BagOfWords,
         // A fresh small model sees raw metres and near-parallel text features as constants.
         standardise_inputs: true,
         // Frames are 48 pixels: a 5% shift would be 2 pixels; the world's data is plentiful.
@@ -142,6 +147,35 @@ fn train(
         seconds,
         samples_per_s: samples as f64 / seconds.max(1e-9),
     })
+}
+
+/// Points `trainer` at a feature cache of `data` built with its frozen encoders under `dir`
+/// (one per set of encoder weights: the ablations' fresh encoders share one).
+fn cache_features(trainer: &mut Trainer, data: &Path, dir: &Path, ui: &mut dyn Ui) -> Result<()> {
+    use gr1_train::feature_cache::{build, encoder_fingerprint, FeatureCache};
+    let fingerprint = encoder_fingerprint(&trainer.frozen_tensors())?;
+    let cache_dir = dir.join(&fingerprint[..16]);
+    if !cache_dir.exists() {
+        let cfg = trainer.model.config();
+        let wc = gr1_data::window::WindowConfig {
+            image_size: cfg.mae.img_size,
+            use_gripper: cfg.use_hand_rgb,
+            ..gr1_data::window::WindowConfig::calvin()
+        };
+        let frames = gr1_train::sources::open_frames(data)?;
+        let total: u64 = frames.episodes().iter().map(|&(a, b)| b - a + 1).sum();
+        ui.stage("caching encoder features", total);
+        build(
+            frames.as_ref(),
+            &wc,
+            &trainer.model,
+            &fingerprint,
+            &cache_dir,
+            |done, _| ui.progress(done, "frames"),
+        )?;
+    }
+    trainer.use_feature_cache(Arc::new(FeatureCache::open(&cache_dir)?))?;
+    Ok(())
 }
 
 /// The evaluation chains of `cfg` (the same for every policy and every run with its seed).
@@ -220,6 +254,7 @@ pub fn run_demo(cfg: &DemoConfig, out: &Path, ui: &mut dyn Ui) -> Result<DemoRep
     )?;
     let val = validation_batches(val_source.as_ref(), 2, cfg.batch_size)?;
     let ft_cfg = train_config(cfg, Stage::Finetune, cfg.finetune_steps, windows.len());
+    let features = out.join("runs").join("features");
     let finetune = |name: &str,
                     key: &str,
                     mut trainer: Trainer,
@@ -228,6 +263,7 @@ pub fn run_demo(cfg: &DemoConfig, out: &Path, ui: &mut dyn Ui) -> Result<DemoRep
                     stage_seconds: &mut BTreeMap<String, f64>|
      -> Result<Trainer> {
         let t = Instant::now();
+        cache_features(&mut trainer, &data.calvin_training, &features, ui)?;
         let s = train(
             name,
             &mut trainer,

@@ -17,7 +17,7 @@ use crate::pipeline::DemoReport;
 pub fn notes(cfg: &DemoConfig) -> Vec<String> {
     let scenes: String = cfg.train_scenes.iter().map(|s| s.letter()).collect();
     vec![
-        "No CLIP or MAE weights are downloaded: the small image encoder (MAE ViT layout, 48 px, patch 8) and the CLIP text encoder are trained from scratch, on the clips during pre-training and on the robot data during fine-tuning; the paper freezes pre-trained CLIP and MAE.".into(),
+        "No CLIP or MAE weights are downloaded. The small image encoder (MAE ViT layout, 48 px, patch 8) is trained from scratch during pre-training on the clips, then frozen for fine-tuning, which reads its outputs from a feature cache (the paper freezes a pre-trained MAE). The CLIP text tower (width 128, 2 layers) stays frozen at a bag-of-words initialisation (gr1_encoders::bag_of_words_init: no positions, uniform attention), so evaluation phrasings that reuse training words land near them; the paper freezes pre-trained CLIP.".into(),
         "Pre-training is language-conditioned video prediction on gr1-sim clips of a human hand seen from other viewpoints, in all four desks, with Ego4D-style narrations and no robot state or actions (the paper: Ego4D).".into(),
         format!(
             "Training data from desk(s) {scenes}, evaluation on desk {} ({scenes}->{}); windows of 4 steps (the paper: 10); no random-shift augmentation (48-pixel frames).",
@@ -39,7 +39,7 @@ pub fn notes(cfg: &DemoConfig) -> Vec<String> {
 pub fn model_card(cfg: &DemoConfig) -> String {
     format!(
         "# gr1-demo checkpoint\n\nGR-1 (`models/gr1-demo.json`) trained by `gr1 demo` in the gr1-sim tabletop world \
-         (seed {}, {} pre-training and {} fine-tuning steps). Encoders trained from scratch: not for real robots.\n\n\
+         (seed {}, {} pre-training and {} fine-tuning steps). Image encoder trained from scratch on the world's clips, text encoder a frozen bag of words: not for real robots.\n\n\
          Serve it with `gr1 serve --model <this folder>`; observations are 48x48 RGB from the static and gripper cameras \
          and CALVIN's 15-value `robot_obs`.\n",
         cfg.seed, cfg.pretrain_steps, cfg.finetune_steps

@@ -35,6 +35,7 @@
 //! # }
 //! ```
 
+pub mod bag_of_words;
 pub mod clip_text;
 pub mod clip_tokenizer;
 pub mod mae;
@@ -42,6 +43,7 @@ pub mod perceiver;
 pub mod preprocess;
 pub mod state;
 
+pub use bag_of_words::bag_of_words_init;
 pub use clip_text::{normalize_text_features, ClipTextConfig, ClipTextEncoder};
 pub use clip_tokenizer::{ClipTokenizer, TokenizerError};
 pub use mae::{MaeConfig, MaeFeatures, MaeImageEncoder};

@@ -35,6 +35,18 @@ impl Default for LossWeights {
     }
 }
 
+/// The initialisation of a text encoder trained from scratch.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TextEncoderInit {
+    /// CLIP's architecture at random (the seeded initialisation of every fresh tensor).
+    #[default]
+    Random,
+    /// [`gr1_encoders::bag_of_words_init`]: features depend on which tokens an instruction has,
+    /// not where, so a new phrasing with known words lands near the known ones.
+    BagOfWords,
+}
+
 /// Hyper-parameters of a run.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct TrainConfig {
@@ -76,6 +88,10 @@ pub struct TrainConfig {
     /// ([`crate::standardise`]); not in the paper, which trains far longer.
     #[serde(default)]
     pub standardise_inputs: bool,
+    /// How a text encoder that starts from scratch ([`Trainer::fresh`](crate::Trainer::fresh))
+    /// is initialised; loaded CLIP weights are never touched.
+    #[serde(default)]
+    pub text_encoder_init: TextEncoderInit,
     /// Random-shift augmentation of the robot frames.
     pub augment: bool,
     /// Seed of initialisation, shuffling, augmentation and dropout.
@@ -113,6 +129,7 @@ impl TrainConfig {
             train_image_encoder: false,
             train_text_encoder: false,
             standardise_inputs: false,
+            text_encoder_init: TextEncoderInit::Random,
             augment: true,
             seed: 0,
             max_steps: None,

@@ -33,6 +33,6 @@ pub mod sources;
 pub mod standardise;
 pub mod trainer;
 
-pub use config::{LossWeights, Stage, TrainConfig};
+pub use config::{LossWeights, Stage, TextEncoderInit, TrainConfig};
 pub use losses::LossParts;
 pub use trainer::{StepReport, TrainError, TrainState, Trainer};

@@ -13,7 +13,7 @@ use gr1_model::weights::{is_trainable, LoadedWeights, WeightStore};
 use gr1_model::{Gr1, Gr1Config, Gr1Inputs, RobotState, TrainingTargets};
 use gr1_transformer::TokenLayout;
 
-use crate::config::{Stage, TrainConfig};
+use crate::config::{Stage, TextEncoderInit, TrainConfig};
 use crate::losses::{gr1_loss, LossParts};
 use crate::optim::{Accumulated, AdamW};
 use crate::schedule::lr_at;
@@ -177,7 +177,17 @@ impl Trainer {
         cfg: TrainConfig,
         tokenizer: ClipTokenizer,
     ) -> Result<Self> {
-        Self::build(model_cfg, &WeightStore::seeded(cfg.seed), cfg, tokenizer)
+        let seeded = WeightStore::seeded(cfg.seed);
+        match cfg.text_encoder_init {
+            TextEncoderInit::Random => Self::build(model_cfg, &seeded, cfg, tokenizer),
+            TextEncoderInit::BagOfWords => {
+                let (_, init) = gr1_model::build_model(model_cfg, &seeded, &Device::Cpu)?;
+                let mut all = init.tensors;
+                gr1_encoders::bag_of_words_init(&mut all, "model_clip.", &model_cfg.clip)?;
+                let store = WeightStore::from_tensors("initial weights", all.into_iter().collect());
+                Self::build(model_cfg, &store, cfg, tokenizer)
+            }
+        }
     }
 
     /// A model initialised from `tensors` (a converted official model, a pre-trained checkpoint):

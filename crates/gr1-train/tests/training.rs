@@ -612,3 +612,63 @@ fn training_from_the_feature_cache_gives_the_same_losses_and_weights() {
         assert!(e.contains(want) && e.contains("cache"), "{e}");
     }
 }
+
+#[test]
+fn a_bag_of_words_text_encoder_ignores_word_order_but_not_words() {
+    let features = |t: &Trainer, texts: [&str; 2]| {
+        let ids = t
+            .token_ids(&texts.map(String::from))
+            .expect("instructions tokenise");
+        let f = t.model.encoders.encode_language(&ids).unwrap();
+        max_diff(&f.get(0).unwrap(), &f.get(1).unwrap())
+    };
+    let reordered = [
+        "push the red block to the left",
+        "to the left push the red block",
+    ];
+    let other_word = [
+        "push the red block to the left",
+        "push the blue block to the left",
+    ];
+    let bow = trainer(TrainConfig {
+        text_encoder_init: gr1_train::TextEncoderInit::BagOfWords,
+        ..cfg()
+    });
+    let random = trainer(cfg());
+    let (same, moved, other) = (
+        features(&bow, reordered),
+        features(&random, reordered),
+        features(&bow, other_word),
+    );
+    assert!(
+        same < 1e-5,
+        "reordering moved the bag-of-words feature by {same}"
+    );
+    assert!(
+        moved > 1e-3,
+        "the random init was order-blind too ({moved})"
+    );
+    assert!(
+        other > 1e-3,
+        "another colour gave the same feature ({other})"
+    );
+    // Only the text tower differs from the random start, and loaded weights are never rewritten.
+    let (a, b) = (bow.tensors().unwrap(), random.tensors().unwrap());
+    for (k, t) in &a {
+        if !k.starts_with("model_clip.") {
+            assert_eq!(max_diff(t, &b[k]), 0.0, "{k} changed");
+        }
+    }
+    let (loaded, _) = Trainer::from_tensors(
+        &Gr1Config::tiny(),
+        b.clone(),
+        |_| false,
+        TrainConfig {
+            text_encoder_init: gr1_train::TextEncoderInit::BagOfWords,
+            ..cfg()
+        },
+        ClipTokenizer::embedded(),
+    )
+    .unwrap();
+    assert!(features(&loaded, reordered) > 1e-3);
+}

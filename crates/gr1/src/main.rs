@@ -3,6 +3,24 @@
 
 mod cmd;
 
+/// mimalloc instead of glibc's allocator: candle allocates a fresh buffer for every tensor op,
+/// and glibc serves the large ones with mmap/munmap, so a training step spent a fifth of its
+/// time in page faults and TLB shootdowns (perf). With mimalloc keeping freed memory (see
+/// [`keep_freed_memory`]) the demo's fine-tuning step takes 36.5 s per 50 steps instead of 47.9.
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
+/// mimalloc's `mi_option_purge_delay` (its `mimalloc.h`, v3 enum order; the -sys crate does not
+/// name it): -1 never returns freed pages to the OS, so the next op of the same size reuses
+/// them without faulting. Peak memory is unchanged; resident memory stays at the peak.
+fn keep_freed_memory() {
+    const MI_OPTION_PURGE_DELAY: libmimalloc_sys::mi_option_t = 15;
+    if std::env::var_os("MIMALLOC_PURGE_DELAY").is_none() {
+        // SAFETY: sets a process-wide option before any other thread exists.
+        unsafe { libmimalloc_sys::mi_option_set(MI_OPTION_PURGE_DELAY, -1) };
+    }
+}
+
 use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
@@ -49,6 +67,7 @@ enum Command {
 }
 
 fn main() -> ExitCode {
+    keep_freed_memory();
     // Intel OpenMP threads spin for 200 ms after each MKL call by default, stealing the cores
     // from gr1's own (rayon) kernels that run in between; make them sleep at once instead.
     #[cfg(feature = "mkl")]
@@ -79,5 +98,25 @@ fn main() -> ExitCode {
             eprintln!("error: {e:#}");
             ExitCode::FAILURE
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn option_15_is_mimallocs_purge_delay() {
+        // mimalloc v3 (options.c) starts `mi_option_purge_delay` at 1000 ms, and the neighbours differ
+        // (14: a deprecated delay of 1, 16: `use_numa_nodes` 0), so a shifted enum shows here.
+        // SAFETY: reads process-wide options.
+        let (before, at, after) = unsafe {
+            (
+                libmimalloc_sys::mi_option_get(14),
+                libmimalloc_sys::mi_option_get(15),
+                libmimalloc_sys::mi_option_get(16),
+            )
+        };
+        assert_eq!(at, 1000, "options 14..16: {before} {at} {after}");
+        super::keep_freed_memory();
+        assert_eq!(unsafe { libmimalloc_sys::mi_option_get(15) }, -1);
     }
 }
