@@ -22,9 +22,11 @@ pub struct Chain {
     pub tasks: Vec<Task>,
 }
 
-/// Lets the expert do `task` from `w` (changing `w`), calling `on_step(state before, action)`
-/// for every step; returns whether the oracle saw success, after at most `max_steps` steps.
-/// The expert keeps going after success until its plan is done (releasing, moving up).
+/// Lets the expert do `task` from `w` (changing `w`), calling `on_step(state before, label)`
+/// for every step (the label is the action to record: see [`ExpertConfig::clean_labels`]; the
+/// world is driven with the executed one); returns whether the oracle saw success, after at most
+/// `max_steps` steps. The expert keeps going after success until its plan is done (releasing,
+/// moving up).
 pub fn run_expert(
     w: &mut World,
     task: Task,
@@ -38,11 +40,11 @@ pub fn run_expert(
     let mut ok = false;
     let mut n = 0;
     while !expert.done() && n < max_steps {
-        let a = expert.act(w);
+        let (label, a) = expert.act_labelled(w);
         if expert.done() {
             break;
         }
-        on_step(w, &a);
+        on_step(w, &label);
         w.step(&a);
         n += 1;
         ok |= task.succeeded(&start, w);
@@ -78,7 +80,7 @@ pub fn draw_chain(scene: Scene, seed: u64, index: u64) -> Chain {
             let noiseless = ExpertConfig {
                 noise: 0.0,
                 jitter: 0.0,
-                speed: 1.0,
+                ..ExpertConfig::default()
             };
             let (done, _) = run_expert(&mut w, t, noiseless, SimRng::new(0), 400, |_, _| {});
             if !done {

@@ -24,8 +24,12 @@ pub struct Waypoint {
 /// The expert's noise and speed.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct ExpertConfig {
-    /// Standard deviation of the noise on each position/yaw action (action units).
+    /// Standard deviation of the noise on each executed position/yaw action (action units).
     pub noise: f32,
+    /// Record the action the expert meant (before the noise) rather than the one executed:
+    /// DART (Laskey et al., 2017). The noise then only widens the states the data visits, and
+    /// every one of them is labelled with how the expert gets back on course.
+    pub clean_labels: bool,
     /// Random offset of the way-points (metres).
     pub jitter: f32,
     /// Largest action magnitude used for moving.
@@ -36,6 +40,7 @@ impl Default for ExpertConfig {
     fn default() -> Self {
         Self {
             noise: 0.1,
+            clean_labels: true,
             jitter: 0.004,
             speed: 1.0,
         }
@@ -188,6 +193,12 @@ impl Expert {
 
     /// The next action for state `w` (zero motion, gripper unchanged once the plan is done).
     pub fn act(&mut self, w: &World) -> [f32; 7] {
+        self.act_labelled(w).1
+    }
+
+    /// `(label, executed)` for state `w`: the executed action carries the noise; the label is
+    /// the same action without it when `clean_labels`, else the executed one.
+    pub fn act_labelled(&mut self, w: &World) -> ([f32; 7], [f32; 7]) {
         while let Some(p) = self.plan.get(self.at) {
             let err = [
                 p.target[0] - w.hand[0],
@@ -206,20 +217,23 @@ impl Expert {
                 self.dwelt += 1;
             }
             let s = self.cfg.speed;
-            let mut a = [0f32; 7];
+            let mut clean = [0f32; 7];
             for k in 0..3 {
-                a[k] = (err[k] / POS_SCALE).clamp(-s, s) + self.cfg.noise * self.rng.normal();
+                clean[k] = (err[k] / POS_SCALE).clamp(-s, s);
             }
-            a[5] = (yaw_err / YAW_SCALE).clamp(-s, s)
-                + if p.yaw.is_some() {
-                    self.cfg.noise * self.rng.normal()
-                } else {
-                    0.0
-                };
-            a[6] = p.gripper;
-            return a.map(|x| x.clamp(-1.0, 1.0));
+            clean[5] = (yaw_err / YAW_SCALE).clamp(-s, s);
+            clean[6] = p.gripper;
+            let mut noisy = clean;
+            for x in noisy.iter_mut().take(3) {
+                *x += self.cfg.noise * self.rng.normal();
+            }
+            if p.yaw.is_some() {
+                noisy[5] += self.cfg.noise * self.rng.normal();
+            }
+            let noisy = noisy.map(|x| x.clamp(-1.0, 1.0));
+            return (if self.cfg.clean_labels { clean } else { noisy }, noisy);
         }
-        [
+        let rest = [
             0.0,
             0.0,
             0.0,
@@ -227,6 +241,7 @@ impl Expert {
             0.0,
             0.0,
             if w.open { 1.0 } else { -1.0 },
-        ]
+        ];
+        (rest, rest)
     }
 }

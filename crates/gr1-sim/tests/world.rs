@@ -192,7 +192,7 @@ fn chains_are_feasible_distinct_and_seeded() {
             let quiet = ExpertConfig {
                 noise: 0.0,
                 jitter: 0.0,
-                speed: 1.0,
+                ..ExpertConfig::default()
             };
             assert!(run_expert(&mut w, t, quiet, SimRng::new(0), 400, |_, _| {}).0);
         }
@@ -231,4 +231,50 @@ fn phrasings_differ_between_sets() {
     for t in Task::all() {
         assert_eq!(Task::from_name(&t.name()), Some(t));
     }
+}
+
+#[test]
+fn dart_labels_are_the_noiseless_experts_actions_on_the_noisy_path() {
+    let task = Task::OpenDrawer;
+    let mut w = feasible_start(task, Scene::D, 3);
+    let noisy = ExpertConfig::default();
+    assert!(noisy.clean_labels && noisy.noise > 0.0);
+    let quiet_cfg = ExpertConfig {
+        noise: 0.0,
+        ..noisy
+    };
+    // Same seed: the same way-point jitter, so the two plans agree; only the noise differs.
+    let mut expert = gr1_sim::expert::Expert::new(task, &w, noisy, SimRng::new(5));
+    let mut quiet = gr1_sim::expert::Expert::new(task, &w, quiet_cfg, SimRng::new(5));
+    let (mut steps, mut perturbed) = (0, 0);
+    while !expert.done() && steps < 300 {
+        let (label, executed) = expert.act_labelled(&w);
+        let (clean, same) = quiet.act_labelled(&w);
+        assert_eq!(
+            label, clean,
+            "step {steps}: the label is not the noiseless action"
+        );
+        assert_eq!(clean, same);
+        perturbed += (label != executed) as usize;
+        w.step(&executed);
+        steps += 1;
+    }
+    assert!(
+        expert.done(),
+        "the noisy expert did not finish in 300 steps"
+    );
+    assert!(
+        perturbed * 2 > steps,
+        "{perturbed} of {steps} steps were perturbed"
+    );
+    // With clean labels off, the recorded action is the executed one.
+    let mut w2 = feasible_start(task, Scene::D, 3);
+    let raw = ExpertConfig {
+        clean_labels: false,
+        ..noisy
+    };
+    let mut e = gr1_sim::expert::Expert::new(task, &w2, raw, SimRng::new(5));
+    let (label, executed) = e.act_labelled(&w2);
+    assert_eq!(label, executed);
+    w2.step(&executed);
 }

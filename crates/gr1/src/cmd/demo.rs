@@ -14,7 +14,7 @@ pub struct Args {
     /// Report folder (report.json, report.md, rollouts/, images/, model/, data/, runs/).
     #[arg(long, default_value = "gr1-demo")]
     out: PathBuf,
-    /// The small run (about 5 minutes on 2 cores) instead of the default (about 30).
+    /// The small run (about 4 minutes on 2 cores) instead of the default (about 18).
     #[arg(long)]
     quick: bool,
     /// Also train and evaluate Table 4's ablations: no pre-training, no video prediction.
@@ -185,12 +185,11 @@ pub fn run(args: Args) -> Result<ExitCode> {
         "1 training"
     };
     eprintln!(
-        "gr1 demo{}: data, pre-training, {stages} of fine-tuning, {} chains; measured on a 2-core machine: \
-         about {} minutes{} (each bar shows its own estimate)",
+        "gr1 demo{}: data, pre-training, {stages} of fine-tuning, {} chains; on a 2-core machine \
+         about {:.0} minutes (each bar shows its own estimate)",
         if args.quick { " --quick" } else { "" },
         cfg.chains,
-        if args.quick { 5 } else { 30 },
-        if cfg.ablation { ", plus about 2/3 of that per ablation" } else { "" },
+        (cfg.estimated_seconds() / 60.0).ceil(),
     );
     let report = gr1_demo::pipeline::run_demo(&cfg, &args.out, &mut ui)
         .with_context(|| format!("gr1 demo into {}", args.out.display()))?;
