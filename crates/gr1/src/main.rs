@@ -12,7 +12,9 @@ static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
 /// mimalloc's `mi_option_purge_delay` (its `mimalloc.h`, v3 enum order; the -sys crate does not
 /// name it): -1 never returns freed pages to the OS, so the next op of the same size reuses
-/// them without faulting. Peak memory is unchanged; resident memory stays at the peak.
+/// them without faulting. The cost is resident memory: a full-configuration training step of
+/// batch 4 peaks at 20.1 GiB instead of glibc's 16.4 (docs/PERFORMANCE.md); set
+/// `MIMALLOC_PURGE_DELAY` (milliseconds) to trade speed back for memory.
 fn keep_freed_memory() {
     const MI_OPTION_PURGE_DELAY: libmimalloc_sys::mi_option_t = 15;
     if std::env::var_os("MIMALLOC_PURGE_DELAY").is_none() {
