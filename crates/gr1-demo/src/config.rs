@@ -1,5 +1,5 @@
 //! The demo's settings: how much data, how many steps, how many chains. `quick()` is sized to
-//! finish within 5 minutes on a 2-core machine (about 0.7 s per fine-tuning step of 16
+//! finish within 5 minutes on a 2-core machine (about 0.75 s per fine-tuning step of 16
 //! samples from the feature cache, 0.45 s per pre-training step), `full()` within 20.
 
 use gr1_sim::lang::Phrasing;
@@ -64,7 +64,7 @@ impl DemoConfig {
             tasks_per_episode: 4,
             videos: 120,
             pretrain_steps: 60,
-            finetune_steps: 300,
+            finetune_steps: 250,
             batch_size: 16,
             pretrain_lr: 1e-3,
             finetune_lr: 1e-3,
@@ -91,13 +91,13 @@ impl DemoConfig {
     }
 
     /// About how long the demo takes on a 2-core machine, in seconds, from the per-step times
-    /// measured there (pre-training 0.45 s, fine-tuning 0.7 s from the feature cache, 0.3 s per
+    /// measured there (pre-training 0.45 s, fine-tuning 0.75 s from the feature cache, 0.3 s per
     /// evaluated chain and policy, about 10 s of data and caching).
     pub fn estimated_seconds(&self) -> f64 {
         let finetunes = if self.ablation { 3.0 } else { 1.0 };
         let policies = finetunes + 1.0;
         10.0 + 0.45 * self.pretrain_steps as f64
-            + finetunes * 0.7 * self.finetune_steps as f64
+            + finetunes * 0.75 * self.finetune_steps as f64
             + policies * 0.3 * self.chains as f64
     }
 
