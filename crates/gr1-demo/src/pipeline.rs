@@ -152,22 +152,15 @@ fn train(
 /// Points `trainer` at a feature cache of `data` built with its frozen encoders under `dir`
 /// (one per set of encoder weights: the ablations' fresh encoders share one).
 fn cache_features(trainer: &mut Trainer, data: &Path, dir: &Path, ui: &mut dyn Ui) -> Result<()> {
-    use gr1_train::feature_cache::{build, encoder_fingerprint, FeatureCache};
+    use gr1_train::feature_cache::{build, encoder_fingerprint, frame_config, FeatureCache};
     let fingerprint = encoder_fingerprint(&trainer.frozen_tensors())?;
     let cache_dir = dir.join(&fingerprint[..16]);
     if !cache_dir.exists() {
-        let cfg = trainer.model.config();
-        let wc = gr1_data::window::WindowConfig {
-            image_size: cfg.mae.img_size,
-            use_gripper: cfg.use_hand_rgb,
-            ..gr1_data::window::WindowConfig::calvin()
-        };
         let frames = gr1_train::sources::open_frames(data)?;
-        let total: u64 = frames.episodes().iter().map(|&(a, b)| b - a + 1).sum();
-        ui.stage("caching encoder features", total);
+        ui.stage("caching encoder features", frames.num_frames());
         build(
             frames.as_ref(),
-            &wc,
+            &frame_config(trainer.model.config()),
             &trainer.model,
             &fingerprint,
             &cache_dir,

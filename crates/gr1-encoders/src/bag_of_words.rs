@@ -24,19 +24,21 @@ use candle_core::{Result, Tensor};
 
 use crate::ClipTextConfig;
 
-fn zero(tensors: &mut BTreeMap<String, Tensor>, key: &str) -> Result<()> {
-    let t = tensors.get_mut(key).ok_or_else(|| {
+fn get<'a>(tensors: &'a mut BTreeMap<String, Tensor>, key: &str) -> Result<&'a mut Tensor> {
+    tensors.get_mut(key).ok_or_else(|| {
         candle_core::Error::Msg(format!("bag-of-words init: the weights have no `{key}`"))
-    })?;
+    })
+}
+
+fn zero(tensors: &mut BTreeMap<String, Tensor>, key: &str) -> Result<()> {
+    let t = get(tensors, key)?;
     *t = t.zeros_like()?;
     Ok(())
 }
 
 /// Zeroes the first `rows` rows of `key` (the query and key parts of `in_proj_*`).
 fn zero_rows(tensors: &mut BTreeMap<String, Tensor>, key: &str, rows: usize) -> Result<()> {
-    let t = tensors.get_mut(key).ok_or_else(|| {
-        candle_core::Error::Msg(format!("bag-of-words init: the weights have no `{key}`"))
-    })?;
+    let t = get(tensors, key)?;
     let n = t.dim(0)?;
     if n < rows {
         candle_core::bail!("bag-of-words init: `{key}` has {n} rows, expected at least {rows}")

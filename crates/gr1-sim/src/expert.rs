@@ -230,8 +230,16 @@ impl Expert {
             if p.yaw.is_some() {
                 noisy[5] += self.cfg.noise * self.rng.normal();
             }
-            let noisy = noisy.map(|x| x.clamp(-1.0, 1.0));
-            return (if self.cfg.clean_labels { clean } else { noisy }, noisy);
+            let clamp = |a: [f32; 7]| a.map(|x| x.clamp(-1.0, 1.0));
+            let noisy = clamp(noisy);
+            return (
+                if self.cfg.clean_labels {
+                    clamp(clean)
+                } else {
+                    noisy
+                },
+                noisy,
+            );
         }
         let rest = [
             0.0,

@@ -87,6 +87,16 @@ pub fn encoder_fingerprint(tensors: &BTreeMap<String, Tensor>) -> Result<String>
     Ok(format!("{:x}", h.finalize()))
 }
 
+/// The frame pre-processing a cache for `model` uses: the model's image size and cameras,
+/// CALVIN's defaults otherwise (the window length and augmentation do not apply to frames).
+pub fn frame_config(model: &gr1_model::Gr1Config) -> WindowConfig {
+    WindowConfig {
+        image_size: model.mae.img_size,
+        use_gripper: model.use_hand_rgb,
+        ..WindowConfig::calvin()
+    }
+}
+
 /// Builds a cache of every frame of `source` (pre-processed per `wc`, augmentation ignored)
 /// and of its annotated instructions into `out`, with the encoders of `model` whose weights
 /// have `fingerprint`. `progress(done, total)` is called after each shard. Written to a

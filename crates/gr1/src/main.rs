@@ -3,6 +3,10 @@
 
 mod cmd;
 
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+
 /// mimalloc instead of glibc's allocator: candle allocates a fresh buffer for every tensor op,
 /// and glibc serves the large ones with mmap/munmap, so a training step spent a fifth of its
 /// time in page faults and TLB shootdowns (perf). With mimalloc keeping freed memory (see
@@ -22,10 +26,6 @@ fn keep_freed_memory() {
         unsafe { libmimalloc_sys::mi_option_set(MI_OPTION_PURGE_DELAY, -1) };
     }
 }
-
-use std::process::ExitCode;
-
-use clap::{Parser, Subcommand};
 
 /// GR-1 (Wu et al., ICLR 2024) in Rust: convert official weights, run, benchmark, export.
 #[derive(Debug, Parser)]

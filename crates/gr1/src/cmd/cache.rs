@@ -5,9 +5,8 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 use anyhow::{Context, Result};
-use gr1_data::window::WindowConfig;
 use gr1_model::WeightStore;
-use gr1_train::feature_cache::{build, encoder_fingerprint};
+use gr1_train::feature_cache::{build, encoder_fingerprint, frame_config};
 
 #[derive(Debug, clap::Args)]
 pub struct Args {
@@ -46,11 +45,7 @@ pub fn run(args: Args) -> Result<ExitCode> {
     let fingerprint = encoder_fingerprint(&loaded.tensors.into_iter().collect())?;
     let source = gr1_train::sources::open_frames(&args.data)
         .with_context(|| format!("opening {}", args.data.display()))?;
-    let wc = WindowConfig {
-        image_size: cfg.mae.img_size,
-        use_gripper: cfg.use_hand_rgb,
-        ..WindowConfig::calvin()
-    };
+    let wc = frame_config(&cfg);
     let bar = indicatif::ProgressBar::new(0);
     bar.set_style(
         indicatif::ProgressStyle::with_template(
