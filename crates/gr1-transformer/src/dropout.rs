@@ -8,7 +8,7 @@
 
 use std::cell::Cell;
 
-use candle_core::{Result, Tensor};
+use candle_core::{DType, Device, Result, Shape, Tensor};
 
 thread_local! {
     static STREAM: Cell<(u64, u64)> = const { Cell::new((0x5eed, 0)) };
@@ -38,16 +38,27 @@ fn splitmix(x: &mut u64) -> u64 {
 /// Inverted dropout: zeroes each element with probability `p` and scales the rest by
 /// `1 / (1 - p)`. Differentiable (a multiplication by a constant mask).
 pub fn dropout(xs: &Tensor, p: f32) -> Result<Tensor> {
+    match mask(xs.shape(), p, xs.device())? {
+        None => Ok(xs.clone()),
+        Some(m) => xs.mul(&m.to_dtype(xs.dtype())?),
+    }
+}
+
+/// The next f32 mask of the stream for an input of `shape`: 0 with probability `p`, else
+/// `1 / (1 - p)`; None when `p <= 0` (nothing is dropped and no mask is drawn). [`dropout`]
+/// multiplies by it; a fused op that applies dropout itself draws it at the same point, so the
+/// stream, and a resumed run, stay the same.
+pub fn mask(shape: &Shape, p: f32, device: &Device) -> Result<Option<Tensor>> {
     if p <= 0.0 {
-        return Ok(xs.clone());
+        return Ok(None);
     }
     if p >= 1.0 {
-        return xs.zeros_like();
+        return Ok(Some(Tensor::zeros(shape, DType::F32, device)?));
     }
     let mut state = next_seed();
     let threshold = (p as f64 * u64::MAX as f64) as u64;
     let keep = 1.0 / (1.0 - p);
-    let mask: Vec<f32> = (0..xs.elem_count())
+    let mask: Vec<f32> = (0..shape.elem_count())
         .map(|_| {
             if splitmix(&mut state) < threshold {
                 0.0
@@ -56,14 +67,12 @@ pub fn dropout(xs: &Tensor, p: f32) -> Result<Tensor> {
             }
         })
         .collect();
-    let mask = Tensor::from_vec(mask, xs.shape(), xs.device())?.to_dtype(xs.dtype())?;
-    xs.mul(&mask)
+    Ok(Some(Tensor::from_vec(mask, shape, device)?))
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use candle_core::Device;
 
     #[test]
     fn masks_repeat_with_the_seed_and_keep_the_mean() {
