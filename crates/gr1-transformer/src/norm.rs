@@ -2,9 +2,11 @@
 //!
 //! candle's fused `candle_nn::ops::layer_norm` and `softmax_last_dim` record no backward pass
 //! (huggingface/candle#3011), so a trainable module that used them would silently stop learning.
-//! [`LayerNorm`] and [`softmax_last_dim`] pick the fused kernel only when no input takes part in
-//! a gradient graph ([`Tensor::track_op`] is false everywhere) and the differentiable composition
-//! otherwise. Both paths compute `(x - mean) / sqrt(var + eps) * weight + bias` with the biased
+//! [`softmax_last_dim`] picks the fused kernel only when no input takes part in a gradient graph
+//! ([`Tensor::track_op`] is false everywhere) and the differentiable composition otherwise.
+//! [`LayerNorm`] runs gr1's fused kernel for f32 CPU tensors, recording its own backward pass
+//! when an input tracks gradients (it keeps only its inputs), and the composition elsewhere (other
+//! dtypes and devices, or candle's kernels selected). The paths compute `(x - mean) / sqrt(var + eps) * weight + bias` with the biased
 //! variance, as `torch.nn.LayerNorm` does; they agree to float rounding (tested below).
 
 use candle_core::{DType, Result, Tensor, D};
@@ -38,8 +40,8 @@ impl LayerNorm {
         self.eps
     }
 
-    /// The differentiable form, whatever the inputs: used by [`Self::forward`] when gradients
-    /// are tracked, and by tests as the reference for the fused form.
+    /// The differentiable composition, whatever the inputs: used by [`Self::forward`] when
+    /// gradients are tracked and the fused op does not apply, and by tests as the reference.
     pub fn forward_differentiable(&self, xs: &Tensor) -> Result<Tensor> {
         let in_dtype = xs.dtype();
         let xs = match in_dtype {
@@ -59,11 +61,10 @@ impl LayerNorm {
 
 impl candle_core::Module for LayerNorm {
     fn forward(&self, xs: &Tensor) -> Result<Tensor> {
-        if xs.track_op() || self.weight.track_op() || self.bias.track_op() {
-            self.forward_differentiable(xs)
-        } else if let Some(out) = crate::kernels::layer_norm(xs, &self.weight, &self.bias, self.eps)
-        {
+        if let Some(out) = crate::kernels::layer_norm(xs, &self.weight, &self.bias, self.eps) {
             out
+        } else if xs.track_op() || self.weight.track_op() || self.bias.track_op() {
+            self.forward_differentiable(xs)
         } else {
             candle_nn::ops::layer_norm(&xs.contiguous()?, &self.weight, &self.bias, self.eps as f32)
         }
@@ -118,6 +119,31 @@ mod tests {
                 .get(v)
                 .unwrap_or_else(|| panic!("no gradient for {name}"));
             assert!(g.abs()?.sum_all()?.to_scalar::<f32>()? > 0.0, "{name}");
+        }
+        Ok(())
+    }
+
+    #[test]
+    fn fused_layer_norm_gradients_match_the_composition() -> Result<()> {
+        crate::kernels::set_kernel_set(crate::kernels::KernelSet::Fast);
+        for &dim in &[1usize, 7, 385] {
+            let x = Var::from_tensor(&sample(&[3, 5, dim])?)?;
+            let w = Var::from_tensor(&sample(&[dim])?)?;
+            let b = Var::from_tensor(&sample(&[dim])?.affine(0.5, 0.1)?)?;
+            let ln = LayerNorm::from_tensors(w.as_tensor().clone(), b.as_tensor().clone(), 1e-5);
+            let weights = sample(&[3, 5, dim])?.affine(0.3, 0.2)?;
+            let loss = |y: Tensor| y.mul(&weights)?.sum_all();
+            let fused = loss(ln.forward(x.as_tensor())?)?.backward()?;
+            let composed = loss(ln.forward_differentiable(x.as_tensor())?)?.backward()?;
+            for (name, v) in [("x", &x), ("weight", &w), ("bias", &b)] {
+                let (a, c) = (fused.get(v).unwrap(), composed.get(v).unwrap());
+                let diff = (a - c)?.abs()?.max_all()?.to_scalar::<f32>()?;
+                let size = c.abs()?.max_all()?.to_scalar::<f32>()?;
+                assert!(
+                    diff < 1e-4 * size.max(1.0),
+                    "dim {dim} {name}: {diff} of {size}"
+                );
+            }
         }
         Ok(())
     }

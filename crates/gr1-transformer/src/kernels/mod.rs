@@ -154,6 +154,38 @@ impl CustomOp3 for LayerNormOp {
         let out = par_rows(x, dim, |a, o| math::layer_norm_rows(a, w, b, o, self.0));
         Ok((CpuStorage::F32(out), l1.shape().clone()))
     }
+
+    /// With `x̂ = (x - mean) * rstd` recomputed from `x` and `G` the output's gradient:
+    /// `dW = Σ_rows G x̂`, `dB = Σ_rows G`, `dX = rstd (G W - mean(G W) - x̂ mean(G W x̂))`.
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        _b: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        use candle_core::D;
+        let (x, w, g) = (x.detach(), w.detach(), grad.detach());
+        let dim = x.dim(D::Minus1)?;
+        let mean = x.mean_keepdim(D::Minus1)?;
+        let centred = x.broadcast_sub(&mean)?;
+        let var = centred.sqr()?.mean_keepdim(D::Minus1)?;
+        let rstd = (var + self.0 as f64)?.sqrt()?.recip()?;
+        let xhat = centred.broadcast_mul(&rstd)?;
+        let rows = x.elem_count() / dim.max(1);
+        let g_rows = g.reshape((rows, dim))?;
+        let dw = g_rows.mul(&xhat.reshape((rows, dim))?)?.sum(0)?;
+        let db = g_rows.sum(0)?;
+        let gw = g.broadcast_mul(&w)?;
+        let m1 = gw.mean_keepdim(D::Minus1)?;
+        let m2 = gw.mul(&xhat)?.mean_keepdim(D::Minus1)?;
+        let dx = gw
+            .broadcast_sub(&m1)?
+            .sub(&xhat.broadcast_mul(&m2)?)?
+            .broadcast_mul(&rstd)?;
+        Ok((Some(dx), Some(dw), Some(db)))
+    }
 }
 
 /// Exact-erf GELU.
@@ -188,14 +220,25 @@ pub fn softmax_last_dim(x: &Tensor) -> Result<Tensor> {
 }
 
 /// LayerNorm over the last dimension with the fast kernel, or None when it does not apply (the
-/// caller then uses a reference form).
+/// caller then uses a reference form). Where `x`, `weight` or `bias` track gradients the op
+/// records its own backward pass, which keeps only its inputs (the composition keeps about
+/// five tensors of `x`'s size).
 pub fn layer_norm(x: &Tensor, weight: &Tensor, bias: &Tensor, eps: f64) -> Option<Result<Tensor>> {
-    fast_ok(&[x, weight, bias]).then(|| {
-        x.contiguous()?.apply_op3_no_bwd(
-            &weight.contiguous()?,
-            &bias.contiguous()?,
-            &LayerNormOp(eps as f32),
-        )
+    let inputs = [x, weight, bias];
+    let f32_cpu = inputs
+        .iter()
+        .all(|t| t.dtype() == DType::F32 && t.device().is_cpu());
+    (kernel_set() == KernelSet::Fast && f32_cpu).then(|| {
+        let (x, w, b) = (x.contiguous()?, weight.contiguous()?, bias.contiguous()?);
+        if inputs.iter().any(|t| t.track_op()) {
+            x.apply_op3_arc(
+                &w,
+                &b,
+                std::sync::Arc::new(Box::new(LayerNormOp(eps as f32))),
+            )
+        } else {
+            x.apply_op3_no_bwd(&w, &b, &LayerNormOp(eps as f32))
+        }
     })
 }
 pub mod attention;
