@@ -1,6 +1,6 @@
 //! The demo's settings: how much data, how many steps, how many chains. `quick()` is sized to
-//! finish within 5 minutes on a 2-core machine (about 0.75 s per fine-tuning step of 16
-//! samples from the feature cache, 0.45 s per pre-training step), `full()` within 20.
+//! finish within 5 minutes on a 2-core machine (about 0.6 s per fine-tuning step of 16
+//! samples from the feature cache, 0.4 s per pre-training step), `full()` within 20.
 
 use gr1_sim::lang::Phrasing;
 use gr1_sim::Scene;
@@ -53,7 +53,7 @@ pub struct DemoConfig {
 }
 
 impl DemoConfig {
-    /// About 4 minutes on a 2-core machine.
+    /// About 3 minutes on a 2-core machine (181 s measured).
     pub fn quick() -> Self {
         Self {
             seed: 0,
@@ -76,7 +76,7 @@ impl DemoConfig {
         }
     }
 
-    /// The default run: about 18 minutes on a 2-core machine.
+    /// The default run: about 15 minutes on a 2-core machine (from the per-step times).
     pub fn full() -> Self {
         Self {
             episodes: 240,
@@ -91,14 +91,14 @@ impl DemoConfig {
     }
 
     /// About how long the demo takes on a 2-core machine, in seconds, from the per-step times
-    /// measured there (pre-training 0.45 s, fine-tuning 0.75 s from the feature cache, 0.3 s per
-    /// evaluated chain and policy, about 10 s of data and caching).
+    /// measured there by `--quick` (pre-training 0.41 s, fine-tuning 0.59 s from the feature
+    /// cache, 0.17 s per evaluated chain and policy, about 5 s of data and caching).
     pub fn estimated_seconds(&self) -> f64 {
         let finetunes = if self.ablation { 3.0 } else { 1.0 };
         let policies = finetunes + 1.0;
-        10.0 + 0.45 * self.pretrain_steps as f64
-            + finetunes * 0.75 * self.finetune_steps as f64
-            + policies * 0.3 * self.chains as f64
+        5.0 + 0.41 * self.pretrain_steps as f64
+            + finetunes * 0.59 * self.finetune_steps as f64
+            + policies * 0.17 * self.chains as f64
     }
 
     /// The demo's model configuration.
