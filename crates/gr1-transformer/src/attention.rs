@@ -3,7 +3,7 @@
 
 use std::sync::{Arc, Mutex};
 
-use candle_core::{CpuStorage, CustomOp3, DType, Layout, Result, Shape, Storage, Tensor, D};
+use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Storage, Tensor, D};
 
 use crate::norm::softmax_last_dim;
 
@@ -38,13 +38,12 @@ pub fn scaled_dot_product(
     dropout: Option<f32>,
 ) -> Result<Tensor> {
     let inputs = [q, k, v];
-    let masks = [mask.keep, mask.bias];
-    let recompute = crate::kernels::kernel_set() == crate::kernels::KernelSet::Fast
+    let recompute = crate::kernels::fast_f32_cpu(&inputs)
         && inputs.iter().any(|t| t.track_op())
-        && inputs
+        && ![mask.keep, mask.bias]
             .iter()
-            .all(|t| t.device().is_cpu() && t.dtype() == DType::F32)
-        && !masks.iter().flatten().any(|t| t.track_op());
+            .flatten()
+            .any(|t| t.track_op());
     if recompute {
         return RecomputedAttention::new(scale, mask).apply(q, k, v, dropout);
     }
@@ -360,19 +359,10 @@ mod tests {
             let gc = weighted_sum(&composed).backward().unwrap();
             for (name, var) in [("q", &q), ("k", &k), ("v", &v)] {
                 let (a, c) = (gf.get(var).unwrap(), gc.get(var).unwrap());
-                let scale = c
-                    .abs()
-                    .unwrap()
-                    .max_all()
-                    .unwrap()
-                    .to_scalar::<f32>()
-                    .unwrap();
-                assert!(scale > 1e-3, "{name}: the gradient is not trivially zero");
-                assert!(
-                    max_abs_diff(a, c) < 1e-5,
-                    "{name} {dropout:?}: {}",
-                    max_abs_diff(a, c)
-                );
+                let size = max_abs_diff(c, &c.zeros_like().unwrap());
+                assert!(size > 1e-3, "{name}: the gradient is not trivially zero");
+                let diff = max_abs_diff(a, c);
+                assert!(diff < 1e-5, "{name} {dropout:?}: {diff}");
             }
         }
     }

@@ -5,9 +5,10 @@
 //! [`softmax_last_dim`] picks the fused kernel only when no input takes part in a gradient graph
 //! ([`Tensor::track_op`] is false everywhere) and the differentiable composition otherwise.
 //! [`LayerNorm`] runs gr1's fused kernel for f32 CPU tensors, recording its own backward pass
-//! when an input tracks gradients (it keeps only its inputs), and the composition elsewhere (other
-//! dtypes and devices, or candle's kernels selected). The paths compute `(x - mean) / sqrt(var + eps) * weight + bias` with the biased
-//! variance, as `torch.nn.LayerNorm` does; they agree to float rounding (tested below).
+//! when an input tracks gradients (it keeps only its inputs), and the composition elsewhere
+//! (other dtypes and devices, or candle's kernels selected). The paths compute
+//! `(x - mean) / sqrt(var + eps) * weight + bias` with the biased variance, as
+//! `torch.nn.LayerNorm` does; they agree to float rounding (tested below).
 
 use candle_core::{DType, Result, Tensor, D};
 use candle_nn::VarBuilder;

@@ -43,11 +43,17 @@ pub fn kernel_set() -> KernelSet {
     }
 }
 
-fn fast_ok(xs: &[&Tensor]) -> bool {
+/// gr1's kernels are selected and every one of `xs` is an f32 CPU tensor (tracked or not).
+pub(crate) fn fast_f32_cpu(xs: &[&Tensor]) -> bool {
     kernel_set() == KernelSet::Fast
         && xs
             .iter()
-            .all(|x| x.dtype() == DType::F32 && x.device().is_cpu() && !x.track_op())
+            .all(|x| x.dtype() == DType::F32 && x.device().is_cpu())
+}
+
+/// [`fast_f32_cpu`], and none of `xs` takes part in a gradient graph (the inference kernels).
+fn fast_ok(xs: &[&Tensor]) -> bool {
+    fast_f32_cpu(xs) && !xs.iter().any(|x| x.track_op())
 }
 
 /// Work below this many elements runs on the calling thread.
@@ -225,19 +231,13 @@ pub fn softmax_last_dim(x: &Tensor) -> Result<Tensor> {
 /// five tensors of `x`'s size).
 pub fn layer_norm(x: &Tensor, weight: &Tensor, bias: &Tensor, eps: f64) -> Option<Result<Tensor>> {
     let inputs = [x, weight, bias];
-    let f32_cpu = inputs
-        .iter()
-        .all(|t| t.dtype() == DType::F32 && t.device().is_cpu());
-    (kernel_set() == KernelSet::Fast && f32_cpu).then(|| {
+    fast_f32_cpu(&inputs).then(|| {
         let (x, w, b) = (x.contiguous()?, weight.contiguous()?, bias.contiguous()?);
+        let op = LayerNormOp(eps as f32);
         if inputs.iter().any(|t| t.track_op()) {
-            x.apply_op3_arc(
-                &w,
-                &b,
-                std::sync::Arc::new(Box::new(LayerNormOp(eps as f32))),
-            )
+            x.apply_op3_arc(&w, &b, std::sync::Arc::new(Box::new(op)))
         } else {
-            x.apply_op3_no_bwd(&w, &b, &LayerNormOp(eps as f32))
+            x.apply_op3_no_bwd(&w, &b, &op)
         }
     })
 }
