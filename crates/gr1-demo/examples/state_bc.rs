@@ -18,7 +18,9 @@
 //! Options: `--episodes N` (default 60, as `gr1 demo --quick`), `--tasks K` per episode
 //! (4), `--steps S` (20000), `--hidden H` (512), `--chains C` (100), `--no-scene` (robot state
 //! and task only), `--training-starts` (evaluate from the start states and first tasks of the
-//! training episodes instead of the demo's evaluation chains), `--seed` (0).
+//! training episodes instead of the demo's evaluation chains), `--task-set all|articulated`
+//! (all; `articulated` is `gr1 demo --quick`'s 8 tasks of the door, drawer, button and switch),
+//! `--seed` (0).
 
 use std::collections::BTreeMap;
 
@@ -29,7 +31,7 @@ use gr1_sim::chain::{draw_task, Chain};
 use gr1_sim::episode::{record_episode, CameraSizes};
 use gr1_sim::expert::ExpertConfig;
 use gr1_sim::rng::SimRng;
-use gr1_sim::task::Task;
+use gr1_sim::task::{Task, TaskSet};
 use gr1_sim::world::World;
 
 /// candle allocates a buffer per op; glibc's allocator makes this loop spend half its time in
@@ -48,6 +50,7 @@ struct Options {
     chains: usize,
     scene: bool,
     training_starts: bool,
+    task_set: TaskSet,
     seed: u64,
 }
 
@@ -60,6 +63,7 @@ fn options() -> anyhow::Result<Options> {
         chains: 100,
         scene: true,
         training_starts: false,
+        task_set: TaskSet::All,
         seed: 0,
     };
     let mut args = std::env::args().skip(1);
@@ -80,6 +84,12 @@ fn options() -> anyhow::Result<Options> {
             "--seed" => o.seed = value(&a)?,
             "--no-scene" => o.scene = false,
             "--training-starts" => o.training_starts = true,
+            "--task-set" => {
+                let v = args.next().unwrap_or_default();
+                o.task_set = TaskSet::from_name(&v).ok_or_else(|| {
+                    anyhow::anyhow!("--task-set: expected `all` or `articulated`, got {v:?}")
+                })?
+            }
             other => anyhow::bail!("unknown option {other:?} (see the file's header)"),
         }
     }
@@ -170,6 +180,7 @@ fn main() -> anyhow::Result<()> {
     let demo = DemoConfig {
         seed: o.seed,
         chains: o.chains,
+        tasks: o.task_set,
         ..DemoConfig::quick()
     };
     let scene = demo.train_scenes[0];
@@ -179,7 +190,15 @@ fn main() -> anyhow::Result<()> {
     };
     let (mut xs, mut ys) = (Vec::new(), Vec::new());
     for i in 0..o.episodes {
-        let ep = record_episode(scene, o.seed, i, o.tasks, tiny, ExpertConfig::default());
+        let ep = record_episode(
+            scene,
+            o.task_set,
+            o.seed,
+            i,
+            o.tasks,
+            tiny,
+            ExpertConfig::default(),
+        );
         for s in &ep.segments {
             let frames = &ep.frames[s.start..=s.end];
             let history: Vec<[f32; 15]> = frames.iter().map(|f| f.robot_obs).collect();
@@ -233,7 +252,7 @@ fn main() -> anyhow::Result<()> {
                 // record_episode's first draws: the start state, then the first task.
                 let mut rng = SimRng::derive(o.seed, i);
                 let start = World::random(scene, &mut rng);
-                let first = draw_task(&start, &[], o.tasks == 1, &mut rng);
+                let first = draw_task(&start, o.task_set, &[], o.tasks == 1, &mut rng);
                 Chain {
                     start,
                     tasks: first.into_iter().collect(),

@@ -1,15 +1,16 @@
-//! The demo's settings: how much data, how many steps, how many chains. `quick()` is sized to
-//! finish within 5 minutes on a 2-core machine (about 0.6 s per fine-tuning step of 16
-//! samples from the feature cache, 0.4 s per pre-training step), `full()` within 20.
+//! The demo's settings: how much data, which tasks, how many steps, how many chains. `quick()`
+//! is sized to finish within 5 minutes on a 2-core machine (0.05 s per fine-tuning step of 16
+//! samples from the feature cache without video prediction, 0.3 s per pre-training step),
+//! `full()` within 30 (0.17 s per fine-tuning step with video prediction).
 
 use gr1_sim::lang::Phrasing;
-use gr1_sim::Scene;
+use gr1_sim::{Scene, TaskSet};
 use serde::{Deserialize, Serialize};
 
-/// The model configuration of the demo (`models/gr1-demo.json`): 48-pixel cameras, patch 8,
-/// a 2-layer image encoder trained from scratch in pre-training and a frozen 2-layer
-/// bag-of-words text tower of width 128 (no CLIP or MAE weights are downloaded), a 3-layer
-/// trunk of width 64 over windows of 4 steps.
+/// The model configuration of the demo (`models/gr1-demo.json`): the static camera at 48
+/// pixels, patch 8, no gripper camera, one perceiver latent; a 2-layer image encoder trained
+/// from scratch in pre-training and a frozen 2-layer bag-of-words text tower of width 128 (no
+/// CLIP or MAE weights are downloaded), a 3-layer trunk of width 64 over windows of 4 steps.
 pub const MODEL_JSON: &str = include_str!("../../../models/gr1-demo.json");
 
 /// What the demo does.
@@ -27,12 +28,20 @@ pub struct DemoConfig {
     pub val_episodes: usize,
     /// Tasks per episode.
     pub tasks_per_episode: usize,
+    /// Which tasks the training episodes and the evaluation chains are drawn from.
+    #[serde(default)]
+    pub tasks: TaskSet,
     /// Pre-training videos (each cut into several clips).
     pub videos: usize,
     /// Pre-training optimiser steps.
     pub pretrain_steps: u64,
     /// Fine-tuning optimiser steps.
     pub finetune_steps: u64,
+    /// Whether fine-tuning also predicts video (the paper's GR-1 does; `--quick` does not: a
+    /// step with it takes 3.4 times as long, and 900 such steps completed no task where 3,000
+    /// without it completed 70% of the first tasks).
+    #[serde(default = "yes")]
+    pub finetune_video: bool,
     /// Samples per step.
     pub batch_size: usize,
     /// Peak learning rate of pre-training.
@@ -52,8 +61,13 @@ pub struct DemoConfig {
     pub ablation: bool,
 }
 
+fn yes() -> bool {
+    true
+}
+
 impl DemoConfig {
-    /// About 3 minutes on a 2-core machine (181 s measured).
+    /// About 3 minutes on a 2-core machine (183 s measured): the 8 articulated-part tasks,
+    /// 3,000 fine-tuning steps without video prediction.
     pub fn quick() -> Self {
         Self {
             seed: 0,
@@ -62,9 +76,11 @@ impl DemoConfig {
             episodes: 60,
             val_episodes: 4,
             tasks_per_episode: 4,
+            tasks: TaskSet::Articulated,
             videos: 120,
             pretrain_steps: 60,
-            finetune_steps: 250,
+            finetune_steps: 3000,
+            finetune_video: false,
             batch_size: 16,
             pretrain_lr: 1e-3,
             finetune_lr: 1e-3,
@@ -76,29 +92,51 @@ impl DemoConfig {
         }
     }
 
-    /// The default run: about 15 minutes on a 2-core machine (from the per-step times).
+    /// The default run: about 15 minutes on a 2-core machine (from the per-step times): 4
+    /// times the data, 4,000 fine-tuning steps with video prediction, as GR-1 fine-tunes.
     pub fn full() -> Self {
         Self {
             episodes: 240,
             val_episodes: 10,
             videos: 500,
             pretrain_steps: 400,
-            finetune_steps: 1200,
+            finetune_steps: 4000,
+            finetune_video: true,
             chains: 100,
             max_steps: 80,
             ..Self::quick()
         }
     }
 
+    /// The fine-tuning runs: `(name, predicts video, starts from pre-training)` — GR-1, and
+    /// with `ablation` Table 4's no pre-training and no video prediction (the latter only when
+    /// GR-1's fine-tuning predicts video; otherwise it is the same run as no pre-training).
+    pub fn finetunes(&self) -> Vec<(&'static str, bool, bool)> {
+        let mut runs = vec![("gr1", self.finetune_video, true)];
+        if self.ablation {
+            runs.push(("no_pretraining", self.finetune_video, false));
+            if self.finetune_video {
+                runs.push(("no_video_prediction", false, false));
+            }
+        }
+        runs
+    }
+
     /// About how long the demo takes on a 2-core machine, in seconds, from the per-step times
-    /// measured there by `--quick` (pre-training 0.41 s, fine-tuning 0.59 s from the feature
-    /// cache, 0.17 s per evaluated chain and policy, about 5 s of data and caching).
+    /// measured there (pre-training 0.30 s; fine-tuning from the feature cache 0.17 s with video
+    /// prediction, 0.05 s without; 0.15 s per evaluated chain and policy; data and caching
+    /// about 5 s plus 0.03 s an episode).
     pub fn estimated_seconds(&self) -> f64 {
-        let finetunes = if self.ablation { 3.0 } else { 1.0 };
-        let policies = finetunes + 1.0;
-        5.0 + 0.41 * self.pretrain_steps as f64
-            + finetunes * 0.59 * self.finetune_steps as f64
-            + policies * 0.17 * self.chains as f64
+        let runs = self.finetunes();
+        let step = |video: bool| if video { 0.17 } else { 0.05 };
+        let finetune: f64 = runs
+            .iter()
+            .map(|r| step(r.1) * self.finetune_steps as f64)
+            .sum();
+        5.0 + 0.03 * (self.episodes + self.val_episodes) as f64
+            + 0.30 * self.pretrain_steps as f64
+            + finetune
+            + (runs.len() + 1) as f64 * 0.15 * self.chains as f64
     }
 
     /// The demo's model configuration.

@@ -57,6 +57,7 @@ fn write_split(
                 let scene = cfg.train_scenes[i % cfg.train_scenes.len()];
                 record_episode(
                     scene,
+                    cfg.tasks,
                     cfg.seed,
                     first + i as u64,
                     cfg.tasks_per_episode,

@@ -98,6 +98,7 @@ fn train_config(cfg: &DemoConfig, stage: Stage, steps: u64, items: usize) -> Tra
             arm: cfg.arm_loss_weight,
             ..Default::default()
         },
+        video_prediction: stage == Stage::Pretrain || cfg.finetune_video,
         checkpoint_every: u64::MAX,
         keep_checkpoints: 1,
         val_every: 100,
@@ -173,7 +174,12 @@ fn cache_features(trainer: &mut Trainer, data: &Path, dir: &Path, ui: &mut dyn U
 
 /// The evaluation chains of `cfg` (the same for every policy and every run with its seed).
 pub fn eval_chains(cfg: &DemoConfig) -> Vec<gr1_sim::chain::Chain> {
-    draw_chains(cfg.eval_scene, cfg.seed ^ 0x000c_4a17, cfg.chains)
+    draw_chains(
+        cfg.eval_scene,
+        cfg.tasks,
+        cfg.seed ^ 0x000c_4a17,
+        cfg.chains,
+    )
 }
 
 fn eval_model(trainer: &Trainer) -> Result<(Gr1, gr1_model::weights::LoadedWeights)> {
@@ -219,7 +225,7 @@ pub fn run_demo(cfg: &DemoConfig, out: &Path, ui: &mut dyn Ui) -> Result<DemoRep
     let s = train(
         "pre-training on clips",
         &mut pre,
-        clips,
+        clips.clone(),
         &[],
         &out.join("runs").join("pretrain"),
         ui,
@@ -269,63 +275,56 @@ pub fn run_demo(cfg: &DemoConfig, out: &Path, ui: &mut dyn Ui) -> Result<DemoRep
         stage_seconds.insert(key.to_string(), t.elapsed().as_secs_f64());
         Ok(trainer)
     };
-    let (ft, _) = Trainer::from_tensors(
-        &model_cfg,
-        pre.tensors()?,
-        gr1_train::trainer::fresh_for_finetuning,
-        ft_cfg.clone(),
-        ClipTokenizer::embedded(),
-    )?;
-    drop(pre);
-    let ft = finetune(
-        "fine-tuning on robot data",
-        "finetune",
-        ft,
-        ui,
-        &mut training,
-        &mut stage_seconds,
-    )?;
-    if let Some(b) = val.first() {
-        run::write_grid(&ft, b, out, ft.state.step)?;
-    }
-    let (model, weights) = eval_model(&ft)?;
+    // Predictions of the pre-trained model on clips: what fine-tuning's images show when it
+    // predicts no video itself.
+    let clip_batch = validation_batches(clips.as_ref(), 1, cfg.batch_size)?;
+    let mut pre = Some(pre);
+    let mut models = Vec::new();
     let model_dir = out.join("model");
-    gr1_model::io::save_model_dir(
-        &model_dir,
-        &model_cfg,
-        &weights,
-        Some(&crate::report::model_card(cfg)),
-    )?;
-    drop(ft);
-    let mut models = vec![("gr1".to_string(), Arc::new(model))];
-
-    if cfg.ablation {
-        let fresh = Trainer::fresh(&model_cfg, ft_cfg.clone(), ClipTokenizer::embedded())?;
-        let t1 = finetune(
-            "ablation: no pre-training",
-            "no_pretraining",
-            fresh,
-            ui,
-            &mut training,
-            &mut stage_seconds,
-        )?;
-        models.push(("no_pretraining".into(), Arc::new(eval_model(&t1)?.0)));
-        drop(t1);
-        let no_video = TrainConfig {
-            video_prediction: false,
+    for (name, video, pretrained) in cfg.finetunes() {
+        let run_cfg = TrainConfig {
+            video_prediction: video,
             ..ft_cfg.clone()
         };
-        let fresh = Trainer::fresh(&model_cfg, no_video, ClipTokenizer::embedded())?;
-        let t2 = finetune(
-            "ablation: no video prediction",
-            "no_video_prediction",
-            fresh,
-            ui,
-            &mut training,
-            &mut stage_seconds,
-        )?;
-        models.push(("no_video_prediction".into(), Arc::new(eval_model(&t2)?.0)));
+        let trainer = match pre.take().filter(|_| pretrained) {
+            Some(pre) => {
+                if !video {
+                    if let Some(b) = clip_batch.first() {
+                        run::write_grid(&pre, b, out, pre.state.step)?;
+                    }
+                }
+                Trainer::from_tensors(
+                    &model_cfg,
+                    pre.tensors()?,
+                    gr1_train::trainer::fresh_for_finetuning,
+                    run_cfg,
+                    ClipTokenizer::embedded(),
+                )?
+                .0
+            }
+            None => Trainer::fresh(&model_cfg, run_cfg, ClipTokenizer::embedded())?,
+        };
+        let (label, key) = match name {
+            "gr1" => ("fine-tuning on robot data", "finetune"),
+            "no_pretraining" => ("ablation: no pre-training", "no_pretraining"),
+            _ => ("ablation: no video prediction", "no_video_prediction"),
+        };
+        let trainer = finetune(label, key, trainer, ui, &mut training, &mut stage_seconds)?;
+        let (model, weights) = eval_model(&trainer)?;
+        if name == "gr1" {
+            if let (true, Some(b)) = (video, val.first()) {
+                run::write_grid(&trainer, b, out, trainer.state.step)?;
+            }
+            gr1_model::io::save_model_dir(
+                &model_dir,
+                &model_cfg,
+                &weights,
+                Some(&crate::report::model_card(cfg)),
+            )?;
+        }
+        models.push((name.to_string(), Arc::new(model)));
     }
+    drop(pre);
 
     // Closed-loop evaluation on the same chains for every policy.
     let t = Instant::now();

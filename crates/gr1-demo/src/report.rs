@@ -8,6 +8,7 @@ use gr1_data::sheet::contact_sheet;
 use gr1_encoders::preprocess::Image;
 use gr1_sim::chain::Chain;
 use gr1_sim::rollout::ChainResult;
+use gr1_sim::TaskSet;
 
 use crate::config::DemoConfig;
 use crate::error::{io, Result};
@@ -28,10 +29,19 @@ pub fn notes(cfg: &DemoConfig) -> Vec<String> {
             "Training recipe: the data's input statistics are folded into the fresh arm-state and language projections before the first step, and a fresh timestep embedding starts at a spread of 0.3 (gr1_train::standardise; the paper trains far longer and does not); loss weights arm {} / gripper 1 / video 1 (the paper: 1/1/1).",
             cfg.arm_loss_weight
         ),
+        if cfg.finetune_video {
+            "Model: the static camera only (the paper also feeds the gripper camera) and one perceiver latent per image (the paper: 9); fine-tuning predicts the static camera's future frames, as GR-1's does.".to_string()
+        } else {
+            "Model: the static camera only (the paper also feeds the gripper camera) and one perceiver latent per image (the paper: 9); fine-tuning predicts no video (GR-1's does; here a step with it takes 3.4 times as long): video prediction is only the pre-training's, and `no_pretraining` is the only ablation.".to_string()
+        },
         format!(
             "Evaluation: CALVIN's long-horizon protocol on {} chains of 5 tasks, {} steps per subtask, {:?} instructions, through gr1 serve's WebSocket server (openpi wire format).",
             cfg.chains, cfg.max_steps, cfg.phrasing
         ),
+        match cfg.tasks {
+            TaskSet::All => format!("Tasks: all {} of the world's CALVIN tasks, block tasks included, in the data and the chains.", TaskSet::All.tasks().len()),
+            TaskSet::Articulated => format!("Tasks: the {} tasks of the desk's articulated parts (sliding door, drawer, LED button, lightbulb switch) in the data and the chains, no block tasks (`--tasks all` for all {}): a policy given the true state and trained on this much data completes few block tasks (docs/DEMO.md).", TaskSet::Articulated.tasks().len(), TaskSet::All.tasks().len()),
+        },
     ]
 }
 
@@ -154,9 +164,14 @@ pub fn write_markdown(out: &Path, r: &DemoReport) -> Result<()> {
     for n in &r.notes {
         let _ = writeln!(md, "- {n}");
     }
+    let images = if r.config.finetune_video {
+        "fine-tuned model, robot validation data"
+    } else {
+        "pre-trained model, pre-training clips: this fine-tuning predicts no video"
+    };
     let _ = writeln!(
         md,
-        "\nRollout strips: `rollouts/`. Predicted vs. true future frames (fine-tuned model, validation data; \
+        "\nRollout strips: `rollouts/`. Predicted vs. true future frames ({images}; \
          predictions de-normalised with the true patch's mean and std, as MAE shows them): `images/`. \
          Checkpoint: `model/` (`gr1 serve --model {}`).",
         r.model_dir.display()

@@ -15,6 +15,8 @@ fn tiny() -> DemoConfig {
         batch_size: 4,
         chains: 3,
         max_steps: 8,
+        // The default run's fine-tuning, with video prediction (--quick's has none).
+        finetune_video: true,
         ..DemoConfig::quick()
     }
 }
@@ -62,7 +64,7 @@ fn the_same_seed_gives_the_same_data_losses_and_evaluation() {
     ] {
         assert!(a.path().join(f).exists(), "{f} missing");
     }
-    assert!(std::fs::read_dir(a.path().join("images")).unwrap().count() >= 2);
+    assert!(a.path().join("images/step_00000003_static.png").exists());
     gr1_model::io::load_model_dir(&a.path().join("model"), &candle_core::Device::Cpu).unwrap();
     assert_eq!(ra.data.train_frames, rb.data.train_frames);
     for k in ["pretrain", "finetune"] {
@@ -73,7 +75,17 @@ fn the_same_seed_gives_the_same_data_losses_and_evaluation() {
     assert_eq!(file_digest(&split(a.path())), file_digest(&split(b.path())));
     // A different seed gives different data.
     let c = tempfile::tempdir().unwrap();
-    let rc = run_demo(&DemoConfig { seed: 1, ..tiny() }, c.path(), &mut Quiet).unwrap();
+    let with_ablation = DemoConfig {
+        seed: 1,
+        ablation: true,
+        ..tiny()
+    };
+    let rc = run_demo(&with_ablation, c.path(), &mut Quiet).unwrap();
+    let names: Vec<&str> = rc.policies.keys().map(String::as_str).collect();
+    assert_eq!(
+        names,
+        ["gr1", "no_pretraining", "no_video_prediction", "zero"]
+    );
     assert_ne!(file_digest(&split(a.path())), file_digest(&split(c.path())));
     assert_ne!(
         ra.training["finetune"].first_loss,

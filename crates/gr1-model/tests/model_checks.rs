@@ -242,11 +242,9 @@ fn model_configs_in_the_repository_match_the_presets() {
         let cfg = gr1_model::io::read_config(&dir.join(file)).unwrap();
         assert_eq!(cfg, preset, "{file}");
     }
-    // The small world configurations build a model (the demo's and the probe of docs/DEMO.md).
-    for file in ["gr1-demo.json", "gr1-sim-small.json"] {
-        let cfg = gr1_model::io::read_config(&dir.join(file)).unwrap();
-        let (model, _) =
-            gr1_model::build_model(&cfg, &gr1_model::WeightStore::seeded(0), &Device::Cpu).unwrap();
-        assert_eq!(model.config().mae.img_size, 48, "{file}");
-    }
+    // The demo's small world configuration builds a model.
+    let cfg = gr1_model::io::read_config(&dir.join("gr1-demo.json")).unwrap();
+    let (model, _) =
+        gr1_model::build_model(&cfg, &gr1_model::WeightStore::seeded(0), &Device::Cpu).unwrap();
+    assert_eq!(model.config().mae.img_size, 48);
 }

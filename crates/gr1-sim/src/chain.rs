@@ -7,7 +7,7 @@ use serde::{Deserialize, Serialize};
 use crate::expert::{Expert, ExpertConfig};
 use crate::rng::SimRng;
 use crate::scene::Scene;
-use crate::task::Task;
+use crate::task::{Task, TaskSet};
 use crate::world::World;
 
 /// Tasks per chain.
@@ -52,18 +52,25 @@ pub fn run_expert(
     (ok, n)
 }
 
-/// A feasible task for `w` that is not in `used`, or None; tasks that leave a block in the hand
-/// are only drawn when `last` (this world has no placing tasks to follow them).
-pub fn draw_task(w: &World, used: &[Task], last: bool, rng: &mut SimRng) -> Option<Task> {
-    let options: Vec<Task> = Task::all()
+/// A feasible task of `set` for `w` that is not in `used`, or None; tasks that leave a block in
+/// the hand are only drawn when `last` (this world has no placing tasks to follow them).
+pub fn draw_task(
+    w: &World,
+    set: TaskSet,
+    used: &[Task],
+    last: bool,
+    rng: &mut SimRng,
+) -> Option<Task> {
+    let options: Vec<Task> = set
+        .tasks()
         .into_iter()
         .filter(|t| !used.contains(t) && t.feasible(w) && (last || !t.ends_holding()))
         .collect();
     (!options.is_empty()).then(|| options[rng.below(options.len())])
 }
 
-/// Draws chain `index` of a seeded set in `scene`.
-pub fn draw_chain(scene: Scene, seed: u64, index: u64) -> Chain {
+/// Draws chain `index` of a seeded set in `scene`, its tasks from `set`.
+pub fn draw_chain(scene: Scene, set: TaskSet, seed: u64, index: u64) -> Chain {
     let mut attempt = 0u64;
     loop {
         let mut rng = SimRng::derive(seed, index * 1000 + attempt);
@@ -73,7 +80,7 @@ pub fn draw_chain(scene: Scene, seed: u64, index: u64) -> Chain {
         let mut tasks = Vec::new();
         let mut ok = true;
         for k in 0..CHAIN_LEN {
-            let Some(t) = draw_task(&w, &tasks, k == CHAIN_LEN - 1, &mut rng) else {
+            let Some(t) = draw_task(&w, set, &tasks, k == CHAIN_LEN - 1, &mut rng) else {
                 ok = false;
                 break;
             };
@@ -95,7 +102,10 @@ pub fn draw_chain(scene: Scene, seed: u64, index: u64) -> Chain {
     }
 }
 
-/// `n` chains of `scene` from `seed` (the same seed, the same chains).
-pub fn draw_chains(scene: Scene, seed: u64, n: usize) -> Vec<Chain> {
-    (0..n as u64).map(|i| draw_chain(scene, seed, i)).collect()
+/// `n` chains of `scene` from `seed`, their tasks from `set` (the same seed and set, the same
+/// chains).
+pub fn draw_chains(scene: Scene, set: TaskSet, seed: u64, n: usize) -> Vec<Chain> {
+    (0..n as u64)
+        .map(|i| draw_chain(scene, set, seed, i))
+        .collect()
 }

@@ -11,7 +11,7 @@ use crate::lang::narration;
 use crate::render::{render, Embodiment, View};
 use crate::rng::SimRng;
 use crate::scene::Scene;
-use crate::task::Task;
+use crate::task::{Task, TaskSet};
 use crate::world::World;
 
 /// World steps between clip frames.
@@ -36,7 +36,7 @@ pub fn record_video(seed: u64, index: u64, frames_per_clip: usize, size: usize) 
     let mut rng = SimRng::derive(seed ^ 0xe6_04d, index);
     let scene = Scene::ALL[rng.below(4)];
     let mut w = World::random(scene, &mut rng);
-    let Some(task) = draw_task(&w, &[], true, &mut rng) else {
+    let Some(task) = draw_task(&w, TaskSet::All, &[], true, &mut rng) else {
         return Vec::new();
     };
     let mut view = View {

@@ -11,7 +11,7 @@ use crate::lang::{phrasings, Phrasing};
 use crate::render::{render_gripper, render_static};
 use crate::rng::SimRng;
 use crate::scene::Scene;
-use crate::task::Task;
+use crate::task::{Task, TaskSet};
 use crate::world::{World, POS_SCALE, YAW_SCALE};
 
 /// One recorded frame: the observation and the action taken from it.
@@ -64,10 +64,11 @@ pub struct CameraSizes {
     pub gripper_size: usize,
 }
 
-/// Records episode `index` of the seeded set: `tasks` feasible tasks in a row from a random
-/// start in `scene`, annotated with training phrasings.
+/// Records episode `index` of the seeded set: `tasks` feasible tasks of `set` in a row from a
+/// random start in `scene`, annotated with training phrasings.
 pub fn record_episode(
     scene: Scene,
+    set: TaskSet,
     seed: u64,
     index: u64,
     tasks: usize,
@@ -80,7 +81,7 @@ pub fn record_episode(
     let mut segments = Vec::new();
     let mut used = Vec::new();
     for k in 0..tasks {
-        let Some(task) = draw_task(&w, &used, k + 1 == tasks, &mut rng) else {
+        let Some(task) = draw_task(&w, set, &used, k + 1 == tasks, &mut rng) else {
             break;
         };
         used.push(task);

@@ -10,9 +10,9 @@
 //! human-hand clips for video pre-training.
 //!
 //! ```
-//! use gr1_sim::{chain::draw_chain, lang::Phrasing, rollout::*, Scene};
+//! use gr1_sim::{chain::draw_chain, lang::Phrasing, rollout::*, Scene, TaskSet};
 //!
-//! let chain = draw_chain(Scene::D, 7, 0);
+//! let chain = draw_chain(Scene::D, TaskSet::All, 7, 0);
 //! assert_eq!(chain.tasks.len(), 5);
 //! let cfg = EvalConfig { max_steps: 40, static_size: 32, gripper_size: 32, phrasing: Phrasing::Eval };
 //! let result = run_chain(&chain, &mut ZeroPolicy, &cfg, |_, _| {}).unwrap();
@@ -37,5 +37,5 @@ pub mod world;
 
 pub use rng::SimRng;
 pub use scene::Scene;
-pub use task::Task;
+pub use task::{Task, TaskSet};
 pub use world::World;

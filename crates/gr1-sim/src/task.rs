@@ -50,6 +50,53 @@ pub const ROTATE_SUCCESS: f32 = 0.87;
 /// Height of a lifted block.
 pub const LIFT_SUCCESS: f32 = 0.05;
 
+/// Which tasks recorded data and evaluation chains are drawn from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TaskSet {
+    /// Every task of [`Task::all`] (23).
+    #[default]
+    All,
+    /// The 8 tasks of the desk's articulated parts (sliding door, drawer, LED button, lightbulb
+    /// switch), whose places are fixed on a desk; no block tasks.
+    Articulated,
+}
+
+impl TaskSet {
+    /// Does the set hold `task`?
+    pub fn contains(self, task: Task) -> bool {
+        match self {
+            TaskSet::All => true,
+            TaskSet::Articulated => task.block().is_none(),
+        }
+    }
+
+    /// The set's tasks, in [`Task::all`]'s order.
+    pub fn tasks(self) -> Vec<Task> {
+        Task::all()
+            .into_iter()
+            .filter(|t| self.contains(*t))
+            .collect()
+    }
+
+    /// The set of a name (`all`, `articulated`).
+    pub fn from_name(name: &str) -> Option<TaskSet> {
+        match name {
+            "all" => Some(TaskSet::All),
+            "articulated" => Some(TaskSet::Articulated),
+            _ => None,
+        }
+    }
+
+    /// The set's name.
+    pub fn name(self) -> &'static str {
+        match self {
+            TaskSet::All => "all",
+            TaskSet::Articulated => "articulated",
+        }
+    }
+}
+
 impl Task {
     /// Every task, in a fixed order.
     pub fn all() -> Vec<Task> {

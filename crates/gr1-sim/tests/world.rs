@@ -6,7 +6,7 @@ use gr1_sim::expert::ExpertConfig;
 use gr1_sim::render::{render_gripper, render_static};
 use gr1_sim::rollout::{run_chain, EvalConfig, ZeroPolicy};
 use gr1_sim::world::{BlockColor, Held};
-use gr1_sim::{lang, Scene, SimRng, Task, World};
+use gr1_sim::{lang, Scene, SimRng, Task, TaskSet, World};
 
 /// A start state of `scene` where `task` is feasible (seeded search).
 fn feasible_start(task: Task, scene: Scene, seed: u64) -> World {
@@ -176,40 +176,53 @@ fn rendering_is_deterministic_and_shows_state() {
 
 #[test]
 fn chains_are_feasible_distinct_and_seeded() {
-    let a = draw_chains(Scene::D, 5, 12);
-    let b = draw_chains(Scene::D, 5, 12);
-    assert_eq!(a, b, "same seed, same chains");
-    for c in &a {
-        let mut seen = c.tasks.clone();
-        seen.sort();
-        seen.dedup();
-        assert_eq!(seen.len(), 5, "no task repeats: {:?}", c.tasks);
-        assert!(c.tasks[..4].iter().all(|t| !t.ends_holding()));
-        // The noiseless expert completes every chain.
-        let mut w = c.start.clone();
-        for &t in &c.tasks {
-            assert!(t.feasible(&w), "{t} infeasible in chain {:?}", c.tasks);
-            let quiet = ExpertConfig {
-                noise: 0.0,
-                jitter: 0.0,
-                ..ExpertConfig::default()
-            };
-            assert!(run_expert(&mut w, t, quiet, SimRng::new(0), 400, |_, _| {}).0);
+    for set in [TaskSet::All, TaskSet::Articulated] {
+        let a = draw_chains(Scene::D, set, 5, 12);
+        let b = draw_chains(Scene::D, set, 5, 12);
+        assert_eq!(a, b, "same seed, same chains");
+        for c in &a {
+            let mut seen = c.tasks.clone();
+            seen.sort();
+            seen.dedup();
+            assert_eq!(seen.len(), 5, "no task repeats: {:?}", c.tasks);
+            assert!(c.tasks[..4].iter().all(|t| !t.ends_holding()));
+            assert!(c.tasks.iter().all(|t| set.contains(*t)), "{:?}", c.tasks);
+            // The noiseless expert completes every chain.
+            let mut w = c.start.clone();
+            for &t in &c.tasks {
+                assert!(t.feasible(&w), "{t} infeasible in chain {:?}", c.tasks);
+                let quiet = ExpertConfig {
+                    noise: 0.0,
+                    jitter: 0.0,
+                    ..ExpertConfig::default()
+                };
+                assert!(run_expert(&mut w, t, quiet, SimRng::new(0), 400, |_, _| {}).0);
+            }
+        }
+        let cfg = EvalConfig {
+            max_steps: 30,
+            static_size: 24,
+            gripper_size: 24,
+            phrasing: lang::Phrasing::Eval,
+        };
+        for c in a.iter().take(3) {
+            assert_eq!(
+                run_chain(c, &mut ZeroPolicy, &cfg, |_, _| {})
+                    .unwrap()
+                    .completed,
+                0
+            );
         }
     }
-    let cfg = EvalConfig {
-        max_steps: 30,
-        static_size: 24,
-        gripper_size: 24,
-        phrasing: lang::Phrasing::Eval,
-    };
-    for c in a.iter().take(3) {
-        assert_eq!(
-            run_chain(c, &mut ZeroPolicy, &cfg, |_, _| {})
-                .unwrap()
-                .completed,
-            0
-        );
+    // With every task, block tasks are drawn too.
+    let all = draw_chains(Scene::D, TaskSet::All, 5, 12);
+    assert!(all
+        .iter()
+        .flat_map(|c| &c.tasks)
+        .any(|t| t.block().is_some()));
+    assert_eq!(TaskSet::Articulated.tasks().len(), 8);
+    for set in [TaskSet::All, TaskSet::Articulated] {
+        assert_eq!(TaskSet::from_name(set.name()), Some(set));
     }
 }
 
@@ -226,6 +239,24 @@ fn phrasings_differ_between_sets() {
                 );
             }
         }
+    }
+    // The unseen-language set's words never occur in a training phrasing or a narration.
+    let words = |s: &str| s.split_whitespace().map(str::to_owned).collect::<Vec<_>>();
+    let mut seen: Vec<String> = Vec::new();
+    for t in Task::all() {
+        for p in lang::phrasings(t, lang::Phrasing::Train) {
+            seen.extend(words(&p));
+        }
+        seen.extend(words(&lang::narration(t, 0)));
+        seen.extend(words(&lang::narration(t, 1)));
+    }
+    for t in Task::all() {
+        let unseen = lang::instruction(t, lang::Phrasing::Unseen);
+        let new: Vec<_> = words(&unseen)
+            .into_iter()
+            .filter(|w| !seen.contains(w) && w != "the")
+            .collect();
+        assert!(new.len() >= 2, "{t}: `{unseen}` has only {new:?} unseen");
     }
     assert!(Task::all().len() >= 16);
     for t in Task::all() {

@@ -7,7 +7,7 @@ use std::time::Instant;
 use anyhow::{Context, Result};
 use gr1_demo::config::DemoConfig;
 use gr1_sim::lang::Phrasing;
-use gr1_sim::Scene;
+use gr1_sim::{Scene, TaskSet};
 
 #[derive(Debug, clap::Args)]
 pub struct Args {
@@ -38,12 +38,20 @@ pub struct Args {
     /// Fine-tuning steps.
     #[arg(long)]
     finetune_steps: Option<u64>,
+    /// Whether fine-tuning also predicts video, as GR-1 does (`true` by default, `false` with
+    /// --quick, where a step costs 3.4 times as much).
+    #[arg(long)]
+    finetune_video: Option<bool>,
     /// Pre-training steps.
     #[arg(long)]
     pretrain_steps: Option<u64>,
     /// Training episodes to generate.
     #[arg(long)]
     episodes: Option<usize>,
+    /// Tasks of the data and the chains: `all` (23, the default run's) or `articulated` (the 8
+    /// of the door, drawer, button and switch, --quick's).
+    #[arg(long)]
+    tasks: Option<String>,
     /// Only evaluate this model folder (e.g. an earlier demo's `model/`) in the world.
     #[arg(long)]
     evaluate: Option<PathBuf>,
@@ -160,11 +168,18 @@ pub fn run(args: Args) -> Result<ExitCode> {
     if let Some(v) = args.finetune_steps {
         cfg.finetune_steps = v
     }
+    if let Some(v) = args.finetune_video {
+        cfg.finetune_video = v
+    }
     if let Some(v) = args.pretrain_steps {
         cfg.pretrain_steps = v
     }
     if let Some(v) = args.episodes {
         cfg.episodes = v
+    }
+    if let Some(t) = &args.tasks {
+        cfg.tasks = TaskSet::from_name(t)
+            .with_context(|| format!("--tasks {t}: expected `all` or `articulated`"))?;
     }
     let mut ui = Bars {
         bar: None,
