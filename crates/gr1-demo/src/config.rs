@@ -1,7 +1,7 @@
 //! The demo's settings: how much data, which tasks, how many steps, how many chains. `quick()`
 //! is sized to finish within 5 minutes on a 2-core machine (0.05 s per fine-tuning step of 16
 //! samples from the feature cache without video prediction, 0.3 s per pre-training step),
-//! `full()` within 30 (0.17 s per fine-tuning step with video prediction).
+//! `full()` within 30 (909 s measured; 0.19 s per fine-tuning step with video prediction).
 
 use gr1_sim::lang::Phrasing;
 use gr1_sim::{Scene, TaskSet};
@@ -92,8 +92,8 @@ impl DemoConfig {
         }
     }
 
-    /// The default run: about 15 minutes on a 2-core machine (from the per-step times): 4
-    /// times the data, 4,000 fine-tuning steps with video prediction, as GR-1 fine-tunes.
+    /// The default run: about 15 minutes on a 2-core machine (909 s measured): 4 times the
+    /// data, 4,000 fine-tuning steps with video prediction, as GR-1 fine-tunes.
     pub fn full() -> Self {
         Self {
             episodes: 240,
@@ -123,12 +123,12 @@ impl DemoConfig {
     }
 
     /// About how long the demo takes on a 2-core machine, in seconds, from the per-step times
-    /// measured there (pre-training 0.30 s; fine-tuning from the feature cache 0.17 s with video
-    /// prediction, 0.05 s without; 0.15 s per evaluated chain and policy; data and caching
+    /// measured there (pre-training 0.30 s; fine-tuning from the feature cache 0.19 s with video
+    /// prediction, 0.05 s without; 0.12 s per evaluated chain and policy; data and caching
     /// about 5 s plus 0.03 s an episode).
     pub fn estimated_seconds(&self) -> f64 {
         let runs = self.finetunes();
-        let step = |video: bool| if video { 0.17 } else { 0.05 };
+        let step = |video: bool| if video { 0.19 } else { 0.05 };
         let finetune: f64 = runs
             .iter()
             .map(|r| step(r.1) * self.finetune_steps as f64)
@@ -136,11 +136,41 @@ impl DemoConfig {
         5.0 + 0.03 * (self.episodes + self.val_episodes) as f64
             + 0.30 * self.pretrain_steps as f64
             + finetune
-            + (runs.len() + 1) as f64 * 0.15 * self.chains as f64
+            + (runs.len() + 1) as f64 * 0.12 * self.chains as f64
     }
 
     /// The demo's model configuration.
     pub fn model() -> gr1_model::Gr1Config {
         serde_json::from_str(MODEL_JSON).expect("models/gr1-demo.json is a gr1 config")
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn runs_fit_their_budgets_and_ablations_do_not_repeat_a_run() {
+        // The issue's budgets on a 2-core machine: --quick 5 minutes, the default 30.
+        assert!(DemoConfig::quick().estimated_seconds() < 300.0);
+        assert!(DemoConfig::full().estimated_seconds() < 1800.0);
+        let names = |c: DemoConfig| -> Vec<&'static str> {
+            c.finetunes().into_iter().map(|r| r.0).collect()
+        };
+        let ablation = |c: DemoConfig| DemoConfig {
+            ablation: true,
+            ..c
+        };
+        assert_eq!(names(DemoConfig::full()), ["gr1"]);
+        assert_eq!(
+            names(ablation(DemoConfig::full())),
+            ["gr1", "no_pretraining", "no_video_prediction"]
+        );
+        // Without video prediction in fine-tuning, "no video prediction" would be "no
+        // pre-training" again.
+        assert_eq!(
+            names(ablation(DemoConfig::quick())),
+            ["gr1", "no_pretraining"]
+        );
     }
 }

@@ -204,7 +204,7 @@ pub fn run(args: Args) -> Result<ExitCode> {
          about {:.0} minutes (each bar shows its own estimate)",
         if args.quick { " --quick" } else { "" },
         cfg.chains,
-        (cfg.estimated_seconds() / 60.0).ceil(),
+        (cfg.estimated_seconds() / 60.0).round().max(1.0),
     );
     let report = gr1_demo::pipeline::run_demo(&cfg, &args.out, &mut ui)
         .with_context(|| format!("gr1 demo into {}", args.out.display()))?;
