@@ -49,10 +49,10 @@ pub fn notes(cfg: &DemoConfig) -> Vec<String> {
 pub fn model_card(cfg: &DemoConfig) -> String {
     format!(
         "# gr1-demo checkpoint\n\nGR-1 (`models/gr1-demo.json`) trained by `gr1 demo` in the gr1-sim tabletop world \
-         (seed {}, {} pre-training and {} fine-tuning steps). Image encoder trained from scratch on the world's clips, text encoder a frozen bag of words: not for real robots.\n\n\
-         Serve it with `gr1 serve --model <this folder>`; observations are 48x48 RGB from the static and gripper cameras \
-         and CALVIN's 15-value `robot_obs`.\n",
-        cfg.seed, cfg.pretrain_steps, cfg.finetune_steps
+         (seed {}, {} pre-training and {} fine-tuning steps, tasks: {}). Image encoder trained from scratch on the world's clips, text encoder a frozen bag of words: not for real robots.\n\n\
+         Serve it with `gr1 serve --model <this folder>`; observations are 48x48 RGB from the static camera \
+         (this model does not read the gripper camera) and CALVIN's 15-value `robot_obs`.\n",
+        cfg.seed, cfg.pretrain_steps, cfg.finetune_steps, cfg.tasks.name()
     )
 }
 
