@@ -98,7 +98,6 @@ fn train_config(cfg: &DemoConfig, stage: Stage, steps: u64, items: usize) -> Tra
             arm: cfg.arm_loss_weight,
             ..Default::default()
         },
-        video_prediction: stage == Stage::Pretrain || cfg.finetune_video,
         checkpoint_every: u64::MAX,
         keep_checkpoints: 1,
         val_every: 100,
@@ -275,9 +274,6 @@ pub fn run_demo(cfg: &DemoConfig, out: &Path, ui: &mut dyn Ui) -> Result<DemoRep
         stage_seconds.insert(key.to_string(), t.elapsed().as_secs_f64());
         Ok(trainer)
     };
-    // Predictions of the pre-trained model on clips: what fine-tuning's images show when it
-    // predicts no video itself.
-    let clip_batch = validation_batches(clips.as_ref(), 1, cfg.batch_size)?;
     let mut pre = Some(pre);
     let mut models = Vec::new();
     let model_dir = out.join("model");
@@ -289,6 +285,9 @@ pub fn run_demo(cfg: &DemoConfig, out: &Path, ui: &mut dyn Ui) -> Result<DemoRep
         let trainer = match pre.take().filter(|_| pretrained) {
             Some(pre) => {
                 if !video {
+                    // The pre-trained model's predictions on clips: what images/ shows when
+                    // fine-tuning predicts no video itself.
+                    let clip_batch = validation_batches(clips.as_ref(), 1, cfg.batch_size)?;
                     if let Some(b) = clip_batch.first() {
                         run::write_grid(&pre, b, out, pre.state.step)?;
                     }
