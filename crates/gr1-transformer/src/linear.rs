@@ -173,4 +173,98 @@ mod tests {
         assert!((y00 - (0.05 * -0.1 + 0.1 * 0.3 + 0.5)).abs() < 1e-6);
         Ok(())
     }
+
+    fn sample(shape: &[usize], seed: usize) -> Tensor {
+        let n: usize = shape.iter().product();
+        let v: Vec<f32> = (0..n)
+            .map(|i| (((i + seed * 7919) * 2654435761 % 1000) as f32 / 500.0 - 1.0) * 0.7)
+            .collect();
+        Tensor::from_vec(v, shape, &Device::Cpu).unwrap()
+    }
+
+    /// Output and gradients of `sum(layer(x) * r)` for a fixed weighting `r`.
+    fn run(
+        x: &Tensor,
+        w: &Tensor,
+        b: Option<&Tensor>,
+        transposed: bool,
+    ) -> Result<(Tensor, candle_core::backprop::GradStore)> {
+        let y = match transposed {
+            true => Linear::from_tensors(w.clone(), b.cloned()).forward(x)?,
+            false => {
+                let b = b.expect("Conv1D has a bias").clone();
+                let conv = Conv1D {
+                    weight: w.clone(),
+                    bias: b,
+                    bf16: Bf16Weight::default(),
+                };
+                conv.forward(x)?
+            }
+        };
+        let r = sample(y.dims(), 13);
+        let grads = y.mul(&r)?.sum_all()?.backward()?;
+        Ok((y, grads))
+    }
+
+    fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
+        (a - b)
+            .and_then(|d| d.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>())
+            .unwrap()
+    }
+
+    #[test]
+    fn trainable_linear_matches_the_composition_and_its_gradients() -> Result<()> {
+        use crate::kernels::{set_kernel_set, KernelSet};
+        use candle_core::Var;
+        // (leading dims of x, in, out), including one row and sizes that are not multiples of 16.
+        for (lead, in_dim, out_dim) in [(vec![1], 1, 1), (vec![2, 7], 5, 3), (vec![3, 33], 40, 17)]
+        {
+            for (transposed, with_bias) in [(true, true), (true, false), (false, true)] {
+                let mut xs = lead.clone();
+                xs.push(in_dim);
+                let x = Var::from_tensor(&sample(&xs, 1))?;
+                let w_shape = if transposed {
+                    [out_dim, in_dim]
+                } else {
+                    [in_dim, out_dim]
+                };
+                let w = Var::from_tensor(&sample(&w_shape, 2))?;
+                let b = Var::from_tensor(&sample(&[out_dim], 3))?;
+                let b = with_bias.then_some(b.as_tensor());
+                set_kernel_set(KernelSet::Fast);
+                let (y, g) = run(x.as_tensor(), w.as_tensor(), b, transposed)?;
+                set_kernel_set(KernelSet::Candle);
+                let (y_ref, g_ref) = run(x.as_tensor(), w.as_tensor(), b, transposed)?;
+                set_kernel_set(KernelSet::Fast);
+                let what = format!("{lead:?} {in_dim}->{out_dim} transposed {transposed}");
+                assert!(max_abs_diff(&y, &y_ref) < 1e-5, "{what}: output");
+                let mut params = vec![x.as_tensor(), w.as_tensor()];
+                params.extend(b);
+                for (i, p) in params.into_iter().enumerate() {
+                    let (got, want) =
+                        (g.get(p).expect("gradient"), g_ref.get(p).expect("gradient"));
+                    assert_eq!(got.dims(), p.dims(), "{what}: gradient {i} shape");
+                    let d = max_abs_diff(got, want);
+                    assert!(d < 1e-5, "{what}: gradient {i} differs by {d}");
+                }
+            }
+        }
+        Ok(())
+    }
+
+    #[test]
+    fn trainable_linear_gives_no_gradient_to_a_constant_input() -> Result<()> {
+        use candle_core::Var;
+        crate::kernels::set_kernel_set(crate::kernels::KernelSet::Fast);
+        let x = sample(&[4, 6], 1);
+        let w = Var::from_tensor(&sample(&[3, 6], 2))?;
+        let (_, g) = run(&x, w.as_tensor(), None, true)?;
+        assert!(g.get(&x).is_none(), "a frozen input got a gradient");
+        // dW = sum over rows of r^T x, checked against a hand-made product.
+        let y = Linear::from_tensors(w.as_tensor().clone(), None).forward(&x)?;
+        let r = sample(y.dims(), 13);
+        let want = r.t()?.matmul(&x)?;
+        assert!(max_abs_diff(g.get(w.as_tensor()).unwrap(), &want) < 1e-5);
+        Ok(())
+    }
 }

@@ -4,7 +4,7 @@
 //! bias that candle's `matmul` + `broadcast_add` make. The GEMM is Intel MKL's `cblas_sgemm`
 //! with the `mkl` feature, otherwise the `gemm` crate (candle's own).
 
-use candle_core::{Result, Tensor};
+use candle_core::{CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
 
 #[cfg(feature = "mkl")]
 mod ffi {
@@ -28,47 +28,82 @@ mod ffi {
     }
 }
 
-/// `c (m x n) += a (m x k) * op(b)`, row-major; `b` is `(n x k)` when `b_transposed`, else
-/// `(k x n)`.
-fn sgemm_acc(
-    a: &[f32],
-    b: &[f32],
-    c: &mut [f32],
+/// A row-major matrix operand of a product: `(rows x cols)` as stored, used as is or
+/// transposed.
+#[derive(Clone, Copy)]
+struct Operand<'a> {
+    data: &'a [f32],
+    transposed: bool,
+}
+
+impl<'a> Operand<'a> {
+    fn plain(data: &'a [f32]) -> Self {
+        Self {
+            data,
+            transposed: false,
+        }
+    }
+
+    fn t(data: &'a [f32]) -> Self {
+        Self {
+            data,
+            transposed: true,
+        }
+    }
+}
+
+/// `c (m x n) = [c +] op(a) (m x k) * op(b) (k x n)`, row-major; an operand stored transposed
+/// is `(k x m)` or `(n x k)`. With `accumulate` false, `c` is only written, never read.
+///
+/// # Safety
+/// `c` must point to `m * n` writable f32, initialised when `accumulate`.
+unsafe fn sgemm(
+    a: Operand<'_>,
+    b: Operand<'_>,
+    c: *mut f32,
     m: usize,
     n: usize,
     k: usize,
-    b_transposed: bool,
+    accumulate: bool,
 ) {
     assert!(
-        a.len() >= m * k && b.len() >= n * k && c.len() >= m * n,
+        a.data.len() >= m * k && b.data.len() >= n * k,
         "sgemm: buffer sizes"
     );
     #[cfg(feature = "mkl")]
     {
-        let (transb, ldb) = if b_transposed { (112, k) } else { (111, n) };
-        // SAFETY: sizes checked above.
+        let (transa, lda) = if a.transposed { (112, m) } else { (111, k) };
+        let (transb, ldb) = if b.transposed { (112, k) } else { (111, n) };
+        // SAFETY: operand sizes checked above, c's by the caller. With beta = 0, MKL does not
+        // read c.
         unsafe {
             ffi::cblas_sgemm(
                 101,
-                111,
+                transa,
                 transb,
                 m as i32,
                 n as i32,
                 k as i32,
                 1.0,
-                a.as_ptr(),
-                k as i32,
-                b.as_ptr(),
+                a.data.as_ptr(),
+                lda as i32,
+                b.data.as_ptr(),
                 ldb as i32,
-                1.0,
-                c.as_mut_ptr(),
+                if accumulate { 1.0 } else { 0.0 },
+                c,
                 n as i32,
             );
         }
     }
     #[cfg(not(feature = "mkl"))]
     {
-        let (rhs_cs, rhs_rs) = if b_transposed {
+        // (column stride, row stride) of each operand as an (m x k) / (k x n) matrix.
+        let (lhs_cs, lhs_rs) = if a.transposed {
+            (m as isize, 1)
+        } else {
+            (1, k as isize)
+        };
+        let (rhs_cs, rhs_rs) = if b.transposed {
             (k as isize, 1)
         } else {
             (1, n as isize)
@@ -79,20 +114,21 @@ fn sgemm_acc(
         } else {
             gemm::Parallelism::None
         };
-        // SAFETY: sizes checked above; strides describe row-major buffers.
+        // SAFETY: operand sizes checked above, c's by the caller; strides describe row-major
+        // buffers. With read_dst false, gemm does not read c.
         unsafe {
             gemm::gemm(
                 m,
                 n,
                 k,
-                c.as_mut_ptr(),
+                c,
                 1,
                 n as isize,
-                true,
-                a.as_ptr(),
-                1,
-                k as isize,
-                b.as_ptr(),
+                accumulate,
+                a.data.as_ptr(),
+                lhs_cs,
+                lhs_rs,
+                b.data.as_ptr(),
                 rhs_cs,
                 rhs_rs,
                 1.0,
@@ -104,6 +140,18 @@ fn sgemm_acc(
             );
         }
     }
+}
+
+/// `op(a) * op(b)` into a fresh `(m x n)` vector, without zero-filling it first.
+fn product(a: Operand<'_>, b: Operand<'_>, m: usize, n: usize, k: usize) -> Vec<f32> {
+    if k == 0 {
+        return vec![0.0; m * n];
+    }
+    super::filled(m * n, |c| {
+        // SAFETY: c holds m * n elements; sgemm with accumulate = false writes every one of
+        // them and reads none.
+        unsafe { sgemm(a, b, c.as_mut_ptr() as *mut f32, m, n, k, false) }
+    })
 }
 
 fn f32_data(t: &Tensor) -> Option<(candle_core::StorageRef<'_>, usize, usize)> {
@@ -122,11 +170,67 @@ fn slice<'a>(s: &'a candle_core::StorageRef<'_>, start: usize, end: usize) -> &'
     }
 }
 
+/// `rows` copies of `bias`, the initial value of a linear layer's output.
+fn bias_rows(bias: &[f32], rows: usize) -> Vec<f32> {
+    super::filled(rows * bias.len(), |y| {
+        if bias.is_empty() {
+            return;
+        }
+        for row in y.chunks_exact_mut(bias.len()) {
+            for (o, &b) in row.iter_mut().zip(bias) {
+                o.write(b);
+            }
+        }
+    })
+}
+
+/// `bias + x * op(W)` on row-major slices: `x` `(rows x in)`, `w` `(out x in)` when
+/// `transposed`, else `(in x out)`; returns `(rows x out)`.
+fn linear_f32(
+    x: &[f32],
+    w: &[f32],
+    bias: Option<&[f32]>,
+    rows: usize,
+    in_dim: usize,
+    out_dim: usize,
+    transposed: bool,
+) -> Vec<f32> {
+    let w = Operand {
+        data: w,
+        transposed,
+    };
+    match bias {
+        Some(bias) => {
+            let mut y = bias_rows(bias, rows);
+            if in_dim > 0 {
+                // SAFETY: y holds rows * out_dim initialised elements.
+                unsafe {
+                    sgemm(
+                        Operand::plain(x),
+                        w,
+                        y.as_mut_ptr(),
+                        rows,
+                        out_dim,
+                        in_dim,
+                        true,
+                    )
+                };
+            }
+            y
+        }
+        None => product(Operand::plain(x), w, rows, out_dim, in_dim),
+    }
+}
+
 /// `bias + x * W^T` (`weight` `(out, in)`, `transposed`) or `bias + x * W` (`weight`
-/// `(in, out)`), over the last dimension of `x`. None when not an f32 CPU inference case.
+/// `(in, out)`), over the last dimension of `x`. None when not an f32 CPU case.
 ///
-/// With the bf16 precision selected ([`super::bf16`]), the product runs as bf16 x bf16 -> f32
-/// on AMX; `bf16_weight` caches the rounded weight between calls.
+/// Where `x`, `weight` or `bias` track gradients, the layer is one autograd node ([`LinearOp`])
+/// that keeps only its inputs; candle's `matmul` + `broadcast_add` composition also keeps the
+/// product before the bias, and its backward pass makes several passes of the output's size.
+///
+/// With the bf16 precision selected ([`super::bf16`]), the inference product runs as bf16 x
+/// bf16 -> f32 on AMX; `bf16_weight` caches the rounded weight between calls.
 #[cfg_attr(not(feature = "mkl"), allow(unused_variables))]
 pub fn linear(
     x: &Tensor,
@@ -135,39 +239,34 @@ pub fn linear(
     transposed: bool,
     bf16_weight: &std::sync::OnceLock<Vec<u16>>,
 ) -> Option<Result<Tensor>> {
-    if !super::fast_ok(&[x, weight]) || bias.is_some_and(|b| !super::fast_ok(&[b])) {
+    let mut inputs = vec![x, weight];
+    inputs.extend(bias);
+    if !super::fast_f32_cpu(&inputs) {
         return None;
+    }
+    let (wd0, wd1) = weight.dims2().ok()?;
+    let (out_dim, in_dim) = if transposed { (wd0, wd1) } else { (wd1, wd0) };
+    if x.dims().last() != Some(&in_dim) || bias.is_some_and(|b| b.dims() != [out_dim]) {
+        return None;
+    }
+    if inputs.iter().any(|t| t.track_op()) {
+        return Some(LinearOp { transposed }.apply(x, weight, bias));
     }
     let x = match x.contiguous() {
         Ok(x) => x,
         Err(e) => return Some(Err(e)),
     };
-    let (wd0, wd1) = weight.dims2().ok()?;
-    let (out_dim, in_dim) = if transposed { (wd0, wd1) } else { (wd1, wd0) };
-    if x.dims().last() != Some(&in_dim) {
-        return None;
-    }
     let rows = x.elem_count() / in_dim.max(1);
     let (xs, xa, xb) = f32_data(&x)?;
     let (ws, wa, wb) = f32_data(weight)?;
-    let mut y = match bias {
-        Some(b) => {
-            let (bs, ba, bb) = f32_data(b)?;
-            let bias = slice(&bs, ba, bb);
-            if bias.len() != out_dim {
-                return None;
-            }
-            super::filled(rows * out_dim, |y| {
-                for row in y.chunks_exact_mut(out_dim) {
-                    for (o, &b) in row.iter_mut().zip(bias) {
-                        o.write(b);
-                    }
-                }
-            })
-        }
-        None => vec![0f32; rows * out_dim],
+    let bias_data = match bias {
+        Some(b) => Some(f32_data(b)?),
+        None => None,
     };
+    let bias = bias_data.as_ref().map(|(bs, ba, bb)| slice(bs, *ba, *bb));
     let (xd, wd) = (slice(&xs, xa, xb), slice(&ws, wa, wb));
+    let mut shape = x.dims().to_vec();
+    *shape.last_mut().expect("rank >= 1") = out_dim;
     #[cfg(feature = "mkl")]
     if super::bf16::precision() == super::bf16::Precision::Bf16 {
         use rayon::prelude::*;
@@ -180,13 +279,195 @@ pub fn linear(
                     .zip(i)
                     .for_each(|(o, &v)| *o = super::bf16::to_bf16(v))
             });
+        let mut y = match bias {
+            Some(b) => bias_rows(b, rows),
+            None => vec![0f32; rows * out_dim],
+        };
         super::bf16::gemm_bf16_acc(&x16, w16, &mut y, rows, out_dim, in_dim, transposed);
-        let mut shape = x.dims().to_vec();
-        *shape.last_mut().expect("rank >= 1") = out_dim;
         return Some(Tensor::from_vec(y, shape, x.device()));
     }
-    sgemm_acc(xd, wd, &mut y, rows, out_dim, in_dim, transposed);
-    let mut shape = x.dims().to_vec();
-    *shape.last_mut().expect("rank >= 1") = out_dim;
+    let y = linear_f32(xd, wd, bias, rows, in_dim, out_dim, transposed);
     Some(Tensor::from_vec(y, shape, x.device()))
+}
+
+/// Column sums of a row-major `(rows x cols)` matrix, in a fixed order (partial sums over
+/// blocks of rows, added in block order), so that runs and resumes agree bit for bit.
+fn column_sums(g: &[f32], cols: usize) -> Vec<f32> {
+    use rayon::prelude::*;
+    const BLOCK_ROWS: usize = 256;
+    let mut out = vec![0f32; cols];
+    if cols == 0 || g.is_empty() {
+        return out;
+    }
+    let partial: Vec<Vec<f32>> = g
+        .par_chunks(BLOCK_ROWS * cols)
+        .map(|block| {
+            let mut s = vec![0f32; cols];
+            for row in block.chunks_exact(cols) {
+                s.iter_mut().zip(row).for_each(|(a, &v)| *a += v);
+            }
+            s
+        })
+        .collect();
+    for p in partial {
+        out.iter_mut().zip(p).for_each(|(a, v)| *a += v);
+    }
+    out
+}
+
+/// A linear layer as one autograd node, for training: `y = bias + x * op(W)` forward with the
+/// bias-initialised GEMM, and a backward pass of two GEMMs and a column sum, `dX = G op(W)^T`,
+/// `dW = G^T X` (`X^T G` in the `(in, out)` orientation), `dB = Σ_rows G`, each computed only
+/// for an input that tracks gradients. It keeps `x`, `W` and the bias, nothing else.
+struct LinearOp {
+    /// `W` is `(out, in)` (`torch.nn.Linear`), else `(in, out)` (GPT-2's `Conv1D`).
+    transposed: bool,
+}
+
+impl LinearOp {
+    fn apply(self, x: &Tensor, weight: &Tensor, bias: Option<&Tensor>) -> Result<Tensor> {
+        let (x, w) = (x.contiguous()?, weight.contiguous()?);
+        match bias {
+            Some(b) => x.apply_op3_arc(&w, &b.contiguous()?, std::sync::Arc::new(Box::new(self))),
+            None => x.apply_op2_arc(&w, std::sync::Arc::new(Box::new(self))),
+        }
+    }
+
+    /// `(out, in)` of the weight.
+    fn dims(&self, w: &Layout) -> Result<(usize, usize)> {
+        let (d0, d1) = w.shape().dims2()?;
+        Ok(if self.transposed { (d0, d1) } else { (d1, d0) })
+    }
+
+    fn forward(
+        &self,
+        x: (&CpuStorage, &Layout),
+        w: (&CpuStorage, &Layout),
+        b: Option<(&CpuStorage, &Layout)>,
+    ) -> Result<(CpuStorage, Shape)> {
+        let xd = super::contiguous_f32(x.0, x.1, "linear input")?;
+        let wd = super::contiguous_f32(w.0, w.1, "linear weight")?;
+        let bd = match b {
+            Some((s, l)) => Some(super::contiguous_f32(s, l, "linear bias")?),
+            None => None,
+        };
+        let (out_dim, in_dim) = self.dims(w.1)?;
+        if x.1.dims().last() != Some(&in_dim) || bd.is_some_and(|b| b.len() != out_dim) {
+            candle_core::bail!(
+                "linear: input {:?}, weight {:?}, bias {:?}",
+                x.1.dims(),
+                w.1.dims(),
+                bd.map(|b| b.len())
+            )
+        }
+        let rows = xd.len() / in_dim.max(1);
+        let y = linear_f32(xd, wd, bd, rows, in_dim, out_dim, self.transposed);
+        let mut shape = x.1.dims().to_vec();
+        *shape.last_mut().expect("rank >= 1") = out_dim;
+        Ok((CpuStorage::F32(y), shape.into()))
+    }
+
+    fn backward(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        b: Option<&Tensor>,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let g = grad.detach().contiguous()?;
+        let (out_dim, in_dim) = self.dims(w.layout())?;
+        let rows = x.elem_count() / in_dim.max(1);
+        let dev = x.device();
+        let (xs, xa, xb) =
+            f32_data(x).ok_or_else(|| candle_core::Error::Msg("linear: x".into()))?;
+        let (ws, wa, wb) =
+            f32_data(w).ok_or_else(|| candle_core::Error::Msg("linear: W".into()))?;
+        let (gs, ga, gb) =
+            f32_data(&g).ok_or_else(|| candle_core::Error::Msg("linear: G".into()))?;
+        let (xd, wd, gd) = (slice(&xs, xa, xb), slice(&ws, wa, wb), slice(&gs, ga, gb));
+        let dx = if x.track_op() {
+            // (rows x out) * (out x in): W as stored when (out, in), transposed when (in, out).
+            let w_out_in = Operand {
+                data: wd,
+                transposed: !self.transposed,
+            };
+            let dx = product(Operand::plain(gd), w_out_in, rows, in_dim, out_dim);
+            Some(Tensor::from_vec(dx, x.shape(), dev)?)
+        } else {
+            None
+        };
+        let dw = if w.track_op() {
+            let dw = if self.transposed {
+                product(Operand::t(gd), Operand::plain(xd), out_dim, in_dim, rows)
+            } else {
+                product(Operand::t(xd), Operand::plain(gd), in_dim, out_dim, rows)
+            };
+            Some(Tensor::from_vec(dw, w.shape(), dev)?)
+        } else {
+            None
+        };
+        let db = match b {
+            Some(b) if b.track_op() => {
+                Some(Tensor::from_vec(column_sums(gd, out_dim), out_dim, dev)?)
+            }
+            _ => None,
+        };
+        Ok((dx, dw, db))
+    }
+}
+
+impl CustomOp2 for LinearOp {
+    fn name(&self) -> &'static str {
+        "gr1-linear"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        self.forward((s1, l1), (s2, l2), None)
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let (dx, dw, _) = self.backward(x, w, None, grad)?;
+        Ok((dx, dw))
+    }
+}
+
+impl CustomOp3 for LinearOp {
+    fn name(&self) -> &'static str {
+        "gr1-linear"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        self.forward((s1, l1), (s2, l2), Some((s3, l3)))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        b: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        self.backward(x, w, Some(b), grad)
+    }
 }

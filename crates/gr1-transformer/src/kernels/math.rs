@@ -75,9 +75,10 @@ fn exp_lane(x: f32) -> f32 {
     }
 }
 
+/// `(Phi(x), exp(-x^2 / 2))`, with `Phi(x) = 0.5 erfc(-x / sqrt 2)` from Abramowitz & Stegun
+/// 7.1.26 (no cancellation for negative inputs).
 #[inline(always)]
-fn gelu_lane(x: f32) -> f32 {
-    // x * Phi(x), Phi(x) = 0.5 * erfc(-x / sqrt(2)).
+fn phi_and_gauss(x: f32) -> (f32, f32) {
     const P: f32 = 0.327_591_1;
     const A: [f32; 5] = [
         0.254_829_6,
@@ -89,13 +90,28 @@ fn gelu_lane(x: f32) -> f32 {
     let z = (x * std::f32::consts::FRAC_1_SQRT_2).abs();
     let t = 1.0 / (1.0 + P * z);
     let poly = t * (A[0] + t * (A[1] + t * (A[2] + t * (A[3] + t * A[4]))));
-    let erfc = poly * exp_lane(-z * z); // erfc(|x| / sqrt 2)
+    let gauss = exp_lane(-z * z);
+    let erfc = poly * gauss; // erfc(|x| / sqrt 2)
     let phi = if x >= 0.0 {
         1.0 - 0.5 * erfc
     } else {
         0.5 * erfc
     };
-    x * phi
+    (phi, gauss)
+}
+
+#[inline(always)]
+fn gelu_lane(x: f32) -> f32 {
+    // x * Phi(x)
+    x * phi_and_gauss(x).0
+}
+
+/// `d/dx gelu(x) = Phi(x) + x phi(x)`, `phi(x) = exp(-x^2 / 2) / sqrt(2 pi)`.
+#[inline(always)]
+fn gelu_grad_lane(x: f32) -> f32 {
+    const INV_SQRT_2PI: f32 = 0.398_942_3;
+    let (phi, gauss) = phi_and_gauss(x);
+    phi + x * gauss * INV_SQRT_2PI
 }
 
 #[inline(always)]
@@ -141,6 +157,15 @@ multiversion! {
     pub fn gelu_slice(x: &[f32], out: &mut [MaybeUninit<f32>]) {
         for (o, &v) in out.iter_mut().zip(x) {
             o.write(gelu_lane(v));
+        }
+    }
+}
+
+multiversion! {
+    /// `out[i] = g[i] * gelu'(x[i])`, the exact-erf GELU's backward pass.
+    pub fn gelu_backward_slice(x: &[f32], g: &[f32], out: &mut [MaybeUninit<f32>]) {
+        for ((o, &v), &g) in out.iter_mut().zip(x).zip(g) {
+            o.write(g * gelu_grad_lane(v));
         }
     }
 }
@@ -281,6 +306,23 @@ mod tests {
         }
         let z = run(3, |o| exp_slice(&[-1e4, -90.0, f32::NEG_INFINITY], o));
         assert_eq!(z, [0.0, 0.0, 0.0]);
+    }
+
+    #[test]
+    fn gelu_backward_matches_the_derivative() {
+        let xs = points();
+        let gs: Vec<f32> = (0..xs.len()).map(|i| 0.5 + (i % 7) as f32 * 0.25).collect();
+        let out = run(xs.len(), |o| gelu_backward_slice(&xs, &gs, o));
+        for ((&x, &g), &y) in xs.iter().zip(&gs).zip(&out) {
+            let x64 = x as f64;
+            let phi = 0.5 * (1.0 + erf64(x64 / std::f64::consts::SQRT_2));
+            let density = (-0.5 * x64 * x64).exp() / (2.0 * std::f64::consts::PI).sqrt();
+            let want = g as f64 * (phi + x64 * density);
+            assert!(
+                (y as f64 - want).abs() <= 2e-6 * g as f64,
+                "gelu'({x}) * {g} = {y}, want {want}"
+            );
+        }
     }
 
     #[test]

@@ -194,13 +194,51 @@ impl CustomOp3 for LayerNormOp {
     }
 }
 
-/// Exact-erf GELU.
+/// Exact-erf GELU. Where `x` tracks gradients, the fast kernel runs forward and the op records
+/// its own backward pass ([`GeluOp`]); candle's `gelu_erf` backward composes about ten
+/// element-wise passes of `x`'s size.
 pub fn gelu(x: &Tensor) -> Result<Tensor> {
     if fast_ok(&[x]) {
         x.contiguous()?
             .apply_op1_no_bwd(&Elementwise("gr1-gelu", math::gelu_slice))
+    } else if fast_f32_cpu(&[x]) {
+        x.contiguous()?
+            .apply_op1_arc(std::sync::Arc::new(Box::new(GeluOp)))
     } else {
         x.gelu_erf()
+    }
+}
+
+/// Exact-erf GELU with its backward pass, `dX = G (Phi(x) + x phi(x))` in one kernel.
+struct GeluOp;
+
+impl CustomOp1 for GeluOp {
+    fn name(&self) -> &'static str {
+        "gr1-gelu-trainable"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        Elementwise("gr1-gelu", math::gelu_slice).cpu_fwd(s, l)
+    }
+
+    fn bwd(&self, x: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+        let g = grad.detach().contiguous()?;
+        let (xs, xl) = x.storage_and_layout();
+        let (gs, gl) = g.storage_and_layout();
+        let (xd, gd) = match (&*xs, &*gs) {
+            (candle_core::Storage::Cpu(xs), candle_core::Storage::Cpu(gs)) => (
+                contiguous_f32(xs, xl, "gelu backward")?,
+                contiguous_f32(gs, gl, "gelu backward")?,
+            ),
+            _ => candle_core::bail!("gelu backward: CPU tensors only"),
+        };
+        const CHUNK: usize = 1 << 14;
+        let dx = filled(xd.len(), |out| {
+            out.par_chunks_mut(CHUNK)
+                .zip(xd.par_chunks(CHUNK).zip(gd.par_chunks(CHUNK)))
+                .for_each(|(o, (x, g))| math::gelu_backward_slice(x, g, o))
+        });
+        Ok(Some(Tensor::from_vec(dx, x.shape(), x.device())?))
     }
 }
 
@@ -244,3 +282,41 @@ pub fn layer_norm(x: &Tensor, weight: &Tensor, bias: &Tensor, eps: f64) -> Optio
 pub mod attention;
 pub mod bf16;
 pub mod gemm;
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{Device, Var};
+
+    #[test]
+    fn trainable_gelu_matches_candles_gelu_and_its_gradient() -> Result<()> {
+        set_kernel_set(KernelSet::Fast);
+        // Odd sizes, the tails of the erf approximation, and one chunk boundary crossed.
+        for n in [1usize, 37, (1 << 14) + 5] {
+            let v: Vec<f32> = (0..n)
+                .map(|i| ((i * 7919) % 2001) as f32 / 100.0 - 10.0)
+                .collect();
+            let x = Var::from_vec(v, n, &Device::Cpu)?;
+            let r = Tensor::arange(0f32, n as f32, &Device::Cpu)?.affine(0.001, 0.5)?;
+            let y = gelu(x.as_tensor())?;
+            let y_ref = x.as_tensor().gelu_erf()?;
+            let g = y.mul(&r)?.sum_all()?.backward()?;
+            let g_ref = y_ref.mul(&r)?.sum_all()?.backward()?;
+            let diff = |a: &Tensor, b: &Tensor| -> Result<f32> {
+                (a - b)?.abs()?.max(0)?.to_scalar::<f32>()
+            };
+            assert!(diff(&y, &y_ref)? < 1e-5, "{n}: output");
+            let (dx, dx_ref) = (
+                g.get(x.as_tensor()).unwrap(),
+                g_ref.get(x.as_tensor()).unwrap(),
+            );
+            // candle's derivative rounds 1/sqrt(2 pi) to 0.398942, about 3e-7 relative.
+            assert!(
+                diff(dx, dx_ref)? < 2e-5,
+                "{n}: gradient off by {}",
+                diff(dx, dx_ref)?
+            );
+        }
+        Ok(())
+    }
+}
