@@ -3,7 +3,7 @@
 
 use std::sync::{Arc, Mutex};
 
-use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Storage, Tensor, D};
+use candle_core::{CpuStorage, CustomOp1, CustomOp3, Layout, Result, Shape, Storage, Tensor, D};
 
 use crate::norm::softmax_last_dim;
 
@@ -18,14 +18,10 @@ pub struct ScoreMask<'a> {
     pub bias: Option<&'a Tensor>,
 }
 
-/// `softmax(q k^T * scale ⊙ keep + bias) v`, then optional dropout on the probabilities.
-///
-/// When `q`, `k` or `v` take part in a gradient graph (training) on the CPU in f32, with the fast
-/// kernels on and constant masks, this is one graph node with its own backward pass
-/// ([`RecomputedAttention`]): it keeps q, k, v and the dropout mask and recomputes the
-/// probabilities in the backward pass, where the composition keeps every intermediate (scores,
-/// masked scores, the softmax's parts, the dropped probabilities: about eight `(b, h, n_q, n_k)`
-/// tensors per attention). Otherwise the differentiable composition runs.
+/// `softmax(q k^T * scale ⊙ keep + bias) v`, then optional dropout on the probabilities: the
+/// differentiable candle composition, which keeps every intermediate for the backward pass.
+/// [`multi_head_attention`] is what the model calls; in training it runs as one graph node
+/// with its own backward pass ([`RecomputedAttention`]).
 ///
 /// # Shapes
 /// `q` `(b, h, n_q, d)`, `k` and `v` `(b, h, n_k, d)`; returns `(b, h, n_q, d)`.
@@ -37,16 +33,6 @@ pub fn scaled_dot_product(
     mask: ScoreMask<'_>,
     dropout: Option<f32>,
 ) -> Result<Tensor> {
-    let inputs = [q, k, v];
-    let recompute = crate::kernels::fast_f32_cpu(&inputs)
-        && inputs.iter().any(|t| t.track_op())
-        && ![mask.keep, mask.bias]
-            .iter()
-            .flatten()
-            .any(|t| t.track_op());
-    if recompute {
-        return RecomputedAttention::new(scale, mask).apply(q, k, v, dropout);
-    }
     let mut probs = probabilities(q, k, scale, mask)?;
     if let Some(p) = dropout.filter(|p| *p > 0.0) {
         probs = crate::dropout::dropout(&probs, p)?;
@@ -66,46 +52,197 @@ fn probabilities(q: &Tensor, k: &Tensor, scale: f64, mask: ScoreMask<'_>) -> Res
     softmax_last_dim(&scores)
 }
 
-/// Attention as one autograd node: the forward pass runs on detached inputs (so the fast
-/// softmax applies and no intermediate is kept), the backward pass recomputes the
-/// probabilities `P` from q and k and applies, with `D` the dropout mask and `G` the output's
-/// gradient: `dV = (P D)^T G`, `dP = (G V^T) D`, `dS = P (dP - rowsum(dP P))`,
-/// `dQ = dS ⊙ keep * scale K`, `dK = (dS ⊙ keep * scale)^T Q`.
+/// Score elements `(heads * n_q * n_k)` of one chunk of the batch that the recomputed
+/// attention materialises at a time (16 MiB of f32).
+const CHUNK_SCORES: usize = 1 << 22;
+
+/// Attention on packed `(b, n, heads * d)` projections as one autograd node. The forward pass
+/// runs on detached inputs (the fused kernel without dropout, else the composition over chunks
+/// of the batch), so nothing of it is kept. The node keeps q, k, v (views of the projections,
+/// not head-split copies) and the dropout mask as bytes; its backward pass recomputes the
+/// probabilities `P` chunk by chunk of the batch and applies, with `D` the dropout mask and
+/// `G` the output's gradient: `dV = (P D)^T G`, `dP = (G V^T) D`, `dS = P (dP - rowsum(dP P))`,
+/// `dQ = dS ⊙ keep * scale K`, `dK = (dS ⊙ keep * scale)^T Q`. The composition keeps about
+/// eight `(b, h, n_q, n_k)` tensors per attention and head-split copies of q, k, v and of the
+/// output.
+///
+/// As a [`CustomOp3`] it takes q, k and v; as a [`CustomOp1`] it takes the packed `(b, n, 3 c)`
+/// projection of self-attention (GPT-2's `c_attn`, timm's `qkv`), whose gradient it then
+/// returns in one piece.
 struct RecomputedAttention {
+    heads: usize,
     scale: f64,
     keep: Option<Tensor>,
     bias: Option<Tensor>,
-    /// The dropout mask (0 or `1 / (1 - p)`), drawn where the composition would draw it.
-    drop: Option<Tensor>,
+    /// The dropout mask as 0/1 bytes `(b, h, n_q, n_k)` and the factor of the kept elements
+    /// (`1 / (1 - p)`), drawn where the composition would draw its f32 mask.
+    drop: Option<(Tensor, f64)>,
     /// The forward result, computed before the op is applied and handed over once.
     out: Mutex<Option<Tensor>>,
+    /// [`CHUNK_SCORES`], smaller in tests.
+    chunk_scores: usize,
+}
+
+/// `t` restricted to batch elements `[start, start + len)` when it has a batch dimension of
+/// `b` (rank 4), else `t` itself (it broadcasts over the batch).
+fn batch_chunk(t: &Tensor, b: usize, start: usize, len: usize) -> Result<Tensor> {
+    if t.rank() == 4 && t.dim(0)? == b {
+        t.narrow(0, start, len)
+    } else {
+        Ok(t.clone())
+    }
+}
+
+/// The three `(b, n, c)` thirds of a packed `(b, n, 3 c)` projection.
+fn thirds(qkv: &Tensor) -> Result<(Tensor, Tensor, Tensor)> {
+    let c = qkv.dim(D::Minus1)? / 3;
+    Ok((
+        qkv.narrow(2, 0, c)?,
+        qkv.narrow(2, c, c)?,
+        qkv.narrow(2, 2 * c, c)?,
+    ))
 }
 
 impl RecomputedAttention {
-    fn new(scale: f64, mask: ScoreMask<'_>) -> Self {
+    fn new(heads: usize, scale: f64, mask: ScoreMask<'_>) -> Self {
         Self {
+            heads,
             scale,
             keep: mask.keep.cloned(),
             bias: mask.bias.cloned(),
             drop: None,
             out: Mutex::new(None),
+            chunk_scores: CHUNK_SCORES,
         }
     }
 
-    /// Computes the result on detached inputs, then applies the op to `q`, `k`, `v`.
-    fn apply(mut self, q: &Tensor, k: &Tensor, v: &Tensor, dropout: Option<f32>) -> Result<Tensor> {
-        let (q0, k0, v0) = (q.detach(), k.detach(), v.detach());
-        let mut probs = self.probabilities(&q0, &k0)?;
-        if let Some(p) = dropout {
-            self.drop = crate::dropout::mask(probs.shape(), p, probs.device())?;
-        }
-        if let Some(d) = &self.drop {
-            probs = probs.mul(d)?;
-        }
-        let out = probs.matmul(&v0.contiguous()?)?;
-        drop(probs);
-        self.out = Mutex::new(Some(out));
+    /// The node over `q`, `k`, `v`.
+    fn apply3(
+        mut self,
+        q: &Tensor,
+        k: &Tensor,
+        v: &Tensor,
+        dropout: Option<f32>,
+    ) -> Result<Tensor> {
+        self.prepare(&q.detach(), &k.detach(), &v.detach(), dropout)?;
         q.apply_op3_arc(k, v, Arc::new(Box::new(self)))
+    }
+
+    /// The node over a packed `(b, n, 3 c)` self-attention projection.
+    fn apply1(mut self, qkv: &Tensor, dropout: Option<f32>) -> Result<Tensor> {
+        let (q, k, v) = thirds(&qkv.detach())?;
+        self.prepare(&q, &k, &v, dropout)?;
+        qkv.apply_op1_arc(Arc::new(Box::new(self)))
+    }
+
+    /// Draws the dropout mask and computes the result for the detached `q`, `k`, `v`.
+    fn prepare(&mut self, q: &Tensor, k: &Tensor, v: &Tensor, dropout: Option<f32>) -> Result<()> {
+        let (b, nq, _) = q.dims3()?;
+        let nk = k.dim(1)?;
+        if let Some(p) = dropout {
+            let shape = candle_core::Shape::from((b, self.heads, nq, nk));
+            self.drop = match crate::dropout::mask(&shape, p, q.device())? {
+                Some(m) => {
+                    let factor = if p >= 1.0 { 0.0 } else { 1.0 / (1.0 - p) };
+                    Some((m.ne(0f64)?, factor as f64))
+                }
+                None => None,
+            };
+        }
+        let fused = match (&self.drop, crate::kernels::kernel_set()) {
+            (None, crate::kernels::KernelSet::Fast) => crate::kernels::attention::attention(
+                q,
+                k,
+                v,
+                self.heads,
+                self.scale,
+                self.keep.as_ref(),
+                self.bias.as_ref(),
+            ),
+            _ => None,
+        };
+        let out = match fused {
+            Some(out) => out?,
+            None => self
+                .over_chunks(q, k, v, None, |c, qs, ks, vs, _| {
+                    let mut p = c.probabilities(qs, ks)?;
+                    if let Some(d) = c.drop_mask()? {
+                        p = p.mul(&d)?;
+                    }
+                    Ok(vec![merge_heads(&p.matmul(vs)?)?])
+                })?
+                .remove(0),
+        };
+        self.out = Mutex::new(Some(out));
+        Ok(())
+    }
+
+    /// Runs `f` on head-split copies of consecutive chunks of the batch (and `self` restricted
+    /// to that chunk: masks and dropout), concatenating each of its results over the chunks.
+    #[allow(clippy::type_complexity)]
+    fn over_chunks(
+        &self,
+        q: &Tensor,
+        k: &Tensor,
+        v: &Tensor,
+        g: Option<&Tensor>,
+        f: impl Fn(&Self, &Tensor, &Tensor, &Tensor, Option<&Tensor>) -> Result<Vec<Tensor>>,
+    ) -> Result<Vec<Tensor>> {
+        let (b, nq, _) = q.dims3()?;
+        let nk = k.dim(1)?;
+        let per_item = (self.heads * nq * nk).max(1);
+        let chunk = (self.chunk_scores / per_item).clamp(1, b.max(1));
+        let split = |t: &Tensor, s: usize, len: usize| -> Result<Tensor> {
+            split_heads(&t.narrow(0, s, len)?, self.heads)?.contiguous()
+        };
+        let mut parts: Vec<Vec<Tensor>> = Vec::new();
+        for s in (0..b).step_by(chunk) {
+            let len = chunk.min(b - s);
+            let part = Self {
+                heads: self.heads,
+                scale: self.scale,
+                keep: self
+                    .keep
+                    .as_ref()
+                    .map(|t| batch_chunk(t, b, s, len))
+                    .transpose()?,
+                bias: self
+                    .bias
+                    .as_ref()
+                    .map(|t| batch_chunk(t, b, s, len))
+                    .transpose()?,
+                drop: match &self.drop {
+                    Some((m, factor)) => Some((m.narrow(0, s, len)?, *factor)),
+                    None => None,
+                },
+                out: Mutex::new(None),
+                chunk_scores: self.chunk_scores,
+            };
+            let gs = g.map(|g| split(g, s, len)).transpose()?;
+            let out = f(
+                &part,
+                &split(q, s, len)?,
+                &split(k, s, len)?,
+                &split(v, s, len)?,
+                gs.as_ref(),
+            )?;
+            for (i, t) in out.into_iter().enumerate() {
+                if parts.len() <= i {
+                    parts.push(Vec::new());
+                }
+                parts[i].push(t);
+            }
+        }
+        parts
+            .into_iter()
+            .map(|p| {
+                if p.len() == 1 {
+                    Ok(p[0].clone())
+                } else {
+                    Tensor::cat(&p, 0)
+                }
+            })
+            .collect()
     }
 
     fn probabilities(&self, q: &Tensor, k: &Tensor) -> Result<Tensor> {
@@ -114,6 +251,58 @@ impl RecomputedAttention {
             bias: self.bias.as_ref(),
         };
         probabilities(q, k, self.scale, mask)
+    }
+
+    /// The f32 dropout mask (0 or `1 / (1 - p)`).
+    fn drop_mask(&self) -> Result<Option<Tensor>> {
+        self.drop
+            .as_ref()
+            .map(|(m, factor)| m.to_dtype(candle_core::DType::F32)?.affine(*factor, 0.0))
+            .transpose()
+    }
+
+    /// `(dq, dk, dv)`, each in the packed `(b, n, c)` layout of its input.
+    fn grads(&self, q: &Tensor, k: &Tensor, v: &Tensor, grad: &Tensor) -> Result<[Tensor; 3]> {
+        let (q, k, v, g) = (q.detach(), k.detach(), v.detach(), grad.detach());
+        let mut out = self.over_chunks(&q, &k, &v, Some(&g), |c, q, k, v, g| {
+            let g = g.expect("the output's gradient");
+            let p = c.probabilities(q, k)?;
+            let (dv, dp) = match c.drop_mask()? {
+                Some(d) => (p.mul(&d)?.t()?.matmul(g)?, g.matmul(&v.t()?)?.mul(&d)?),
+                None => (p.t()?.matmul(g)?, g.matmul(&v.t()?)?),
+            };
+            let row = dp.mul(&p)?.sum_keepdim(D::Minus1)?;
+            let mut ds = p.mul(&dp.broadcast_sub(&row)?)?;
+            if let Some(keep) = &c.keep {
+                ds = ds.broadcast_mul(keep)?;
+            }
+            let ds = (ds * c.scale)?;
+            let dq = ds.matmul(k)?;
+            let dk = ds.t()?.matmul(q)?;
+            Ok(vec![
+                merge_heads(&dq)?,
+                merge_heads(&dk)?,
+                merge_heads(&dv)?,
+            ])
+        })?;
+        let dv = out.pop().expect("three gradients");
+        let dk = out.pop().expect("three gradients");
+        let dq = out.pop().expect("three gradients");
+        Ok([dq, dk, dv])
+    }
+
+    /// The computed result as the op's storage.
+    fn take_out(&self) -> Result<(CpuStorage, Shape)> {
+        let out = self.out.lock().expect("unpoisoned").take();
+        let out = out.ok_or_else(|| candle_core::Error::Msg("attention applied twice".into()))?;
+        let out = out.contiguous()?;
+        let (storage, layout) = out.storage_and_layout();
+        match &*storage {
+            Storage::Cpu(s) if layout.start_offset() == 0 => {
+                Ok((s.clone(), layout.shape().clone()))
+            }
+            _ => candle_core::bail!("attention: expected a contiguous CPU result"),
+        }
     }
 }
 
@@ -131,15 +320,7 @@ impl CustomOp3 for RecomputedAttention {
         _: &CpuStorage,
         _: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let out = self.out.lock().expect("unpoisoned").take();
-        let out = out.ok_or_else(|| candle_core::Error::Msg("attention applied twice".into()))?;
-        let (storage, layout) = out.storage_and_layout();
-        match &*storage {
-            Storage::Cpu(s) if layout.is_contiguous() && layout.start_offset() == 0 => {
-                Ok((s.clone(), layout.shape().clone()))
-            }
-            _ => candle_core::bail!("attention: expected a contiguous CPU result"),
-        }
+        self.take_out()
     }
 
     fn bwd(
@@ -150,26 +331,24 @@ impl CustomOp3 for RecomputedAttention {
         _res: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let (q, k, v) = (
-            q.detach().contiguous()?,
-            k.detach().contiguous()?,
-            v.detach().contiguous()?,
-        );
-        let g = grad.detach().contiguous()?;
-        let p = self.probabilities(&q, &k)?;
-        let (dv, dp) = match &self.drop {
-            Some(d) => (p.mul(d)?.t()?.matmul(&g)?, g.matmul(&v.t()?)?.mul(d)?),
-            None => (p.t()?.matmul(&g)?, g.matmul(&v.t()?)?),
-        };
-        let row = dp.mul(&p)?.sum_keepdim(D::Minus1)?;
-        let mut ds = p.mul(&dp.broadcast_sub(&row)?)?;
-        if let Some(keep) = &self.keep {
-            ds = ds.broadcast_mul(keep)?;
-        }
-        let ds = (ds * self.scale)?;
-        let dq = ds.matmul(&k)?;
-        let dk = ds.t()?.matmul(&q)?;
+        let [dq, dk, dv] = self.grads(q, k, v, grad)?;
         Ok((Some(dq), Some(dk), Some(dv)))
+    }
+}
+
+impl CustomOp1 for RecomputedAttention {
+    fn name(&self) -> &'static str {
+        "gr1-recomputed-self-attention"
+    }
+
+    fn cpu_fwd(&self, _: &CpuStorage, _: &Layout) -> Result<(CpuStorage, Shape)> {
+        self.take_out()
+    }
+
+    fn bwd(&self, qkv: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+        let (q, k, v) = thirds(qkv)?;
+        let [dq, dk, dv] = self.grads(&q, &k, &v, grad)?;
+        Ok(Some(Tensor::cat(&[dq, dk, dv], 2)?))
     }
 }
 
@@ -186,12 +365,23 @@ pub fn merge_heads(xs: &Tensor) -> Result<Tensor> {
     xs.transpose(1, 2)?.reshape((b, n, h * d))
 }
 
+/// Whether attention over these inputs runs as [`RecomputedAttention`]: f32 CPU tensors with
+/// the fast kernels, some of q, k, v tracking gradients, the masks constant.
+fn recompute(inputs: &[&Tensor], mask: ScoreMask<'_>) -> bool {
+    crate::kernels::fast_f32_cpu(inputs)
+        && inputs.iter().any(|t| t.track_op())
+        && ![mask.keep, mask.bias]
+            .iter()
+            .flatten()
+            .any(|t| t.track_op())
+}
+
 /// Multi-head attention on packed projections: `q` `(b, n_q, heads * d)`, `k` and `v`
 /// `(b, n_k, heads * d)` (channel = head * d + i) -> `(b, n_q, heads * d)`.
 ///
-/// Uses the fused kernel of [`crate::kernels::attention`] for f32 CPU inference and the
-/// differentiable composition ([`split_heads`], [`scaled_dot_product`], [`merge_heads`]) when
-/// gradients are tracked, dropout is on, or the fast kernels are switched off.
+/// Uses the fused kernel of [`crate::kernels::attention`] for f32 CPU inference, one
+/// [`RecomputedAttention`] node in training (f32, CPU, fast kernels), and otherwise the
+/// differentiable composition ([`split_heads`], [`scaled_dot_product`], [`merge_heads`]).
 pub fn multi_head_attention(
     q: &Tensor,
     k: &Tensor,
@@ -213,6 +403,42 @@ pub fn multi_head_attention(
             return out;
         }
     }
+    if recompute(&[q, k, v], mask) {
+        let op = RecomputedAttention::new(heads, scale, mask);
+        return op.apply3(q, k, v, dropout.filter(|p| *p > 0.0));
+    }
+    composed(q, k, v, heads, scale, mask, dropout)
+}
+
+/// [`multi_head_attention`] on one packed `(b, n, 3 * heads * d)` projection (q, k, v in that
+/// order along the last dimension): self-attention as GPT-2's `c_attn` and timm's `qkv` give
+/// it. In training the node takes the projection itself, so its gradient comes back in one
+/// piece rather than as three zero-padded thirds.
+pub fn multi_head_self_attention(
+    qkv: &Tensor,
+    heads: usize,
+    scale: f64,
+    mask: ScoreMask<'_>,
+    dropout: Option<f32>,
+) -> Result<Tensor> {
+    if recompute(&[qkv], mask) {
+        let op = RecomputedAttention::new(heads, scale, mask);
+        return op.apply1(qkv, dropout.filter(|p| *p > 0.0));
+    }
+    let (q, k, v) = thirds(qkv)?;
+    multi_head_attention(&q, &k, &v, heads, scale, mask, dropout)
+}
+
+/// The differentiable composition over packed projections.
+fn composed(
+    q: &Tensor,
+    k: &Tensor,
+    v: &Tensor,
+    heads: usize,
+    scale: f64,
+    mask: ScoreMask<'_>,
+    dropout: Option<f32>,
+) -> Result<Tensor> {
     let (q, k, v) = (
         split_heads(q, heads)?,
         split_heads(k, heads)?,
@@ -314,48 +540,77 @@ mod tests {
     #[test]
     fn recomputed_attention_matches_the_composition_and_its_gradients() {
         use candle_core::Var;
-        let (b, h, nq, nk, d) = (2, 3, 7, 11, 5);
-        let keep = Tensor::from_vec(
-            (0..nq * nk)
-                .map(|i| if i % nk <= i / nk + 4 { 1f32 } else { 0.0 })
-                .collect(),
-            (nq, nk),
-            &Device::Cpu,
-        )
-        .unwrap();
-        let bias = rand(&[b, 1, nq, nk], 5);
-        let mask = ScoreMask {
-            keep: Some(&keep),
-            bias: Some(&bias),
+        let (b, h, n, nk, d) = (2, 3, 7, 11, 5);
+        let c = h * d;
+        // A causal-style keep for self-attention (n x n) and one for cross-attention (n x nk).
+        let keep_of = |nk: usize| {
+            Tensor::from_vec(
+                (0..n * nk)
+                    .map(|i| if i % nk <= i / nk + 4 { 1f32 } else { 0.0 })
+                    .collect(),
+                (n, nk),
+                &Device::Cpu,
+            )
+            .unwrap()
         };
+        let (keep_self, keep_cross) = (keep_of(n), keep_of(nk));
+        let (bias_self, bias_cross) = (rand(&[b, 1, n, n], 5), rand(&[b, 1, n, nk], 6));
         let scale = 1.0 / (d as f64).sqrt();
-        for dropout in [None, Some(0.3)] {
-            let q = Var::from_tensor(&rand(&[b, h, nq, d], 1)).unwrap();
-            let k = Var::from_tensor(&rand(&[b, h, nk, d], 2)).unwrap();
-            // A transposed view, as split_heads passes them.
-            let v = Var::from_tensor(&rand(&[b, nk, h, d], 3)).unwrap();
-            let vt = v.as_tensor().transpose(1, 2).unwrap();
-            set_kernel_set(KernelSet::Fast);
+        set_kernel_set(KernelSet::Fast);
+        // Dropout on and off; all the batch in one chunk, and one item per chunk.
+        for (dropout, chunk_scores) in [
+            (None, CHUNK_SCORES),
+            (Some(0.3), CHUNK_SCORES),
+            (None, 1),
+            (Some(0.3), 1),
+        ] {
+            let what = format!("dropout {dropout:?}, chunk {chunk_scores}");
+            // Self-attention on one packed projection (the CustomOp1 node).
+            let qkv = Var::from_tensor(&rand(&[b, n, 3 * c], 1)).unwrap();
+            let mask = ScoreMask {
+                keep: Some(&keep_self),
+                bias: Some(&bias_self),
+            };
+            let mut op = RecomputedAttention::new(h, scale, mask);
+            op.chunk_scores = chunk_scores;
             crate::dropout::set_seed(9);
-            let fused = scaled_dot_product(q.as_tensor(), k.as_tensor(), &vt, scale, mask, dropout)
-                .unwrap();
-            // The composition, built directly: every op is an autograd node.
+            let node = op.apply1(qkv.as_tensor(), dropout).unwrap();
             crate::dropout::set_seed(9);
-            let mut probs = probabilities(q.as_tensor(), k.as_tensor(), scale, mask).unwrap();
-            if let Some(p) = dropout {
-                probs = crate::dropout::dropout(&probs, p).unwrap();
-            }
-            let composed = probs.matmul(&vt.contiguous().unwrap()).unwrap();
-            assert!(max_abs_diff(&fused, &composed) < 1e-5, "{dropout:?}");
-            let gf = weighted_sum(&fused).backward().unwrap();
-            let gc = weighted_sum(&composed).backward().unwrap();
-            for (name, var) in [("q", &q), ("k", &k), ("v", &v)] {
-                let (a, c) = (gf.get(var).unwrap(), gc.get(var).unwrap());
-                let size = max_abs_diff(c, &c.zeros_like().unwrap());
-                assert!(size > 1e-3, "{name}: the gradient is not trivially zero");
-                let diff = max_abs_diff(a, c);
-                assert!(diff < 1e-5, "{name} {dropout:?}: {diff}");
-            }
+            let (q, k, v) = thirds(qkv.as_tensor()).unwrap();
+            let reference = composed(&q, &k, &v, h, scale, mask, dropout).unwrap();
+            check(&node, &reference, &[("qkv", &qkv)], &what);
+            // Cross-attention from separate q and a packed kv (the CustomOp3 node).
+            let q = Var::from_tensor(&rand(&[b, n, c], 2)).unwrap();
+            let kv = Var::from_tensor(&rand(&[b, nk, 2 * c], 3)).unwrap();
+            let (k, v) = (kv.narrow(2, 0, c).unwrap(), kv.narrow(2, c, c).unwrap());
+            let mask = ScoreMask {
+                keep: Some(&keep_cross),
+                bias: Some(&bias_cross),
+            };
+            let mut op = RecomputedAttention::new(h, scale, mask);
+            op.chunk_scores = chunk_scores;
+            crate::dropout::set_seed(9);
+            let node = op.apply3(q.as_tensor(), &k, &v, dropout).unwrap();
+            crate::dropout::set_seed(9);
+            let reference = composed(q.as_tensor(), &k, &v, h, scale, mask, dropout).unwrap();
+            check(&node, &reference, &[("q", &q), ("kv", &kv)], &what);
+        }
+    }
+
+    /// The node's output and its variables' gradients agree with the composition's.
+    fn check(node: &Tensor, reference: &Tensor, vars: &[(&str, &candle_core::Var)], what: &str) {
+        assert!(max_abs_diff(node, reference) < 1e-5, "{what}: output");
+        let gn = weighted_sum(node).backward().unwrap();
+        let gr = weighted_sum(reference).backward().unwrap();
+        for (name, var) in vars {
+            let (a, c) = (gn.get(var).unwrap(), gr.get(var).unwrap());
+            let size = max_abs_diff(c, &c.zeros_like().unwrap());
+            assert!(
+                size > 1e-3,
+                "{what} {name}: the gradient is not trivially zero"
+            );
+            let diff = max_abs_diff(a, c);
+            assert!(diff < 1e-5, "{what} {name}: {diff}");
         }
     }
 }

@@ -14,7 +14,7 @@ use candle_nn::VarBuilder;
 use serde::{Deserialize, Serialize};
 
 use crate::activation::Activation;
-use crate::attention::{multi_head_attention, ScoreMask};
+use crate::attention::{multi_head_self_attention, ScoreMask};
 use crate::linear::Conv1D;
 use crate::norm::LayerNorm;
 
@@ -96,18 +96,13 @@ impl Attention {
     fn forward(&self, xs: &Tensor, mask: &TrunkMask, train: bool) -> Result<Tensor> {
         let h = xs.dim(2)?;
         let qkv = self.c_attn.forward(xs)?; // (b, s, 3h)
-        let (q, k, v) = (
-            qkv.narrow(2, 0, h)?,
-            qkv.narrow(2, h, h)?,
-            qkv.narrow(2, 2 * h, h)?,
-        );
         let scale = 1.0 / ((h / self.n_head) as f64).sqrt();
         let score_mask = ScoreMask {
             keep: Some(&mask.causal_keep),
             bias: Some(&mask.bias),
         };
         let attn_drop = train.then_some(self.attn_pdrop);
-        let ys = multi_head_attention(&q, &k, &v, self.n_head, scale, score_mask, attn_drop)?;
+        let ys = multi_head_self_attention(&qkv, self.n_head, scale, score_mask, attn_drop)?;
         dropout(&self.c_proj.forward(&ys)?, self.resid_pdrop, train)
     }
 }

@@ -10,7 +10,7 @@ use candle_nn::VarBuilder;
 use serde::{Deserialize, Serialize};
 
 use crate::activation::Activation;
-use crate::attention::{multi_head_attention, ScoreMask};
+use crate::attention::{multi_head_self_attention, ScoreMask};
 use crate::linear::Linear;
 use crate::norm::LayerNorm;
 
@@ -58,17 +58,9 @@ impl Attention {
 
 impl Module for Attention {
     fn forward(&self, xs: &Tensor) -> Result<Tensor> {
-        let c = xs.dim(2)?;
         let qkv = self.qkv.forward(xs)?; // (b, n, 3c)
-        let (q, k, v) = (
-            qkv.narrow(2, 0, c)?,
-            qkv.narrow(2, c, c)?,
-            qkv.narrow(2, 2 * c, c)?,
-        );
-        let ys = multi_head_attention(
-            &q,
-            &k,
-            &v,
+        let ys = multi_head_self_attention(
+            &qkv,
             self.num_heads,
             self.scale,
             ScoreMask::default(),
