@@ -127,12 +127,13 @@ mod tests {
     #[test]
     fn fused_layer_norm_gradients_match_the_composition() -> Result<()> {
         crate::kernels::set_kernel_set(crate::kernels::KernelSet::Fast);
-        for &dim in &[1usize, 7, 385] {
-            let x = Var::from_tensor(&sample(&[3, 5, dim])?)?;
+        // 15 rows in one block of the backward pass, 150 rows over three.
+        for &(rows, dim) in &[(5usize, 1usize), (5, 7), (5, 385), (50, 7), (50, 385)] {
+            let x = Var::from_tensor(&sample(&[3, rows, dim])?)?;
             let w = Var::from_tensor(&sample(&[dim])?)?;
             let b = Var::from_tensor(&sample(&[dim])?.affine(0.5, 0.1)?)?;
             let ln = LayerNorm::from_tensors(w.as_tensor().clone(), b.as_tensor().clone(), 1e-5);
-            let weights = sample(&[3, 5, dim])?.affine(0.3, 0.2)?;
+            let weights = sample(&[3, rows, dim])?.affine(0.3, 0.2)?;
             let loss = |y: Tensor| y.mul(&weights)?.sum_all();
             let fused = loss(ln.forward(x.as_tensor())?)?.backward()?;
             let composed = loss(ln.forward_differentiable(x.as_tensor())?)?.backward()?;
@@ -142,7 +143,7 @@ mod tests {
                 let size = c.abs()?.max_all()?.to_scalar::<f32>()?;
                 assert!(
                     diff < 1e-4 * size.max(1.0),
-                    "dim {dim} {name}: {diff} of {size}"
+                    "rows {rows} dim {dim} {name}: {diff} of {size}"
                 );
             }
         }

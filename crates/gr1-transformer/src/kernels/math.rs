@@ -222,29 +222,76 @@ multiversion! {
     }
 }
 
+/// Writes `row - mean(row)` into `out` and returns it with `1 / sqrt(var + eps)` (biased
+/// variance): the first half of LayerNorm, forward and backward.
+#[inline(always)]
+fn centre_row<'a>(row: &[f32], out: &'a mut [MaybeUninit<f32>], eps: f32) -> (&'a mut [f32], f32) {
+    let dim = row.len();
+    let mean = lane_sum(row) / dim as f32;
+    for (oi, &v) in out.iter_mut().zip(row) {
+        oi.write(v - mean);
+    }
+    // SAFETY: every element of the row was written just above.
+    let o = unsafe { assume_init(out) };
+    let mut acc = [0f32; LANES];
+    let mut chunks = o.chunks_exact(LANES);
+    for c in &mut chunks {
+        for i in 0..LANES {
+            acc[i] += c[i] * c[i];
+        }
+    }
+    let var = (acc.iter().sum::<f32>() + chunks.remainder().iter().map(|v| v * v).sum::<f32>())
+        / dim as f32;
+    (o, 1.0 / (var + eps).sqrt())
+}
+
 multiversion! {
     /// LayerNorm of each row of `x` (biased variance, `eps` inside the square root), then
     /// `* weight + bias`.
     pub fn layer_norm_rows(x: &[f32], weight: &[f32], bias: &[f32], out: &mut [MaybeUninit<f32>], eps: f32) {
         let dim = weight.len();
         for (row, o) in x.chunks_exact(dim).zip(out.chunks_exact_mut(dim)) {
-            let mean = lane_sum(row) / dim as f32;
-            for (oi, &v) in o.iter_mut().zip(row) {
-                oi.write(v - mean);
-            }
-            // SAFETY: every element of the row was written just above.
-            let o = unsafe { assume_init(o) };
-            let mut acc = [0f32; LANES];
-            let mut chunks = o.chunks_exact(LANES);
-            for c in &mut chunks {
-                for i in 0..LANES {
-                    acc[i] += c[i] * c[i];
-                }
-            }
-            let var = (acc.iter().sum::<f32>() + chunks.remainder().iter().map(|v| v * v).sum::<f32>()) / dim as f32;
-            let rstd = 1.0 / (var + eps).sqrt();
+            let (o, rstd) = centre_row(row, o, eps);
             for ((oi, &w), &b) in o.iter_mut().zip(weight).zip(bias) {
                 *oi = *oi * rstd * w + b;
+            }
+        }
+    }
+}
+
+multiversion! {
+    /// LayerNorm's backward pass over the rows of `x` with the output's gradient `g`:
+    /// `x̂ = (x - mean) * rstd` recomputed as the forward pass computes it, then
+    /// `dx = rstd (g w - mean(g w) - x̂ mean(g w x̂))` into `dx`, and each row's `g x̂` and `g`
+    /// added to `dw` and `db`.
+    pub fn layer_norm_backward_rows(x: &[f32], g: &[f32], weight: &[f32], dx: &mut [MaybeUninit<f32>], dw: &mut [f32], db: &mut [f32], eps: f32) {
+        let dim = weight.len();
+        let body = dim / LANES * LANES;
+        for ((row, gr), o) in x.chunks_exact(dim).zip(g.chunks_exact(dim)).zip(dx.chunks_exact_mut(dim)) {
+            let (o, rstd) = centre_row(row, o, eps);
+            for v in o.iter_mut() {
+                *v *= rstd;
+            }
+            let (mut a1, mut a2) = ([0f32; LANES], [0f32; LANES]);
+            for base in (0..body).step_by(LANES) {
+                for i in 0..LANES {
+                    let gw = gr[base + i] * weight[base + i];
+                    a1[i] += gw;
+                    a2[i] += gw * o[base + i];
+                }
+            }
+            let (mut s1, mut s2) = (a1.iter().sum::<f32>(), a2.iter().sum::<f32>());
+            for j in body..dim {
+                let gw = gr[j] * weight[j];
+                s1 += gw;
+                s2 += gw * o[j];
+            }
+            let (m1, m2) = (s1 / dim as f32, s2 / dim as f32);
+            for ((((v, &gv), &w), dwj), dbj) in o.iter_mut().zip(gr).zip(weight).zip(dw.iter_mut()).zip(db.iter_mut()) {
+                let xh = *v;
+                *dwj += gv * xh;
+                *dbj += gv;
+                *v = rstd * (gv * w - m1 - xh * m2);
             }
         }
     }

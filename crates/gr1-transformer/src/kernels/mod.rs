@@ -162,7 +162,9 @@ impl CustomOp3 for LayerNormOp {
     }
 
     /// With `x̂ = (x - mean) * rstd` recomputed from `x` and `G` the output's gradient:
-    /// `dW = Σ_rows G x̂`, `dB = Σ_rows G`, `dX = rstd (G W - mean(G W) - x̂ mean(G W x̂))`.
+    /// `dW = Σ_rows G x̂`, `dB = Σ_rows G`, `dX = rstd (G W - mean(G W) - x̂ mean(G W x̂))`, in one
+    /// pass over blocks of rows ([`math::layer_norm_backward_rows`]); the blocks' partial `dW`
+    /// and `dB` are added in block order, so the result does not depend on the threads.
     fn bwd(
         &self,
         x: &Tensor,
@@ -171,26 +173,51 @@ impl CustomOp3 for LayerNormOp {
         _res: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        use candle_core::D;
-        let (x, w, g) = (x.detach(), w.detach(), grad.detach());
-        let dim = x.dim(D::Minus1)?;
-        let mean = x.mean_keepdim(D::Minus1)?;
-        let centred = x.broadcast_sub(&mean)?;
-        let var = centred.sqr()?.mean_keepdim(D::Minus1)?;
-        let rstd = (var + self.0 as f64)?.sqrt()?.recip()?;
-        let xhat = centred.broadcast_mul(&rstd)?;
-        let rows = x.elem_count() / dim.max(1);
-        let g_rows = g.reshape((rows, dim))?;
-        let dw = g_rows.mul(&xhat.reshape((rows, dim))?)?.sum(0)?;
-        let db = g_rows.sum(0)?;
-        let gw = g.broadcast_mul(&w)?;
-        let m1 = gw.mean_keepdim(D::Minus1)?;
-        let m2 = gw.mul(&xhat)?.mean_keepdim(D::Minus1)?;
-        let dx = gw
-            .broadcast_sub(&m1)?
-            .sub(&xhat.broadcast_mul(&m2)?)?
-            .broadcast_mul(&rstd)?;
-        Ok((Some(dx), Some(dw), Some(db)))
+        const BLOCK_ROWS: usize = 64;
+        let g = grad.detach().contiguous()?;
+        let (xs, xl) = x.storage_and_layout();
+        let (ws, wl) = w.storage_and_layout();
+        let (gs, gl) = g.storage_and_layout();
+        let (xd, wd, gd) = match (&*xs, &*ws, &*gs) {
+            (
+                candle_core::Storage::Cpu(xs),
+                candle_core::Storage::Cpu(ws),
+                candle_core::Storage::Cpu(gs),
+            ) => (
+                contiguous_f32(xs, xl, "layer_norm backward")?,
+                contiguous_f32(ws, wl, "layer_norm backward")?,
+                contiguous_f32(gs, gl, "layer_norm backward")?,
+            ),
+            _ => candle_core::bail!("layer_norm backward: CPU tensors only"),
+        };
+        let dim = wd.len();
+        let mut dw = vec![0f32; dim];
+        let mut db = vec![0f32; dim];
+        let dx = filled(xd.len(), |dx| {
+            if dim == 0 {
+                return;
+            }
+            let block = BLOCK_ROWS * dim;
+            let partial: Vec<(Vec<f32>, Vec<f32>)> = dx
+                .par_chunks_mut(block)
+                .zip(xd.par_chunks(block).zip(gd.par_chunks(block)))
+                .map(|(o, (x, g))| {
+                    let (mut pw, mut pb) = (vec![0f32; dim], vec![0f32; dim]);
+                    math::layer_norm_backward_rows(x, g, wd, o, &mut pw, &mut pb, self.0);
+                    (pw, pb)
+                })
+                .collect();
+            for (pw, pb) in partial {
+                dw.iter_mut().zip(pw).for_each(|(a, v)| *a += v);
+                db.iter_mut().zip(pb).for_each(|(a, v)| *a += v);
+            }
+        });
+        let dev = x.device();
+        Ok((
+            Some(Tensor::from_vec(dx, x.shape(), dev)?),
+            Some(Tensor::from_vec(dw, dim, dev)?),
+            Some(Tensor::from_vec(db, dim, dev)?),
+        ))
     }
 }
 
