@@ -81,6 +81,8 @@ struct RecomputedAttention {
     out: Mutex<Option<Tensor>>,
     /// [`CHUNK_SCORES`], smaller in tests.
     chunk_scores: usize,
+    /// Whether the fused kernels may run (the composition over chunks otherwise; tests).
+    fused: bool,
 }
 
 /// `t` restricted to batch elements `[start, start + len)` when it has a batch dimension of
@@ -113,6 +115,7 @@ impl RecomputedAttention {
             drop: None,
             out: Mutex::new(None),
             chunk_scores: CHUNK_SCORES,
+            fused: true,
         }
     }
 
@@ -149,18 +152,17 @@ impl RecomputedAttention {
                 None => None,
             };
         }
-        let fused = match (&self.drop, crate::kernels::kernel_set()) {
-            (None, crate::kernels::KernelSet::Fast) => crate::kernels::attention::attention(
+        let fused = self.with_drop_bytes(|drop| {
+            crate::kernels::attention::attention_with_dropout(
                 q,
                 k,
                 v,
                 self.heads,
                 self.scale,
-                self.keep.as_ref(),
-                self.bias.as_ref(),
-            ),
-            _ => None,
-        };
+                (self.keep.as_ref(), self.bias.as_ref()),
+                drop,
+            )
+        });
         let out = match fused {
             Some(out) => out?,
             None => self
@@ -217,6 +219,7 @@ impl RecomputedAttention {
                 },
                 out: Mutex::new(None),
                 chunk_scores: self.chunk_scores,
+                fused: false,
             };
             let gs = g.map(|g| split(g, s, len)).transpose()?;
             let out = f(
@@ -261,9 +264,42 @@ impl RecomputedAttention {
             .transpose()
     }
 
-    /// `(dq, dk, dv)`, each in the packed `(b, n, c)` layout of its input.
+    /// Runs a fused kernel with the dropout mask's bytes; None (the caller then composes) when
+    /// the fast kernels are off or the mask is not a contiguous CPU byte tensor.
+    fn with_drop_bytes<R>(
+        &self,
+        f: impl FnOnce(Option<crate::kernels::attention::DropMask<'_>>) -> Option<R>,
+    ) -> Option<R> {
+        use crate::kernels::attention::{u8_data, u8_slice};
+        if !self.fused || crate::kernels::kernel_set() != crate::kernels::KernelSet::Fast {
+            return None;
+        }
+        match &self.drop {
+            None => f(None),
+            Some((m, factor)) => {
+                let (s, a, b) = u8_data(m)?;
+                f(Some((u8_slice(&s, a, b), *factor as f32)))
+            }
+        }
+    }
+
+    /// `(dq, dk, dv)`, each in the packed `(b, n, c)` layout of its input: the fused kernel
+    /// where it applies, else the composition over chunks of the batch.
     fn grads(&self, q: &Tensor, k: &Tensor, v: &Tensor, grad: &Tensor) -> Result<[Tensor; 3]> {
         let (q, k, v, g) = (q.detach(), k.detach(), v.detach(), grad.detach());
+        let fused = self.with_drop_bytes(|drop| {
+            crate::kernels::attention::attention_backward(
+                (&q, &k, &v),
+                &g,
+                self.heads,
+                self.scale,
+                (self.keep.as_ref(), self.bias.as_ref()),
+                drop,
+            )
+        });
+        if let Some(grads) = fused {
+            return grads;
+        }
         let mut out = self.over_chunks(&q, &k, &v, Some(&g), |c, q, k, v, g| {
             let g = g.expect("the output's gradient");
             let p = c.probabilities(q, k)?;
@@ -557,14 +593,14 @@ mod tests {
         let (bias_self, bias_cross) = (rand(&[b, 1, n, n], 5), rand(&[b, 1, n, nk], 6));
         let scale = 1.0 / (d as f64).sqrt();
         set_kernel_set(KernelSet::Fast);
-        // Dropout on and off; all the batch in one chunk, and one item per chunk.
-        for (dropout, chunk_scores) in [
-            (None, CHUNK_SCORES),
-            (Some(0.3), CHUNK_SCORES),
-            (None, 1),
-            (Some(0.3), 1),
-        ] {
-            let what = format!("dropout {dropout:?}, chunk {chunk_scores}");
+        // Dropout on and off; the fused kernels, and the composition with all the batch in one
+        // chunk and with one item per chunk.
+        let cases = [(true, CHUNK_SCORES), (false, CHUNK_SCORES), (false, 1)];
+        for (dropout, (fused, chunk_scores)) in [None, Some(0.3)]
+            .into_iter()
+            .flat_map(|d| cases.map(|c| (d, c)))
+        {
+            let what = format!("dropout {dropout:?}, fused {fused}, chunk {chunk_scores}");
             // Self-attention on one packed projection (the CustomOp1 node).
             let qkv = Var::from_tensor(&rand(&[b, n, 3 * c], 1)).unwrap();
             let mask = ScoreMask {
@@ -573,6 +609,7 @@ mod tests {
             };
             let mut op = RecomputedAttention::new(h, scale, mask);
             op.chunk_scores = chunk_scores;
+            op.fused = fused;
             crate::dropout::set_seed(9);
             let node = op.apply1(qkv.as_tensor(), dropout).unwrap();
             crate::dropout::set_seed(9);
@@ -589,6 +626,7 @@ mod tests {
             };
             let mut op = RecomputedAttention::new(h, scale, mask);
             op.chunk_scores = chunk_scores;
+            op.fused = fused;
             crate::dropout::set_seed(9);
             let node = op.apply3(q.as_tensor(), &k, &v, dropout).unwrap();
             crate::dropout::set_seed(9);

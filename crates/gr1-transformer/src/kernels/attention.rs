@@ -69,18 +69,121 @@ impl SyncPtr {
     }
 }
 
-/// `softmax(q k^T * scale * keep + bias) v` per head. `q` `(b, nq, h*d)`, `k` and `v`
-/// `(b, nk, h*d)`; `keep` `(nq, nk)` and `bias` `(nq, nk)` or `(b, 1, nq, nk)`, both optional.
-/// Returns `(b, nq, h*d)`, or None when the inputs are not f32 CPU tensors of that form.
-pub fn attention(
-    q: &Tensor,
-    k: &Tensor,
-    v: &Tensor,
+/// `c (m x n) = s * op(a) op(b)` on one thread; strides are (column, row) in elements.
+///
+/// # Safety
+/// The pointers must address buffers that these sizes and strides stay within.
+#[allow(clippy::too_many_arguments)]
+unsafe fn product(
+    (m, n, k): (usize, usize, usize),
+    c: *mut f32,
+    c_rs: usize,
+    a: *const f32,
+    (a_cs, a_rs): (usize, usize),
+    b: *const f32,
+    (b_cs, b_rs): (usize, usize),
+    s: f32,
+) {
+    // SAFETY: the caller's contract.
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            c,
+            1,
+            c_rs as isize,
+            false,
+            a,
+            a_cs as isize,
+            a_rs as isize,
+            b,
+            b_cs as isize,
+            b_rs as isize,
+            0.0,
+            s,
+            false,
+            false,
+            false,
+            gemm::Parallelism::None,
+        )
+    }
+}
+
+/// The checked inputs of one attention: packed q, k, v views and the masks.
+struct Parsed<'a> {
+    q: View<'a>,
+    k: View<'a>,
+    v: View<'a>,
+    heads: usize,
+    d: usize,
+    scale: f32,
+    keep: Option<&'a [f32]>,
+    /// The bias and whether it has one `(nq, nk)` block per batch element.
+    bias: Option<(&'a [f32], bool)>,
+}
+
+impl Parsed<'_> {
+    /// `(b, nq, nk, c)`.
+    fn dims(&self) -> (usize, usize, usize, usize) {
+        let (b, nq, c) = self.q.dims;
+        (b, nq, self.k.dims.1, c)
+    }
+
+    /// Head `h` of batch element `bi` of `view`, `(n, d)` contiguous.
+    fn gather(&self, view: &View, bi: usize, h: usize) -> Vec<f32> {
+        let n = view.dims.1;
+        let mut m = Vec::with_capacity(n * self.d);
+        for r in 0..n {
+            m.extend_from_slice(view.row(bi, r, h * self.d, self.d));
+        }
+        m
+    }
+
+    /// `softmax(q k^T * scale * keep + bias)` of one head, `(nq, nk)`.
+    fn probabilities(&self, bi: usize, qh: &[f32], kh: &[f32]) -> Vec<f32> {
+        let (_, nq, nk, _) = self.dims();
+        let d = self.d;
+        let mut scores = vec![0f32; nq * nk];
+        // SAFETY: qh (nq x d), kh (nk x d) and scores (nq x nk) are contiguous row-major.
+        unsafe {
+            product(
+                (nq, nk, d),
+                scores.as_mut_ptr(),
+                nk,
+                qh.as_ptr(),
+                (1, d),
+                kh.as_ptr(),
+                (d, 1),
+                self.scale,
+            );
+        }
+        if let Some(keep) = self.keep {
+            for (s, &kp) in scores.iter_mut().zip(keep) {
+                *s *= kp;
+            }
+        }
+        if let Some((bias, per_batch)) = self.bias {
+            let base = if per_batch { bi * nq * nk } else { 0 };
+            for (s, &bv) in scores.iter_mut().zip(&bias[base..base + nq * nk]) {
+                *s += bv;
+            }
+        }
+        super::filled(nq * nk, |p| super::math::softmax_rows(&scores, p, nk))
+    }
+}
+
+/// Checks and views `q`, `k`, `v` and the masks, then runs `f` on them; None when they are not
+/// f32 CPU tensors of the form [`attention`] takes.
+#[allow(clippy::too_many_arguments)]
+fn with_inputs<R>(
+    (q, k, v): (&Tensor, &Tensor, &Tensor),
     heads: usize,
     scale: f64,
     keep: Option<&Tensor>,
     bias: Option<&Tensor>,
-) -> Option<Result<Tensor>> {
+    f: impl FnOnce(&Parsed) -> Result<R>,
+) -> Option<Result<R>> {
     let keep = keep.map(|t| t.contiguous());
     let bias = bias.map(|t| t.contiguous());
     let keep = match keep {
@@ -104,6 +207,15 @@ pub fn attention(
     if kv.dims != (b, nk, c) || vv.dims != (b, nk, c) || heads == 0 || c % heads != 0 {
         return None;
     }
+    // keep is one (nq, nk) block for all; bias one, or one per batch element. Other
+    // broadcasts (a (b, 1, 1, nk) padding bias, say) are left to the composition.
+    if keep.as_ref().is_some_and(|t| t.elem_count() != nq * nk)
+        || bias
+            .as_ref()
+            .is_some_and(|t| t.elem_count() != nq * nk && t.elem_count() != b * nq * nk)
+    {
+        return None;
+    }
     let keep_guard = keep.as_ref().map(|t| t.storage_and_layout());
     let bias_guard = bias.as_ref().map(|t| t.storage_and_layout());
     let keep_data = keep_guard
@@ -117,88 +229,245 @@ pub fn attention(
         Some(_) => return None,
         None => None,
     };
-    let (bias_data, bias_per_batch): (Option<&[f32]>, bool) = match bias_data {
-        Some(Some(d)) if d.len() >= b * nq * nk => (Some(d), true),
-        Some(Some(d)) if d.len() >= nq * nk => (Some(d), false),
+    let bias_data = match bias_data {
+        Some(Some(d)) if bias.as_ref().is_some_and(|t| t.elem_count() == b * nq * nk) => {
+            Some((d, true))
+        }
+        Some(Some(d)) => Some((d, false)),
         Some(_) => return None,
-        None => (None, false),
+        None => None,
     };
-    let d = c / heads;
-    let mut out = vec![0f32; b * nq * c];
-    let out_ptr = SyncPtr(out.as_mut_ptr());
-    (0..b * heads).into_par_iter().for_each(move |task| {
-        let (bi, h) = (task / heads, task % heads);
-        let gather = |view: &View, n: usize| -> Vec<f32> {
-            let mut m = Vec::with_capacity(n * d);
-            for r in 0..n {
-                m.extend_from_slice(view.row(bi, r, h * d, d));
-            }
-            m
-        };
-        let (qh, kh, vh) = (gather(&qv, nq), gather(&kv, nk), gather(&vv, nk));
-        let mut scores = vec![0f32; nq * nk];
-        // SAFETY: all pointers address buffers of the stated sizes and strides.
-        unsafe {
-            gemm::gemm(
-                nq,
-                nk,
-                d,
-                scores.as_mut_ptr(),
-                1,
-                nk as isize,
-                false,
-                qh.as_ptr(),
-                1,
-                d as isize,
-                kh.as_ptr(),
-                d as isize,
-                1,
-                0.0,
-                scale as f32,
-                false,
-                false,
-                false,
-                gemm::Parallelism::None,
+    let parsed = Parsed {
+        q: qv,
+        k: kv,
+        v: vv,
+        heads,
+        d: c / heads,
+        scale: scale as f32,
+        keep: keep_data,
+        bias: bias_data,
+    };
+    Some(f(&parsed))
+}
+
+/// A dropout mask as 0/1 bytes `(b, h, nq, nk)` and the factor of the kept elements.
+pub type DropMask<'a> = (&'a [u8], f32);
+
+/// The bytes of a contiguous u8 CPU tensor.
+pub fn u8_data(t: &Tensor) -> Option<(candle_core::StorageRef<'_>, usize, usize)> {
+    let (s, l) = t.storage_and_layout();
+    let (start, end) = l.contiguous_offsets()?;
+    match &*s {
+        Storage::Cpu(CpuStorage::U8(_)) => Some((s, start, end)),
+        _ => None,
+    }
+}
+
+/// The slice behind [`u8_data`].
+pub fn u8_slice<'a>(s: &'a candle_core::StorageRef<'_>, start: usize, end: usize) -> &'a [u8] {
+    match &**s {
+        Storage::Cpu(CpuStorage::U8(v)) => &v[start..end],
+        _ => unreachable!("checked by u8_data"),
+    }
+}
+
+/// Multiplies head `task`'s probabilities by its block of the dropout mask.
+fn apply_drop(p: &mut [f32], drop: Option<DropMask<'_>>, task: usize) {
+    if let Some((mask, factor)) = drop {
+        let block = &mask[task * p.len()..(task + 1) * p.len()];
+        for (v, &m) in p.iter_mut().zip(block) {
+            *v *= m as f32 * factor;
+        }
+    }
+}
+
+/// `softmax(q k^T * scale * keep + bias) v` per head. `q` `(b, nq, h*d)`, `k` and `v`
+/// `(b, nk, h*d)`; `keep` `(nq, nk)` and `bias` `(nq, nk)` or `(b, 1, nq, nk)`, both optional.
+/// Returns `(b, nq, h*d)`, or None when the inputs are not f32 CPU tensors of that form.
+pub fn attention(
+    q: &Tensor,
+    k: &Tensor,
+    v: &Tensor,
+    heads: usize,
+    scale: f64,
+    keep: Option<&Tensor>,
+    bias: Option<&Tensor>,
+) -> Option<Result<Tensor>> {
+    attention_with_dropout(q, k, v, heads, scale, (keep, bias), None)
+}
+
+/// [`attention`] with the probabilities multiplied by a dropout mask (in training).
+#[allow(clippy::too_many_arguments)]
+pub fn attention_with_dropout(
+    q: &Tensor,
+    k: &Tensor,
+    v: &Tensor,
+    heads: usize,
+    scale: f64,
+    (keep, bias): (Option<&Tensor>, Option<&Tensor>),
+    drop: Option<DropMask<'_>>,
+) -> Option<Result<Tensor>> {
+    let dev = q.device().clone();
+    with_inputs((q, k, v), heads, scale, keep, bias, |p| {
+        let (b, nq, nk, c) = p.dims();
+        if drop.is_some_and(|(m, _)| m.len() != b * p.heads * nq * nk) {
+            candle_core::bail!(
+                "attention: dropout mask of {} for {b}x{}x{nq}x{nk}",
+                drop.map_or(0, |m| m.0.len()),
+                p.heads
+            )
+        }
+        let d = p.d;
+        let mut out = vec![0f32; b * nq * c];
+        let out_ptr = SyncPtr(out.as_mut_ptr());
+        (0..b * p.heads).into_par_iter().for_each(move |task| {
+            let (bi, h) = (task / p.heads, task % p.heads);
+            let (qh, kh, vh) = (
+                p.gather(&p.q, bi, h),
+                p.gather(&p.k, bi, h),
+                p.gather(&p.v, bi, h),
             );
-        }
-        if let Some(keep) = keep_data {
-            for (s, &kp) in scores.iter_mut().zip(keep) {
-                *s *= kp;
+            let mut probs = p.probabilities(bi, &qh, &kh);
+            apply_drop(&mut probs, drop, task);
+            // SAFETY: task (bi, h) writes rows bi*nq.. and columns h*d..(h+1)*d only.
+            unsafe {
+                product(
+                    (nq, d, nk),
+                    out_ptr.get().add(bi * nq * c + h * d),
+                    c,
+                    probs.as_ptr(),
+                    (1, nk),
+                    vh.as_ptr(),
+                    (1, d),
+                    1.0,
+                );
             }
+        });
+        Tensor::from_vec(out, (b, nq, c), &dev)
+    })
+}
+
+/// The backward pass of [`attention_with_dropout`] for the output's gradient `g` `(b, nq, h*d)`:
+/// `(dq, dk, dv)` in the packed layouts of `q`, `k`, `v`. Per head, with `P` recomputed, `D`
+/// the dropout mask: `dV = (P D)^T G`, `dP = (G V^T) D`, `dS = P (dP - rowsum(dP P)) keep *
+/// scale`, `dQ = dS K`, `dK = dS^T Q`.
+#[allow(clippy::too_many_arguments)]
+pub fn attention_backward(
+    (q, k, v): (&Tensor, &Tensor, &Tensor),
+    g: &Tensor,
+    heads: usize,
+    scale: f64,
+    (keep, bias): (Option<&Tensor>, Option<&Tensor>),
+    drop: Option<DropMask<'_>>,
+) -> Option<Result<[Tensor; 3]>> {
+    let dev = q.device().clone();
+    let g = match g.contiguous() {
+        Ok(g) => g,
+        Err(e) => return Some(Err(e)),
+    };
+    let (gs, gl) = cpu_f32(&g)?;
+    let gv = View::new(as_f32(&gs), gl)?;
+    with_inputs((q, k, v), heads, scale, keep, bias, |p| {
+        let (b, nq, nk, c) = p.dims();
+        if gv.dims != (b, nq, c) || drop.is_some_and(|(m, _)| m.len() != b * p.heads * nq * nk) {
+            candle_core::bail!(
+                "attention backward: gradient {:?} or dropout mask of the wrong size",
+                gv.dims
+            )
         }
-        if let Some(bias) = bias_data {
-            let base = if bias_per_batch { bi * nq * nk } else { 0 };
-            for (s, &bv) in scores.iter_mut().zip(&bias[base..base + nq * nk]) {
-                *s += bv;
-            }
-        }
-        let probs = super::filled(nq * nk, |p| super::math::softmax_rows(&scores, p, nk));
-        // SAFETY: task (bi, h) writes rows bi*nq.. and columns h*d..(h+1)*d only.
-        unsafe {
-            gemm::gemm(
-                nq,
-                d,
-                nk,
-                out_ptr.get().add(bi * nq * c + h * d),
-                1,
-                c as isize,
-                false,
-                probs.as_ptr(),
-                1,
-                nk as isize,
-                vh.as_ptr(),
-                1,
-                d as isize,
-                0.0,
-                1.0,
-                false,
-                false,
-                false,
-                gemm::Parallelism::None,
+        let d = p.d;
+        let mut dq = vec![0f32; b * nq * c];
+        let mut dk = vec![0f32; b * nk * c];
+        let mut dv = vec![0f32; b * nk * c];
+        let ptrs = (
+            SyncPtr(dq.as_mut_ptr()),
+            SyncPtr(dk.as_mut_ptr()),
+            SyncPtr(dv.as_mut_ptr()),
+        );
+        let gv = &gv;
+        (0..b * p.heads).into_par_iter().for_each(move |task| {
+            let (bi, h) = (task / p.heads, task % p.heads);
+            let (qh, kh, vh) = (
+                p.gather(&p.q, bi, h),
+                p.gather(&p.k, bi, h),
+                p.gather(&p.v, bi, h),
             );
-        }
-    });
-    Some(Tensor::from_vec(out, (b, nq, c), q.device()))
+            let gh = p.gather(gv, bi, h);
+            let probs = p.probabilities(bi, &qh, &kh);
+            let mut dropped = probs.clone();
+            apply_drop(&mut dropped, drop, task);
+            let mut dp = vec![0f32; nq * nk];
+            // SAFETY: every buffer is contiguous row-major of the sizes named; task (bi, h)
+            // writes rows of batch element bi and columns h*d..(h+1)*d of dq, dk, dv only.
+            unsafe {
+                // dV (nk x d) = (P D)^T (nk x nq) G (nq x d)
+                product(
+                    (nk, d, nq),
+                    ptrs.2.get().add(bi * nk * c + h * d),
+                    c,
+                    dropped.as_ptr(),
+                    (nk, 1),
+                    gh.as_ptr(),
+                    (1, d),
+                    1.0,
+                );
+                // dP (nq x nk) = G (nq x d) V^T (d x nk)
+                product(
+                    (nq, nk, d),
+                    dp.as_mut_ptr(),
+                    nk,
+                    gh.as_ptr(),
+                    (1, d),
+                    vh.as_ptr(),
+                    (d, 1),
+                    1.0,
+                );
+            }
+            apply_drop(&mut dp, drop, task);
+            // dS = P (dP - rowsum(dP P)) keep * scale, in place of dP.
+            for (r, (dpr, pr)) in dp
+                .chunks_exact_mut(nk)
+                .zip(probs.chunks_exact(nk))
+                .enumerate()
+            {
+                let row: f32 = dpr.iter().zip(pr).map(|(a, b)| a * b).sum();
+                for (j, (x, &pv)) in dpr.iter_mut().zip(pr).enumerate() {
+                    let kp = p.keep.map_or(1.0, |keep| keep[r * nk + j]);
+                    *x = pv * (*x - row) * kp * p.scale;
+                }
+            }
+            // SAFETY: as above.
+            unsafe {
+                // dQ (nq x d) = dS (nq x nk) K (nk x d)
+                product(
+                    (nq, d, nk),
+                    ptrs.0.get().add(bi * nq * c + h * d),
+                    c,
+                    dp.as_ptr(),
+                    (1, nk),
+                    kh.as_ptr(),
+                    (1, d),
+                    1.0,
+                );
+                // dK (nk x d) = dS^T (nk x nq) Q (nq x d)
+                product(
+                    (nk, d, nq),
+                    ptrs.1.get().add(bi * nk * c + h * d),
+                    c,
+                    dp.as_ptr(),
+                    (nk, 1),
+                    qh.as_ptr(),
+                    (1, d),
+                    1.0,
+                );
+            }
+        });
+        Ok([
+            Tensor::from_vec(dq, (b, nq, c), &dev)?,
+            Tensor::from_vec(dk, (b, nk, c), &dev)?,
+            Tensor::from_vec(dv, (b, nk, c), &dev)?,
+        ])
+    })
 }
 
 fn as_f32_checked(s: &Storage) -> Option<&[f32]> {
