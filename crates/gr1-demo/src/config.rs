@@ -1,7 +1,8 @@
 //! The demo's settings: how much data, which tasks, how many steps, how many chains. `quick()`
-//! is sized to finish within 5 minutes on a 2-core machine (0.05 s per fine-tuning step of 16
-//! samples from the feature cache without video prediction, 0.3 s per pre-training step),
-//! `full()` within 30 (909 s measured; 0.19 s per fine-tuning step with video prediction).
+//! is sized to finish within 5 minutes on a 2-core machine (92 s measured; 0.026 s per
+//! fine-tuning step of 16 samples from the feature cache without video prediction, 0.12 s per
+//! pre-training step), `full()` within 30 (403 s measured; 0.081 s per fine-tuning step with
+//! video prediction).
 
 use gr1_sim::lang::Phrasing;
 use gr1_sim::{Scene, TaskSet};
@@ -38,7 +39,7 @@ pub struct DemoConfig {
     /// Fine-tuning optimiser steps.
     pub finetune_steps: u64,
     /// Whether fine-tuning also predicts video (the paper's GR-1 does; `--quick` does not: a
-    /// step with it takes 3.4 times as long, and 900 such steps completed no task where 3,000
+    /// step with it takes about 3 times as long, and 900 such steps completed no task where 3,000
     /// without it completed 70% of the first tasks).
     #[serde(default = "yes")]
     pub finetune_video: bool,
@@ -123,18 +124,18 @@ impl DemoConfig {
     }
 
     /// About how long the demo takes on a 2-core machine, in seconds, from the per-step times
-    /// measured there (pre-training 0.30 s; fine-tuning from the feature cache 0.19 s with video
-    /// prediction, 0.05 s without; 0.12 s per evaluated chain and policy; data and caching
+    /// measured there (pre-training 0.12 s; fine-tuning from the feature cache 0.081 s with video
+    /// prediction, 0.026 s without; 0.12 s per evaluated chain and policy; data and caching
     /// about 5 s plus 0.03 s an episode).
     pub fn estimated_seconds(&self) -> f64 {
         let runs = self.finetunes();
-        let step = |video: bool| if video { 0.19 } else { 0.05 };
+        let step = |video: bool| if video { 0.081 } else { 0.026 };
         let finetune: f64 = runs
             .iter()
             .map(|r| step(r.1) * self.finetune_steps as f64)
             .sum();
         5.0 + 0.03 * (self.episodes + self.val_episodes) as f64
-            + 0.30 * self.pretrain_steps as f64
+            + 0.12 * self.pretrain_steps as f64
             + finetune
             + (runs.len() + 1) as f64 * 0.12 * self.chains as f64
     }

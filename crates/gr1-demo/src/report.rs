@@ -32,7 +32,7 @@ pub fn notes(cfg: &DemoConfig) -> Vec<String> {
         if cfg.finetune_video {
             "Model: the static camera only (the paper also feeds the gripper camera) and one perceiver latent per image (the paper: 9); fine-tuning predicts the static camera's future frames, as GR-1's does.".to_string()
         } else {
-            "Model: the static camera only (the paper also feeds the gripper camera) and one perceiver latent per image (the paper: 9); fine-tuning predicts no video (GR-1's does; here a step with it takes 3.4 times as long): video prediction is only the pre-training's, and `no_pretraining` is the only ablation.".to_string()
+            "Model: the static camera only (the paper also feeds the gripper camera) and one perceiver latent per image (the paper: 9); fine-tuning predicts no video (GR-1's does; here a step with it takes about 3 times as long): video prediction is only the pre-training's, and `no_pretraining` is the only ablation.".to_string()
         },
         format!(
             "Evaluation: CALVIN's long-horizon protocol on {} chains of 5 tasks, {} steps per subtask, {:?} instructions, through gr1 serve's WebSocket server (openpi wire format).",
