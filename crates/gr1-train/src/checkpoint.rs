@@ -69,7 +69,7 @@ pub fn save(trainer: &Trainer, run: &Path, interrupt_after: Option<usize>) -> Re
         ("model.safetensors", Box::new(|| st(&trainer.tensors()?))),
         (
             "optimizer.safetensors",
-            Box::new(|| st(&trainer.opt.state())),
+            Box::new(|| st(&trainer.opt.state()?)),
         ),
         (
             "train_config.json",

@@ -27,6 +27,7 @@ pub mod feature_cache;
 pub mod images;
 pub mod losses;
 pub mod optim;
+pub mod optim_kernels;
 pub mod run;
 pub mod schedule;
 pub mod sources;

@@ -6,6 +6,13 @@ use std::collections::BTreeMap;
 
 use candle_core::{backprop::GradStore, DType, Result, Tensor, Var};
 
+use crate::optim_kernels;
+
+/// A contiguous copy of `t` that shares no storage with it.
+fn owned(t: &Tensor) -> Result<Tensor> {
+    t.contiguous()?.copy()
+}
+
 /// Whether weight decay applies to a parameter: weight matrices of linear layers, not norms,
 /// biases, embeddings, query tokens, latents or positional tables.
 pub fn decays(name: &str, rank: usize) -> bool {
@@ -45,17 +52,19 @@ impl Accumulated {
         &self.grads
     }
 
-    /// The global L2 norm.
+    /// The global L2 norm, summed in f64: each gradient's squares in element order, then the
+    /// gradients in name order (on the CPU in f32 the gradients in parallel, without a copy).
     pub fn norm(&self) -> Result<f64> {
-        let mut sq = 0f64;
-        for g in self.grads.values() {
-            sq += g
-                .to_dtype(DType::F64)?
-                .sqr()?
-                .sum_all()?
-                .to_scalar::<f64>()?;
-        }
-        Ok(sq.sqrt())
+        let grads: Vec<&Tensor> = self.grads.values().collect();
+        let per_grad = if grads.iter().all(|g| optim_kernels::applies(g)) {
+            optim_kernels::sums_of_squares(&grads)?
+        } else {
+            grads
+                .iter()
+                .map(|g| g.to_dtype(DType::F64)?.sqr()?.sum_all()?.to_scalar::<f64>())
+                .collect::<Result<Vec<f64>>>()?
+        };
+        Ok(per_grad.iter().fold(0f64, |sq, s| sq + s).sqrt())
     }
 
     /// Multiplies every gradient by `s`.
@@ -110,19 +119,53 @@ impl AdamW {
     }
 
     /// One update with learning rate `lr` from `grads` (parameters without a gradient are left
-    /// alone, as PyTorch does).
+    /// alone, as PyTorch does). On the CPU in f32 the moments and the parameter are updated in
+    /// place, one pass each ([`crate::optim_kernels`]); elsewhere as tensor ops. Both give the
+    /// same numbers.
     pub fn step(&mut self, grads: &BTreeMap<String, Tensor>, lr: f64) -> Result<()> {
+        self.step_with(grads, lr, true)
+    }
+
+    /// [`Self::step`], with the in-place kernels or (`fused == false`) the tensor ops.
+    pub fn step_with(
+        &mut self,
+        grads: &BTreeMap<String, Tensor>,
+        lr: f64,
+        fused: bool,
+    ) -> Result<()> {
         self.t += 1;
         let (b1, b2) = self.betas;
         let c1 = 1.0 - b1.powi(self.t as i32);
         let c2 = 1.0 - b2.powi(self.t as i32);
         for (name, var) in &self.vars {
             let Some(g) = grads.get(name) else { continue };
-            let m = (self.m[name].affine(b1, 0.0)? + g.affine(1.0 - b1, 0.0)?)?;
-            let v = (self.v[name].affine(b2, 0.0)? + g.sqr()?.affine(1.0 - b2, 0.0)?)?;
+            let keep = (decays(name, var.rank()) && self.weight_decay > 0.0)
+                .then_some(1.0 - lr * self.weight_decay);
+            let (m, v) = (&self.m[name], &self.v[name]);
+            let in_place = fused
+                && [var.as_tensor(), g, m, v]
+                    .iter()
+                    .all(|t| optim_kernels::applies(t) && t.dims() == var.dims())
+                && [var.as_tensor(), m, v].iter().all(|t| t.is_contiguous());
+            if in_place {
+                optim_kernels::adamw_update(
+                    var.as_tensor(),
+                    g,
+                    m,
+                    v,
+                    self.betas,
+                    (c1, c2),
+                    self.eps,
+                    lr,
+                    keep,
+                )?;
+                continue;
+            }
+            let m = (m.affine(b1, 0.0)? + g.affine(1.0 - b1, 0.0)?)?;
+            let v = (v.affine(b2, 0.0)? + g.sqr()?.affine(1.0 - b2, 0.0)?)?;
             let mut p = var.as_tensor().detach();
-            if decays(name, p.rank()) && self.weight_decay > 0.0 {
-                p = p.affine(1.0 - lr * self.weight_decay, 0.0)?;
+            if let Some(keep) = keep {
+                p = p.affine(keep, 0.0)?;
             }
             let denom = ((&v / c2)?.sqrt()? + self.eps)?;
             let update = ((&m / c1)? / denom)?;
@@ -133,19 +176,20 @@ impl AdamW {
         Ok(())
     }
 
-    /// The moments as named tensors (`m.<name>`, `v.<name>`), for a checkpoint.
-    pub fn state(&self) -> BTreeMap<String, Tensor> {
+    /// The moments as named tensors (`m.<name>`, `v.<name>`), for a checkpoint. They are
+    /// copies: [`Self::step`] updates the moments in place.
+    pub fn state(&self) -> Result<BTreeMap<String, Tensor>> {
         let mut out = BTreeMap::new();
-        for (name, t) in &self.m {
-            out.insert(format!("m.{name}"), t.clone());
+        for (prefix, moments) in [("m", &self.m), ("v", &self.v)] {
+            for (name, t) in moments {
+                out.insert(format!("{prefix}.{name}"), owned(t)?);
+            }
         }
-        for (name, t) in &self.v {
-            out.insert(format!("v.{name}"), t.clone());
-        }
-        out
+        Ok(out)
     }
 
-    /// Restores moments written by [`Self::state`] and the update count.
+    /// Restores moments written by [`Self::state`] and the update count (as copies, which the
+    /// next steps update in place).
     pub fn load_state(&mut self, state: &BTreeMap<String, Tensor>, t: u64) -> Result<()> {
         for (name, var) in &self.vars {
             for (prefix, dst) in [("m", &mut self.m), ("v", &mut self.v)] {
@@ -160,7 +204,7 @@ impl AdamW {
                         var.dims()
                     )
                 }
-                dst.insert(name.clone(), s.clone());
+                dst.insert(name.clone(), owned(s)?);
             }
         }
         self.t = t;
@@ -193,5 +237,106 @@ mod tests {
         assert!(!decays("embed_timestep.weight", 2));
         assert!(!decays("obs_queries.weight", 2));
         assert!(!decays("perceiver_resampler.latents", 2));
+    }
+
+    fn params(seed: u64) -> (BTreeMap<String, Var>, Vec<BTreeMap<String, Tensor>>) {
+        // Sizes that span several kernel chunks and end mid-chunk; a decaying matrix, a bias.
+        let dev = Device::Cpu;
+        let shapes = [("a.weight", (300usize, 251usize)), ("a.bias", (1, 77_777))];
+        let mut rng = seed;
+        let mut draw = |n: usize| -> Vec<f32> {
+            (0..n)
+                .map(|_| {
+                    rng = rng
+                        .wrapping_mul(6364136223846793005)
+                        .wrapping_add(1442695040888963407);
+                    ((rng >> 40) as f32 / (1u64 << 24) as f32 - 0.5) * 2.0
+                })
+                .collect()
+        };
+        let mut vars = BTreeMap::new();
+        for (name, (r, c)) in shapes {
+            let t = Tensor::from_vec(draw(r * c), (r, c), &dev).unwrap();
+            vars.insert(name.to_string(), Var::from_tensor(&t).unwrap());
+        }
+        let steps = (0..3)
+            .map(|_| {
+                shapes
+                    .iter()
+                    .map(|&(name, (r, c))| {
+                        // The matrix's gradient arrives as a transposed (strided) view.
+                        let g = if r > 1 {
+                            Tensor::from_vec(draw(r * c), (c, r), &dev)
+                                .unwrap()
+                                .t()
+                                .unwrap()
+                        } else {
+                            Tensor::from_vec(draw(r * c), (r, c), &dev).unwrap()
+                        };
+                        (name.to_string(), g)
+                    })
+                    .collect()
+            })
+            .collect();
+        (vars, steps)
+    }
+
+    #[test]
+    fn in_place_update_equals_the_tensor_ops_bit_for_bit() {
+        let run = |fused: bool| {
+            let (vars, steps) = params(7);
+            let mut opt = AdamW::new(vars.clone(), (0.9, 0.999), 1e-8, 0.05).unwrap();
+            let mut before = None;
+            for (i, grads) in steps.iter().enumerate() {
+                let id = opt.m["a.weight"].id();
+                opt.step_with(grads, 1e-3 * (i + 1) as f64, fused).unwrap();
+                // The kernels update the moment tensors in place; the tensor ops replace them.
+                assert_eq!(opt.m["a.weight"].id() == id, fused);
+                if i == 0 {
+                    before = Some(opt.state().unwrap());
+                }
+            }
+            let flat = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            let params: Vec<Vec<f32>> = vars.values().map(|v| flat(v.as_tensor())).collect();
+            let state: Vec<Vec<f32>> = opt.state().unwrap().values().map(flat).collect();
+            let before: Vec<Vec<f32>> = before.unwrap().values().map(flat).collect();
+            (params, state, before)
+        };
+        let (p_fused, s_fused, b_fused) = run(true);
+        let (p_ops, s_ops, b_ops) = run(false);
+        assert_eq!(p_fused, p_ops, "parameters");
+        assert_eq!(s_fused, s_ops, "moments");
+        // A state taken after the first step is a copy: later in-place steps leave it alone.
+        assert_eq!(b_fused, b_ops, "state after step 1");
+        assert_ne!(b_fused, s_fused);
+        // The parameters moved.
+        let (vars, _) = params(7);
+        let start: Vec<f32> = vars["a.bias"].flatten_all().unwrap().to_vec1().unwrap();
+        assert_ne!(p_fused[0], start);
+    }
+
+    #[test]
+    fn norm_equals_the_f64_tensor_ops() {
+        let (vars, steps) = params(11);
+        let acc = Accumulated {
+            grads: steps[0].clone(),
+        };
+        let expected = steps[0]
+            .values()
+            .map(|g| {
+                g.to_dtype(DType::F64)
+                    .unwrap()
+                    .sqr()
+                    .unwrap()
+                    .sum_all()
+                    .unwrap()
+                    .to_scalar::<f64>()
+                    .unwrap()
+            })
+            .sum::<f64>()
+            .sqrt();
+        assert_eq!(acc.norm().unwrap(), expected);
+        assert!(expected > 100.0, "{expected}");
+        drop(vars);
     }
 }
