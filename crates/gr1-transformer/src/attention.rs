@@ -3,7 +3,7 @@
 
 use std::sync::{Arc, Mutex};
 
-use candle_core::{CpuStorage, CustomOp1, CustomOp3, Layout, Result, Shape, Storage, Tensor, D};
+use candle_core::{CpuStorage, CustomOp1, CustomOp3, Layout, Result, Shape, Tensor, D};
 
 use crate::norm::softmax_last_dim;
 
@@ -69,7 +69,7 @@ const CHUNK_SCORES: usize = 1 << 22;
 /// As a [`CustomOp3`] it takes q, k and v; as a [`CustomOp1`] it takes the packed `(b, n, 3 c)`
 /// projection of self-attention (GPT-2's `c_attn`, timm's `qkv`), whose gradient it then
 /// returns in one piece.
-struct RecomputedAttention {
+pub(crate) struct RecomputedAttention {
     heads: usize,
     scale: f64,
     keep: Option<Tensor>,
@@ -131,6 +131,32 @@ impl RecomputedAttention {
         q.apply_op3_arc(k, v, Arc::new(Box::new(self)))
     }
 
+    /// Self-attention on a packed `(b, n, 3 c)` projection for an op that records its own
+    /// backward pass ([`crate::fused_block`]): the result for the detached `qkv` (the dropout
+    /// mask drawn as [`multi_head_self_attention`] draws it), and the state that
+    /// [`Self::packed_grads`] takes.
+    pub(crate) fn prepared_self(
+        qkv: &Tensor,
+        heads: usize,
+        scale: f64,
+        mask: ScoreMask<'_>,
+        dropout: Option<f32>,
+    ) -> Result<(Self, Tensor)> {
+        let mut op = Self::new(heads, scale, mask);
+        let (q, k, v) = thirds(&qkv.detach())?;
+        op.prepare(&q, &k, &v, dropout.filter(|p| *p > 0.0))?;
+        let out = op.out.lock().expect("unpoisoned").take();
+        let out = out.ok_or_else(|| candle_core::Error::Msg("attention: no result".into()))?;
+        Ok((op, out))
+    }
+
+    /// The gradient of the packed projection `qkv` for the output's gradient `grad`.
+    pub(crate) fn packed_grads(&self, qkv: &Tensor, grad: &Tensor) -> Result<Tensor> {
+        let (q, k, v) = thirds(qkv)?;
+        let [dq, dk, dv] = self.grads(&q, &k, &v, grad)?;
+        Tensor::cat(&[dq, dk, dv], 2)
+    }
+
     /// The node over a packed `(b, n, 3 c)` self-attention projection.
     fn apply1(mut self, qkv: &Tensor, dropout: Option<f32>) -> Result<Tensor> {
         let (q, k, v) = thirds(&qkv.detach())?;
@@ -144,13 +170,7 @@ impl RecomputedAttention {
         let nk = k.dim(1)?;
         if let Some(p) = dropout {
             let shape = candle_core::Shape::from((b, self.heads, nq, nk));
-            self.drop = match crate::dropout::mask(&shape, p, q.device())? {
-                Some(m) => {
-                    let factor = if p >= 1.0 { 0.0 } else { 1.0 / (1.0 - p) };
-                    Some((m.ne(0f64)?, factor as f64))
-                }
-                None => None,
-            };
+            self.drop = crate::dropout::mask_bytes(&shape, p, q.device())?;
         }
         let fused = self.with_drop_bytes(|drop| {
             crate::kernels::attention::attention_with_dropout(
@@ -326,20 +346,6 @@ impl RecomputedAttention {
         let dq = out.pop().expect("three gradients");
         Ok([dq, dk, dv])
     }
-
-    /// The computed result as the op's storage.
-    fn take_out(&self) -> Result<(CpuStorage, Shape)> {
-        let out = self.out.lock().expect("unpoisoned").take();
-        let out = out.ok_or_else(|| candle_core::Error::Msg("attention applied twice".into()))?;
-        let out = out.contiguous()?;
-        let (storage, layout) = out.storage_and_layout();
-        match &*storage {
-            Storage::Cpu(s) if layout.start_offset() == 0 => {
-                Ok((s.clone(), layout.shape().clone()))
-            }
-            _ => candle_core::bail!("attention: expected a contiguous CPU result"),
-        }
-    }
 }
 
 impl CustomOp3 for RecomputedAttention {
@@ -356,7 +362,7 @@ impl CustomOp3 for RecomputedAttention {
         _: &CpuStorage,
         _: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        self.take_out()
+        crate::kernels::hand_over(&self.out, "attention")
     }
 
     fn bwd(
@@ -378,13 +384,11 @@ impl CustomOp1 for RecomputedAttention {
     }
 
     fn cpu_fwd(&self, _: &CpuStorage, _: &Layout) -> Result<(CpuStorage, Shape)> {
-        self.take_out()
+        crate::kernels::hand_over(&self.out, "attention")
     }
 
     fn bwd(&self, qkv: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
-        let (q, k, v) = thirds(qkv)?;
-        let [dq, dk, dv] = self.grads(&q, &k, &v, grad)?;
-        Ok(Some(Tensor::cat(&[dq, dk, dv], 2)?))
+        Ok(Some(self.packed_grads(qkv, grad)?))
     }
 }
 

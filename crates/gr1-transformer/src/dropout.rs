@@ -27,8 +27,11 @@ fn next_seed() -> u64 {
     })
 }
 
+/// The golden-ratio increment of splitmix64.
+const GOLDEN: u64 = 0x9e37_79b9_7f4a_7c15;
+
 fn splitmix(x: &mut u64) -> u64 {
-    *x = x.wrapping_add(0x9e37_79b9_7f4a_7c15);
+    *x = x.wrapping_add(GOLDEN);
     let mut z = *x;
     z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
     z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
@@ -55,19 +58,48 @@ pub fn mask(shape: &Shape, p: f32, device: &Device) -> Result<Option<Tensor>> {
     if p >= 1.0 {
         return Ok(Some(Tensor::zeros(shape, DType::F32, device)?));
     }
-    let mut state = next_seed();
-    let threshold = (p as f64 * u64::MAX as f64) as u64;
     let keep = 1.0 / (1.0 - p);
-    let mask: Vec<f32> = (0..shape.elem_count())
-        .map(|_| {
-            if splitmix(&mut state) < threshold {
-                0.0
-            } else {
-                keep
-            }
-        })
-        .collect();
+    let mask = draw(shape.elem_count(), p, 0.0, keep);
     Ok(Some(Tensor::from_vec(mask, shape, device)?))
+}
+
+/// [`mask`] as bytes, 0 where it is 0 and 1 elsewhere, with the factor of the kept elements
+/// (`1 / (1 - p)`, or 0 when `p >= 1`): the same draw from the stream, a quarter of the memory.
+pub fn mask_bytes(shape: &Shape, p: f32, device: &Device) -> Result<Option<(Tensor, f64)>> {
+    if p <= 0.0 {
+        return Ok(None);
+    }
+    if p >= 1.0 {
+        return Ok(Some((Tensor::zeros(shape, DType::U8, device)?, 0.0)));
+    }
+    let mask = draw(shape.elem_count(), p, 0u8, 1u8);
+    let factor = 1.0 / (1.0 - p);
+    Ok(Some((
+        Tensor::from_vec(mask, shape, device)?,
+        factor as f64,
+    )))
+}
+
+/// `n` draws of the stream's next generator: `dropped` with probability `p`, else `kept`. The
+/// generator is counter-based (draw i mixes `seed + (i + 1) * golden`), so blocks of it are
+/// drawn in parallel and the values do not depend on the threads.
+fn draw<T: Copy + Send + Sync>(n: usize, p: f32, dropped: T, kept: T) -> Vec<T> {
+    use rayon::prelude::*;
+    const BLOCK: usize = 1 << 16;
+    let seed = next_seed();
+    let threshold = (p as f64 * u64::MAX as f64) as u64;
+    let mut out = vec![kept; n];
+    out.par_chunks_mut(BLOCK)
+        .enumerate()
+        .for_each(|(i, block)| {
+            let mut state = seed.wrapping_add(((i * BLOCK) as u64).wrapping_mul(GOLDEN));
+            for o in block {
+                if splitmix(&mut state) < threshold {
+                    *o = dropped;
+                }
+            }
+        });
+    out
 }
 
 #[cfg(test)]
@@ -87,5 +119,38 @@ mod tests {
         assert!((800..1200).contains(&zeros), "{zeros}");
         let mean = a.iter().sum::<f32>() / a.len() as f32;
         assert!((mean - 1.0).abs() < 0.05);
+    }
+
+    /// The parallel draw is the sequential stream, and the byte mask is the f32 mask.
+    #[test]
+    fn parallel_blocks_draw_the_sequential_stream() {
+        let n = 3 * (1 << 16) + 123;
+        let shape = Shape::from(n);
+        set_seed(9);
+        let m = mask(&shape, 0.25, &Device::Cpu).unwrap().unwrap();
+        let m: Vec<f32> = m.to_vec1().unwrap();
+        set_seed(9);
+        let mut state = next_seed();
+        let threshold = (0.25f64 * u64::MAX as f64) as u64;
+        let expected: Vec<f32> = (0..n)
+            .map(|_| {
+                if splitmix(&mut state) < threshold {
+                    0.0
+                } else {
+                    1.0 / 0.75
+                }
+            })
+            .collect();
+        assert_eq!(m, expected);
+        set_seed(9);
+        let (b, factor) = mask_bytes(&shape, 0.25, &Device::Cpu).unwrap().unwrap();
+        let b: Vec<u8> = b.to_vec1().unwrap();
+        assert_eq!(
+            factor,
+            (1.0f32 / 0.75) as f64,
+            "the f32 factor, as the composition uses"
+        );
+        assert!(b.iter().zip(&m).all(|(&b, &m)| (b == 0) == (m == 0.0)));
+        assert!(b.iter().all(|&b| b <= 1));
     }
 }

@@ -15,6 +15,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::activation::Activation;
 use crate::attention::{multi_head_self_attention, ScoreMask};
+use crate::fused_block::{self, BlockSpec, LinearRef};
 use crate::linear::Conv1D;
 use crate::norm::LayerNorm;
 
@@ -152,9 +153,40 @@ impl Block {
         })
     }
 
-    fn forward(&self, xs: &Tensor, mask: &TrunkMask, train: bool) -> Result<Tensor> {
+    /// The block layer by layer, each layer its own autograd node in training.
+    fn forward_layers(&self, xs: &Tensor, mask: &TrunkMask, train: bool) -> Result<Tensor> {
         let xs = (xs + self.attn.forward(&self.ln_1.forward(xs)?, mask, train)?)?;
         &xs + self.mlp.forward(&self.ln_2.forward(&xs)?, train)?
+    }
+
+    /// In training on the CPU (f32, gr1's kernels) the block is one autograd node
+    /// ([`crate::fused_block`], the dropout masks drawn in the same order); otherwise
+    /// [`Self::forward_layers`]. Both give the same numbers.
+    fn forward(&self, xs: &Tensor, mask: &TrunkMask, train: bool) -> Result<Tensor> {
+        let spec = BlockSpec {
+            ln_1: (self.ln_1.weight(), self.ln_1.bias()),
+            ln_2: (self.ln_2.weight(), self.ln_2.bias()),
+            eps: self.ln_1.eps(),
+            qkv: LinearRef::from(&self.attn.c_attn),
+            proj: LinearRef::from(&self.attn.c_proj),
+            fc1: LinearRef::from(&self.mlp.c_fc),
+            fc2: LinearRef::from(&self.mlp.c_proj),
+            transposed: false,
+            activation: self.mlp.act,
+            heads: self.attn.n_head,
+            scale: 1.0 / ((xs.dim(2)? / self.attn.n_head) as f64).sqrt(),
+            mask: ScoreMask {
+                keep: Some(&mask.causal_keep),
+                bias: Some(&mask.bias),
+            },
+            attn_dropout: train.then_some(self.attn.attn_pdrop),
+            resid_dropout: train.then_some(self.attn.resid_pdrop),
+        };
+        let same_dropout = self.attn.resid_pdrop == self.mlp.resid_pdrop;
+        if same_dropout && self.ln_1.eps() == self.ln_2.eps() && fused_block::applies(&spec, xs) {
+            return fused_block::forward(&spec, xs);
+        }
+        self.forward_layers(xs, mask, train)
     }
 }
 

@@ -33,6 +33,7 @@
 pub mod activation;
 pub mod attention;
 pub mod dropout;
+mod fused_block;
 pub mod gpt2;
 pub mod kernels;
 pub mod layout;

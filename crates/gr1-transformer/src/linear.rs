@@ -123,6 +123,11 @@ impl Conv1D {
     pub fn weight(&self) -> &Tensor {
         &self.weight
     }
+
+    /// The bias `(out,)`.
+    pub fn bias(&self) -> &Tensor {
+        &self.bias
+    }
 }
 
 impl Module for Conv1D {

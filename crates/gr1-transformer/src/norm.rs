@@ -41,6 +41,16 @@ impl LayerNorm {
         self.eps
     }
 
+    /// The affine weight.
+    pub fn weight(&self) -> &Tensor {
+        &self.weight
+    }
+
+    /// The affine bias.
+    pub fn bias(&self) -> &Tensor {
+        &self.bias
+    }
+
     /// The differentiable composition, whatever the inputs: used by [`Self::forward`] when
     /// gradients are tracked and the fused op does not apply, and by tests as the reference.
     pub fn forward_differentiable(&self, xs: &Tensor) -> Result<Tensor> {

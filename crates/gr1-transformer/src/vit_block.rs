@@ -11,6 +11,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::activation::Activation;
 use crate::attention::{multi_head_self_attention, ScoreMask};
+use crate::fused_block::{self, BlockSpec, LinearRef};
 use crate::linear::Linear;
 use crate::norm::LayerNorm;
 
@@ -94,11 +95,43 @@ impl VitBlock {
     }
 }
 
-impl Module for VitBlock {
-    /// `(b, n, dim)` -> `(b, n, dim)`.
-    fn forward(&self, xs: &Tensor) -> Result<Tensor> {
+impl VitBlock {
+    /// The block layer by layer, each layer its own autograd node in training.
+    pub fn forward_layers(&self, xs: &Tensor) -> Result<Tensor> {
         let xs = (xs + self.attn.forward(&self.norm1.forward(xs)?)?)?;
         let hidden = Activation::Gelu.apply(&self.fc1.forward(&self.norm2.forward(&xs)?)?)?;
         &xs + self.fc2.forward(&hidden)?
+    }
+
+    fn spec(&self) -> BlockSpec<'_> {
+        BlockSpec {
+            ln_1: (self.norm1.weight(), self.norm1.bias()),
+            ln_2: (self.norm2.weight(), self.norm2.bias()),
+            eps: self.norm1.eps(),
+            qkv: LinearRef::from(&self.attn.qkv),
+            proj: LinearRef::from(&self.attn.proj),
+            fc1: LinearRef::from(&self.fc1),
+            fc2: LinearRef::from(&self.fc2),
+            transposed: true,
+            activation: Activation::Gelu,
+            heads: self.attn.num_heads,
+            scale: self.attn.scale,
+            mask: ScoreMask::default(),
+            attn_dropout: None,
+            resid_dropout: None,
+        }
+    }
+}
+
+impl Module for VitBlock {
+    /// `(b, n, dim)` -> `(b, n, dim)`. In training on the CPU (f32, gr1's kernels) the block
+    /// is one autograd node ([`crate::fused_block`]); otherwise [`VitBlock::forward_layers`].
+    /// Both give the same numbers.
+    fn forward(&self, xs: &Tensor) -> Result<Tensor> {
+        let spec = self.spec();
+        if self.norm1.eps() == self.norm2.eps() && fused_block::applies(&spec, xs) {
+            return fused_block::forward(&spec, xs);
+        }
+        self.forward_layers(xs)
     }
 }

@@ -374,46 +374,82 @@ impl LinearOp {
         b: Option<&Tensor>,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let g = grad.detach().contiguous()?;
-        let (out_dim, in_dim) = self.dims(w.layout())?;
-        let rows = x.elem_count() / in_dim.max(1);
-        let dev = x.device();
-        let (xs, xa, xb) =
-            f32_data(x).ok_or_else(|| candle_core::Error::Msg("linear: x".into()))?;
-        let (ws, wa, wb) =
-            f32_data(w).ok_or_else(|| candle_core::Error::Msg("linear: W".into()))?;
-        let (gs, ga, gb) =
-            f32_data(&g).ok_or_else(|| candle_core::Error::Msg("linear: G".into()))?;
-        let (xd, wd, gd) = (slice(&xs, xa, xb), slice(&ws, wa, wb), slice(&gs, ga, gb));
-        let dx = if x.track_op() {
-            // (rows x out) * (out x in): W as stored when (out, in), transposed when (in, out).
-            let w_out_in = Operand {
-                data: wd,
-                transposed: !self.transposed,
-            };
-            let dx = product(Operand::plain(gd), w_out_in, rows, in_dim, out_dim);
-            Some(Tensor::from_vec(dx, x.shape(), dev)?)
-        } else {
-            None
-        };
-        let dw = if w.track_op() {
-            let dw = if self.transposed {
-                product(Operand::t(gd), Operand::plain(xd), out_dim, in_dim, rows)
-            } else {
-                product(Operand::t(xd), Operand::plain(gd), in_dim, out_dim, rows)
-            };
-            Some(Tensor::from_vec(dw, w.shape(), dev)?)
-        } else {
-            None
-        };
-        let db = match b {
-            Some(b) if b.track_op() => {
-                Some(Tensor::from_vec(column_sums(gd, out_dim), out_dim, dev)?)
-            }
-            _ => None,
-        };
-        Ok((dx, dw, db))
+        let need = (x.track_op(), w.track_op(), b.is_some_and(|b| b.track_op()));
+        linear_backward(x, w, b.is_some(), self.transposed, grad, need)
     }
+}
+
+/// `bias + x * op(W)` for f32 CPU tensors with no autograd node and no bf16 rounding: the
+/// forward pass of [`LinearOp`], for fused ops that record their own backward pass.
+pub(crate) fn linear_forward(
+    x: &Tensor,
+    w: &Tensor,
+    b: Option<&Tensor>,
+    transposed: bool,
+) -> Result<Tensor> {
+    let (x, w) = (x.detach().contiguous()?, w.detach().contiguous()?);
+    let b = b.map(|b| b.detach().contiguous()).transpose()?;
+    let op = LinearOp { transposed };
+    match &b {
+        Some(b) => x.apply_op3_no_bwd(&w, b, &op),
+        None => x.apply_op2_no_bwd(&w, &op),
+    }
+}
+
+/// The backward pass of a linear layer `bias + x * op(W)` for the output's gradient `grad`:
+/// `(dX, dW, dB)`, each computed only where `need` asks (`dB` also needs `has_bias`).
+pub(crate) fn linear_backward(
+    x: &Tensor,
+    w: &Tensor,
+    has_bias: bool,
+    transposed: bool,
+    grad: &Tensor,
+    (need_x, need_w, need_b): (bool, bool, bool),
+) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+    let g = grad.detach().contiguous()?;
+    let (x, w) = (x.contiguous()?, w.contiguous()?);
+    let (out_dim, in_dim) = LinearOp { transposed }.dims(w.layout())?;
+    let rows = x.elem_count() / in_dim.max(1);
+    let dev = x.device();
+    let (xs, xa, xb) = f32_data(&x).ok_or_else(|| candle_core::Error::Msg("linear: x".into()))?;
+    let (ws, wa, wb) = f32_data(&w).ok_or_else(|| candle_core::Error::Msg("linear: W".into()))?;
+    let (gs, ga, gb) = f32_data(&g).ok_or_else(|| candle_core::Error::Msg("linear: G".into()))?;
+    let (xd, wd, gd) = (slice(&xs, xa, xb), slice(&ws, wa, wb), slice(&gs, ga, gb));
+    if gd.len() != rows * out_dim {
+        candle_core::bail!(
+            "linear backward: gradient {:?} for input {:?}, weight {:?}",
+            g.dims(),
+            x.dims(),
+            w.dims()
+        )
+    }
+    let dx = if need_x {
+        // (rows x out) * (out x in): W as stored when (out, in), transposed when (in, out).
+        let w_out_in = Operand {
+            data: wd,
+            transposed: !transposed,
+        };
+        let dx = product(Operand::plain(gd), w_out_in, rows, in_dim, out_dim);
+        Some(Tensor::from_vec(dx, x.shape(), dev)?)
+    } else {
+        None
+    };
+    let dw = if need_w {
+        let dw = if transposed {
+            product(Operand::t(gd), Operand::plain(xd), out_dim, in_dim, rows)
+        } else {
+            product(Operand::t(xd), Operand::plain(gd), in_dim, out_dim, rows)
+        };
+        Some(Tensor::from_vec(dw, w.shape(), dev)?)
+    } else {
+        None
+    };
+    let db = if need_b && has_bias {
+        Some(Tensor::from_vec(column_sums(gd, out_dim), out_dim, dev)?)
+    } else {
+        None
+    };
+    Ok((dx, dw, db))
 }
 
 impl CustomOp2 for LinearOp {

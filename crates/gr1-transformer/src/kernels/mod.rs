@@ -70,6 +70,24 @@ fn contiguous_f32<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [
     }
 }
 
+/// The storage of a result that an op computed on detached inputs before it was applied (so
+/// that the op's `cpu_fwd` only hands it over), taken from `slot` once.
+pub(crate) fn hand_over(
+    slot: &std::sync::Mutex<Option<Tensor>>,
+    what: &str,
+) -> Result<(CpuStorage, Shape)> {
+    let out = slot.lock().expect("unpoisoned").take();
+    let out = out.ok_or_else(|| candle_core::Error::Msg(format!("{what}: applied twice")))?;
+    let out = out.contiguous()?;
+    let (storage, layout) = out.storage_and_layout();
+    match &*storage {
+        candle_core::Storage::Cpu(s) if layout.start_offset() == 0 => {
+            Ok((s.clone(), layout.shape().clone()))
+        }
+        _ => candle_core::bail!("{what}: expected a contiguous CPU result"),
+    }
+}
+
 /// Runs `fill(out)` on a fresh vector of `n` f32 that `fill` must write entirely, without
 /// zeroing it first (the zero fill costs as much as a cheap element-wise kernel itself).
 pub(crate) fn filled(n: usize, fill: impl FnOnce(&mut [MaybeUninit<f32>])) -> Vec<f32> {
@@ -173,52 +191,64 @@ impl CustomOp3 for LayerNormOp {
         _res: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        const BLOCK_ROWS: usize = 64;
-        let g = grad.detach().contiguous()?;
-        let (xs, xl) = x.storage_and_layout();
-        let (ws, wl) = w.storage_and_layout();
-        let (gs, gl) = g.storage_and_layout();
-        let (xd, wd, gd) = match (&*xs, &*ws, &*gs) {
-            (
-                candle_core::Storage::Cpu(xs),
-                candle_core::Storage::Cpu(ws),
-                candle_core::Storage::Cpu(gs),
-            ) => (
-                contiguous_f32(xs, xl, "layer_norm backward")?,
-                contiguous_f32(ws, wl, "layer_norm backward")?,
-                contiguous_f32(gs, gl, "layer_norm backward")?,
-            ),
-            _ => candle_core::bail!("layer_norm backward: CPU tensors only"),
-        };
-        let dim = wd.len();
-        let mut dw = vec![0f32; dim];
-        let mut db = vec![0f32; dim];
-        let dx = filled(xd.len(), |dx| {
-            if dim == 0 {
-                return;
-            }
-            let block = BLOCK_ROWS * dim;
-            let partial: Vec<(Vec<f32>, Vec<f32>)> = dx
-                .par_chunks_mut(block)
-                .zip(xd.par_chunks(block).zip(gd.par_chunks(block)))
-                .map(|(o, (x, g))| {
-                    let (mut pw, mut pb) = (vec![0f32; dim], vec![0f32; dim]);
-                    math::layer_norm_backward_rows(x, g, wd, o, &mut pw, &mut pb, self.0);
-                    (pw, pb)
-                })
-                .collect();
-            for (pw, pb) in partial {
-                dw.iter_mut().zip(pw).for_each(|(a, v)| *a += v);
-                db.iter_mut().zip(pb).for_each(|(a, v)| *a += v);
-            }
-        });
-        let dev = x.device();
-        Ok((
-            Some(Tensor::from_vec(dx, x.shape(), dev)?),
-            Some(Tensor::from_vec(dw, dim, dev)?),
-            Some(Tensor::from_vec(db, dim, dev)?),
-        ))
+        let (dx, dw, db) = layer_norm_backward(x, w, self.0 as f64, grad)?;
+        Ok((Some(dx), Some(dw), Some(db)))
     }
+}
+
+/// The backward pass of [`layer_norm`] (see [`LayerNormOp`]'s): `(dX, dW, dB)`.
+pub(crate) fn layer_norm_backward(
+    x: &Tensor,
+    w: &Tensor,
+    eps: f64,
+    grad: &Tensor,
+) -> Result<(Tensor, Tensor, Tensor)> {
+    let eps = eps as f32;
+    const BLOCK_ROWS: usize = 64;
+    let g = grad.detach().contiguous()?;
+    let (xs, xl) = x.storage_and_layout();
+    let (ws, wl) = w.storage_and_layout();
+    let (gs, gl) = g.storage_and_layout();
+    let (xd, wd, gd) = match (&*xs, &*ws, &*gs) {
+        (
+            candle_core::Storage::Cpu(xs),
+            candle_core::Storage::Cpu(ws),
+            candle_core::Storage::Cpu(gs),
+        ) => (
+            contiguous_f32(xs, xl, "layer_norm backward")?,
+            contiguous_f32(ws, wl, "layer_norm backward")?,
+            contiguous_f32(gs, gl, "layer_norm backward")?,
+        ),
+        _ => candle_core::bail!("layer_norm backward: CPU tensors only"),
+    };
+    let dim = wd.len();
+    let mut dw = vec![0f32; dim];
+    let mut db = vec![0f32; dim];
+    let dx = filled(xd.len(), |dx| {
+        if dim == 0 {
+            return;
+        }
+        let block = BLOCK_ROWS * dim;
+        let partial: Vec<(Vec<f32>, Vec<f32>)> = dx
+            .par_chunks_mut(block)
+            .zip(xd.par_chunks(block).zip(gd.par_chunks(block)))
+            .map(|(o, (x, g))| {
+                let (mut pw, mut pb) = (vec![0f32; dim], vec![0f32; dim]);
+                math::layer_norm_backward_rows(x, g, wd, o, &mut pw, &mut pb, eps);
+                (pw, pb)
+            })
+            .collect();
+        for (pw, pb) in partial {
+            dw.iter_mut().zip(pw).for_each(|(a, v)| *a += v);
+            db.iter_mut().zip(pb).for_each(|(a, v)| *a += v);
+        }
+    });
+    let dev = x.device();
+    Ok((
+        Tensor::from_vec(dx, x.shape(), dev)?,
+        Tensor::from_vec(dw, dim, dev)?,
+        Tensor::from_vec(db, dim, dev)?,
+    ))
 }
 
 /// Exact-erf GELU. Where `x` tracks gradients, the fast kernel runs forward and the op records
@@ -249,24 +279,30 @@ impl CustomOp1 for GeluOp {
     }
 
     fn bwd(&self, x: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
-        let g = grad.detach().contiguous()?;
-        let (xs, xl) = x.storage_and_layout();
-        let (gs, gl) = g.storage_and_layout();
-        let (xd, gd) = match (&*xs, &*gs) {
-            (candle_core::Storage::Cpu(xs), candle_core::Storage::Cpu(gs)) => (
-                contiguous_f32(xs, xl, "gelu backward")?,
-                contiguous_f32(gs, gl, "gelu backward")?,
-            ),
-            _ => candle_core::bail!("gelu backward: CPU tensors only"),
-        };
-        const CHUNK: usize = 1 << 14;
-        let dx = filled(xd.len(), |out| {
-            out.par_chunks_mut(CHUNK)
-                .zip(xd.par_chunks(CHUNK).zip(gd.par_chunks(CHUNK)))
-                .for_each(|(o, (x, g))| math::gelu_backward_slice(x, g, o))
-        });
-        Ok(Some(Tensor::from_vec(dx, x.shape(), x.device())?))
+        Ok(Some(gelu_backward(x, grad)?))
     }
+}
+
+/// The backward pass of the exact GELU at `x` for the output's gradient `grad`.
+pub(crate) fn gelu_backward(x: &Tensor, grad: &Tensor) -> Result<Tensor> {
+    let x = x.contiguous()?;
+    let g = grad.detach().contiguous()?;
+    let (xs, xl) = x.storage_and_layout();
+    let (gs, gl) = g.storage_and_layout();
+    let (xd, gd) = match (&*xs, &*gs) {
+        (candle_core::Storage::Cpu(xs), candle_core::Storage::Cpu(gs)) => (
+            contiguous_f32(xs, xl, "gelu backward")?,
+            contiguous_f32(gs, gl, "gelu backward")?,
+        ),
+        _ => candle_core::bail!("gelu backward: CPU tensors only"),
+    };
+    const CHUNK: usize = 1 << 14;
+    let dx = filled(xd.len(), |out| {
+        out.par_chunks_mut(CHUNK)
+            .zip(xd.par_chunks(CHUNK).zip(gd.par_chunks(CHUNK)))
+            .for_each(|(o, (x, g))| math::gelu_backward_slice(x, g, o))
+    });
+    Tensor::from_vec(dx, x.shape(), x.device())
 }
 
 /// CLIP's QuickGELU, `x * sigmoid(1.702 x)`.

@@ -1,0 +1,564 @@
+//! A pre-norm transformer block, `x1 = x + attn(ln_1(x))`, `y = x1 + mlp(ln_2(x1))`, as one
+//! autograd node for training on the CPU in f32.
+//!
+//! Built from per-layer nodes (LayerNorm, linear, attention, activation, residual additions),
+//! the block's backward pass makes candle's gradient store allocate a zero-filled tensor and
+//! add into it for every input of every node: about nineteen activation-sized tensors per
+//! block, zeroed, added and freed. Here the forward pass runs on detached tensors, keeping the
+//! intermediates the backward pass needs; one node over `x` and the block's parameters (packed
+//! into one vector) then hands the result over, and its backward pass chains the layers'
+//! backward kernels directly. The kernels and their order are those of the per-layer nodes,
+//! so outputs and gradients are the same bit for bit (a test says so).
+
+use std::sync::{Arc, Mutex};
+
+use candle_core::{CpuStorage, CustomOp2, Layout, Result, Shape, Tensor};
+
+use crate::activation::Activation;
+use crate::attention::{RecomputedAttention, ScoreMask};
+use crate::kernels::gemm::{linear_backward, linear_forward};
+
+/// One linear layer of a block: its weight (`(out, in)` when the block's `transposed`, as
+/// `torch.nn.Linear` stores it, else `(in, out)`, as GPT-2's `Conv1D`) and optional bias.
+#[derive(Clone, Copy)]
+pub(crate) struct LinearRef<'a> {
+    pub weight: &'a Tensor,
+    pub bias: Option<&'a Tensor>,
+}
+
+impl<'a> From<&'a crate::Linear> for LinearRef<'a> {
+    fn from(l: &'a crate::Linear) -> Self {
+        Self {
+            weight: l.weight(),
+            bias: l.bias(),
+        }
+    }
+}
+
+impl<'a> From<&'a crate::Conv1D> for LinearRef<'a> {
+    fn from(c: &'a crate::Conv1D) -> Self {
+        Self {
+            weight: c.weight(),
+            bias: Some(c.bias()),
+        }
+    }
+}
+
+/// What a block is made of.
+pub(crate) struct BlockSpec<'a> {
+    /// `ln_1` / `norm1` weight and bias.
+    pub ln_1: (&'a Tensor, &'a Tensor),
+    /// `ln_2` / `norm2` weight and bias.
+    pub ln_2: (&'a Tensor, &'a Tensor),
+    /// LayerNorm epsilon of both norms.
+    pub eps: f64,
+    /// The packed q|k|v projection.
+    pub qkv: LinearRef<'a>,
+    /// The attention output projection.
+    pub proj: LinearRef<'a>,
+    /// The MLP's first layer.
+    pub fc1: LinearRef<'a>,
+    /// The MLP's second layer.
+    pub fc2: LinearRef<'a>,
+    /// Weights stored `(out, in)`.
+    pub transposed: bool,
+    /// The MLP activation: [`Activation::Gelu`] or [`Activation::Relu`].
+    pub activation: Activation,
+    /// Attention heads.
+    pub heads: usize,
+    /// Score scale.
+    pub scale: f64,
+    /// Constant masks of the attention scores.
+    pub mask: ScoreMask<'a>,
+    /// Dropout on the attention probabilities.
+    pub attn_dropout: Option<f32>,
+    /// Dropout on each residual branch, after its output projection.
+    pub resid_dropout: Option<f32>,
+}
+
+/// Where each parameter sits in the packing order: weight and bias of `ln_1`, `qkv`, `proj`,
+/// `ln_2`, `fc1`, `fc2` (absent biases left out).
+struct Slots {
+    ln_1: (usize, usize),
+    qkv: (usize, Option<usize>),
+    proj: (usize, Option<usize>),
+    ln_2: (usize, usize),
+    fc1: (usize, Option<usize>),
+    fc2: (usize, Option<usize>),
+}
+
+impl Slots {
+    fn new(has_bias: [bool; 4]) -> Self {
+        let mut n = 0;
+        let mut take = || {
+            n += 1;
+            n - 1
+        };
+        let ln_1 = (take(), take());
+        let qkv = (take(), has_bias[0].then(&mut take));
+        let proj = (take(), has_bias[1].then(&mut take));
+        let ln_2 = (take(), take());
+        let fc1 = (take(), has_bias[2].then(&mut take));
+        let fc2 = (take(), has_bias[3].then(&mut take));
+        Self {
+            ln_1,
+            qkv,
+            proj,
+            ln_2,
+            fc1,
+            fc2,
+        }
+    }
+}
+
+impl BlockSpec<'_> {
+    fn has_bias(&self) -> [bool; 4] {
+        [self.qkv, self.proj, self.fc1, self.fc2].map(|l| l.bias.is_some())
+    }
+
+    /// The parameters in packing order ([`Slots`]).
+    fn params(&self) -> Vec<&Tensor> {
+        let mut p = vec![self.ln_1.0, self.ln_1.1];
+        for (i, l) in [self.qkv, self.proj, self.fc1, self.fc2].iter().enumerate() {
+            if i == 2 {
+                p.extend([self.ln_2.0, self.ln_2.1]);
+            }
+            p.push(l.weight);
+            p.extend(l.bias);
+        }
+        p
+    }
+}
+
+/// Whether [`forward`] applies: gr1's kernels, f32 CPU tensors, the activation one the node
+/// differentiates, and something tracking gradients (inference keeps the per-layer path).
+pub(crate) fn applies(spec: &BlockSpec<'_>, x: &Tensor) -> bool {
+    #[cfg(test)]
+    if tests::LAYERS_ONLY.with(|c| c.get()) {
+        return false;
+    }
+    let mut all = spec.params();
+    all.push(x);
+    all.extend(spec.mask.keep);
+    all.extend(spec.mask.bias);
+    crate::kernels::fast_f32_cpu(&all)
+        && matches!(spec.activation, Activation::Gelu | Activation::Relu)
+        && all.iter().any(|t| t.track_op())
+        && !spec.mask.keep.is_some_and(|t| t.track_op())
+        && !spec.mask.bias.is_some_and(|t| t.track_op())
+}
+
+/// The intermediates of the forward pass that the backward pass reads.
+struct Saved {
+    /// The block input, `ln_1`'s output, the q|k|v projection, the attention output.
+    x: Tensor,
+    a: Tensor,
+    qkv: Tensor,
+    o: Tensor,
+    /// After the first residual, `ln_2`'s output, the MLP's pre-activation and activation.
+    x1: Tensor,
+    c: Tensor,
+    h: Tensor,
+    g: Tensor,
+    /// The two residual dropout masks (f32, 0 or `1 / (1 - p)`).
+    drop_attn: Option<Tensor>,
+    drop_mlp: Option<Tensor>,
+}
+
+struct BlockNode {
+    /// Detached parameters, in packing order.
+    params: Vec<Tensor>,
+    slots: Slots,
+    eps: f64,
+    transposed: bool,
+    activation: Activation,
+    attention: RecomputedAttention,
+    saved: Saved,
+    out: Mutex<Option<Tensor>>,
+}
+
+fn residual_dropout(p: Option<f32>, t: &Tensor) -> Result<Option<Tensor>> {
+    match p.filter(|p| *p > 0.0) {
+        Some(p) => crate::dropout::mask(t.shape(), p, t.device()),
+        None => Ok(None),
+    }
+}
+
+fn times(t: Tensor, mask: &Option<Tensor>) -> Result<Tensor> {
+    match mask {
+        Some(m) => t.mul(m),
+        None => Ok(t),
+    }
+}
+
+fn layer_norm(x: &Tensor, (w, b): (&Tensor, &Tensor), eps: f64) -> Result<Tensor> {
+    crate::kernels::layer_norm(x, w, b, eps)
+        .ok_or_else(|| candle_core::Error::Msg("fused block: LayerNorm needs f32 CPU".into()))?
+}
+
+/// The block applied to `x` `(b, n, dim)` as one node (see the module docs). The dropout masks
+/// are drawn in the per-layer path's order: attention probabilities, then the attention
+/// branch, then the MLP branch.
+pub(crate) fn forward(spec: &BlockSpec<'_>, x: &Tensor) -> Result<Tensor> {
+    #[cfg(test)]
+    tests::CALLS.with(|c| c.set(c.get() + 1));
+    let params: Vec<Tensor> = spec.params().iter().map(|t| t.detach()).collect();
+    let slots = Slots::new(spec.has_bias());
+    let xd = x.detach();
+    let linear = |x: &Tensor, (w, b): (usize, Option<usize>)| {
+        linear_forward(x, &params[w], b.map(|b| &params[b]), spec.transposed)
+    };
+    let norm =
+        |x: &Tensor, (w, b): (usize, usize)| layer_norm(x, (&params[w], &params[b]), spec.eps);
+
+    let a = norm(&xd, slots.ln_1)?;
+    let qkv = linear(&a, slots.qkv)?;
+    let (attention, o) = RecomputedAttention::prepared_self(
+        &qkv,
+        spec.heads,
+        spec.scale,
+        spec.mask,
+        spec.attn_dropout,
+    )?;
+    let p = linear(&o, slots.proj)?;
+    let drop_attn = residual_dropout(spec.resid_dropout, &p)?;
+    let x1 = (&xd + times(p, &drop_attn)?)?;
+    let c = norm(&x1, slots.ln_2)?;
+    let h = linear(&c, slots.fc1)?;
+    let g = match spec.activation {
+        Activation::Relu => h.relu()?,
+        _ => crate::kernels::gelu(&h)?,
+    };
+    let f = linear(&g, slots.fc2)?;
+    let drop_mlp = residual_dropout(spec.resid_dropout, &f)?;
+    let y = (&x1 + times(f, &drop_mlp)?)?;
+
+    let flat: Vec<Tensor> = spec
+        .params()
+        .iter()
+        .map(|t| t.flatten_all())
+        .collect::<Result<_>>()?;
+    let packed = Tensor::cat(&flat, 0)?;
+    let node = BlockNode {
+        params,
+        slots,
+        eps: spec.eps,
+        transposed: spec.transposed,
+        activation: spec.activation,
+        attention,
+        saved: Saved {
+            x: xd,
+            a,
+            qkv,
+            o,
+            x1,
+            c,
+            h,
+            g,
+            drop_attn,
+            drop_mlp,
+        },
+        out: Mutex::new(Some(y)),
+    };
+    x.apply_op2_arc(&packed, Arc::new(Box::new(node)))
+}
+
+impl BlockNode {
+    /// `(dx, [dparam...])` for the output's gradient `dy`; parameter gradients only when
+    /// `need_params`.
+    fn grads(&self, dy: &Tensor, need_params: bool) -> Result<(Tensor, Vec<Tensor>)> {
+        let s = &self.saved;
+        let Slots {
+            ln_1,
+            qkv,
+            proj,
+            ln_2,
+            fc1,
+            fc2,
+        } = self.slots;
+        let mut grads: Vec<Option<Tensor>> = vec![None; self.params.len()];
+        let need = (true, need_params, need_params);
+        let mut linear = |x: &Tensor, (w, b): (usize, Option<usize>), g: &Tensor| {
+            let (dx, dw, db) =
+                linear_backward(x, &self.params[w], b.is_some(), self.transposed, g, need)?;
+            grads[w] = dw;
+            if let Some(b) = b {
+                grads[b] = db;
+            }
+            dx.ok_or_else(|| candle_core::Error::Msg("fused block: no input gradient".into()))
+        };
+        // MLP branch: y = x1 + drop(fc2(act(fc1(ln_2(x1))))).
+        let df = times(dy.clone(), &s.drop_mlp)?;
+        let dg = linear(&s.g, fc2, &df)?;
+        let dh = match self.activation {
+            Activation::Relu => relu_backward(&s.h, &dg)?,
+            _ => crate::kernels::gelu_backward(&s.h, &dg)?,
+        };
+        let dc = linear(&s.c, fc1, &dh)?;
+        let (dx1_ln, dw2, db2) =
+            crate::kernels::layer_norm_backward(&s.x1, &self.params[ln_2.0], self.eps, &dc)?;
+        let dx1 = (dy + dx1_ln)?;
+        // Attention branch: x1 = x + drop(proj(attn(qkv(ln_1(x))))).
+        let dp = times(dx1.clone(), &s.drop_attn)?;
+        let d_o = linear(&s.o, proj, &dp)?;
+        let dqkv = self.attention.packed_grads(&s.qkv, &d_o)?;
+        let da = linear(&s.a, qkv, &dqkv)?;
+        let (dx_ln, dw1, db1) =
+            crate::kernels::layer_norm_backward(&s.x, &self.params[ln_1.0], self.eps, &da)?;
+        let dx = (dx1 + dx_ln)?;
+        if !need_params {
+            return Ok((dx, Vec::new()));
+        }
+        grads[ln_1.0] = Some(dw1);
+        grads[ln_1.1] = Some(db1);
+        grads[ln_2.0] = Some(dw2);
+        grads[ln_2.1] = Some(db2);
+        let grads = grads
+            .into_iter()
+            .map(|g| g.ok_or_else(|| candle_core::Error::Msg("fused block: missing grad".into())))
+            .collect::<Result<_>>()?;
+        Ok((dx, grads))
+    }
+}
+
+/// candle's ReLU derivative: `grad * (x >= 0)`.
+fn relu_backward(x: &Tensor, grad: &Tensor) -> Result<Tensor> {
+    grad * x.ge(&x.zeros_like()?)?.to_dtype(x.dtype())?
+}
+
+impl CustomOp2 for BlockNode {
+    fn name(&self) -> &'static str {
+        "gr1-fused-block"
+    }
+
+    fn cpu_fwd(
+        &self,
+        _: &CpuStorage,
+        _: &Layout,
+        _: &CpuStorage,
+        _: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        crate::kernels::hand_over(&self.out, "fused block")
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        packed: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let (dx, dparams) = self.grads(&grad.detach(), packed.track_op())?;
+        let dpacked = if packed.track_op() {
+            let flat: Vec<Tensor> = dparams
+                .iter()
+                .map(|t| t.flatten_all())
+                .collect::<Result<_>>()?;
+            Some(Tensor::cat(&flat, 0)?)
+        } else {
+            None
+        };
+        Ok((x.track_op().then_some(dx), dpacked))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use std::cell::Cell;
+
+    use candle_core::{DType, Device, Module, Tensor, Var};
+    use candle_nn::{VarBuilder, VarMap};
+
+    use crate::kernels::{set_kernel_set, KernelSet};
+    use crate::{VitBlock, VitBlockConfig};
+
+    thread_local! {
+        /// Fused blocks applied on this thread.
+        pub(super) static CALLS: Cell<usize> = const { Cell::new(0) };
+        /// Set: every block runs layer by layer.
+        pub(super) static LAYERS_ONLY: Cell<bool> = const { Cell::new(false) };
+    }
+
+    fn calls() -> usize {
+        CALLS.with(|c| c.get())
+    }
+
+    fn values(t: &Tensor) -> Vec<f32> {
+        t.flatten_all().unwrap().to_vec1().unwrap()
+    }
+
+    /// `h`, and the gradients of `sum(h * r)` for `x` and every variable of `varmap` but the
+    /// trunk's unused `wte` (GR-1 passes `inputs_embeds`).
+    fn outputs_and_grads(
+        h: &Tensor,
+        r: &Tensor,
+        x: &Var,
+        varmap: &VarMap,
+    ) -> Vec<(String, Vec<f32>)> {
+        let grads = h.mul(r).unwrap().sum_all().unwrap().backward().unwrap();
+        let mut out = vec![("output".to_string(), values(h))];
+        out.push(("x".into(), values(grads.get(x.as_tensor()).unwrap())));
+        for (name, var) in varmap.data().lock().unwrap().iter() {
+            if name.ends_with("wte.weight") {
+                continue;
+            }
+            let g = grads
+                .get(var.as_tensor())
+                .unwrap_or_else(|| panic!("{name}"));
+            out.push((name.clone(), values(g)));
+        }
+        out
+    }
+
+    /// The same values bit for bit, none of them all zero.
+    fn assert_same(a: &[(String, Vec<f32>)], b: &[(String, Vec<f32>)]) {
+        assert_eq!(a.len(), b.len());
+        for ((name, a), (_, b)) in a.iter().zip(b) {
+            assert_eq!(a, b, "{name}");
+            assert!(a.iter().any(|v| *v != 0.0), "{name} is all zero");
+        }
+    }
+
+    /// Two blocks in a row, fused and layer by layer: the same outputs, input gradient and
+    /// parameter gradients, bit for bit.
+    #[test]
+    fn fused_vit_blocks_equal_the_per_layer_nodes_bit_for_bit() {
+        set_kernel_set(KernelSet::Fast);
+        let dev = Device::Cpu;
+        let cfg = VitBlockConfig {
+            dim: 32,
+            num_heads: 4,
+            mlp_ratio: 4.0,
+            qkv_bias: true,
+            layer_norm_eps: 1e-5,
+        };
+        let varmap = VarMap::new();
+        let vb = VarBuilder::from_varmap(&varmap, DType::F32, &dev);
+        let blocks: Vec<VitBlock> = (0..2)
+            .map(|i| VitBlock::new(&cfg, vb.pp(format!("blocks.{i}"))).unwrap())
+            .collect();
+        // The default init leaves the norms at 1 and 0; move them so their gradients matter.
+        for (name, var) in varmap.data().lock().unwrap().iter() {
+            if name.contains("norm") || name.ends_with("bias") {
+                let t = Tensor::randn(0f32, 0.5, var.dims(), &dev).unwrap();
+                var.set(&(var.as_tensor() + t).unwrap()).unwrap();
+            }
+        }
+        let x = Var::from_tensor(&Tensor::randn(0f32, 1.0, (3, 13, 32), &dev).unwrap()).unwrap();
+        let r = Tensor::randn(0f32, 1.0, (3, 13, 32), &dev).unwrap();
+        let run = |fused: bool| {
+            let mut h = x.as_tensor().clone();
+            for b in &blocks {
+                h = if fused {
+                    b.forward(&h).unwrap()
+                } else {
+                    b.forward_layers(&h).unwrap()
+                };
+            }
+            outputs_and_grads(&h, &r, &x, &varmap)
+        };
+        let before = calls();
+        let fused = run(true);
+        assert_eq!(calls(), before + 2, "both blocks ran fused");
+        let layers = run(false);
+        assert_eq!(calls(), before + 2, "forward_layers runs no fused block");
+        assert_eq!(fused.len(), 2 + 2 * 12);
+        assert_same(&fused, &layers);
+    }
+
+    /// With frozen parameters only the input's gradient is made, and it is the same.
+    #[test]
+    fn frozen_parameters_get_no_gradient() {
+        set_kernel_set(KernelSet::Fast);
+        let dev = Device::Cpu;
+        let cfg = VitBlockConfig {
+            dim: 16,
+            num_heads: 2,
+            mlp_ratio: 2.0,
+            qkv_bias: false,
+            layer_norm_eps: 1e-6,
+        };
+        let varmap = VarMap::new();
+        VitBlock::new(&cfg, VarBuilder::from_varmap(&varmap, DType::F32, &dev)).unwrap();
+        let frozen: std::collections::HashMap<String, Tensor> = varmap
+            .data()
+            .lock()
+            .unwrap()
+            .iter()
+            .map(|(k, v)| (k.clone(), (v.as_tensor().detach() + 0.1).unwrap()))
+            .collect();
+        let block =
+            VitBlock::new(&cfg, VarBuilder::from_tensors(frozen, DType::F32, &dev)).unwrap();
+        let x = Var::from_tensor(&Tensor::randn(0f32, 1.0, (2, 5, 16), &dev).unwrap()).unwrap();
+        let grad_of = |fused: bool| {
+            let y = if fused {
+                block.forward(x.as_tensor()).unwrap()
+            } else {
+                block.forward_layers(x.as_tensor()).unwrap()
+            };
+            let g = y.sqr().unwrap().sum_all().unwrap().backward().unwrap();
+            values(g.get(x.as_tensor()).unwrap())
+        };
+        let before = calls();
+        let fused = grad_of(true);
+        assert_eq!(calls(), before + 1);
+        let layers = grad_of(false);
+        assert_eq!(fused, layers);
+        let y = block.forward(x.as_tensor()).unwrap();
+        assert_ne!(
+            values(&y),
+            values(x.as_tensor()),
+            "the block does something"
+        );
+    }
+
+    /// The GPT-2 trunk in training (dropout on, causal and padding masks): fused and layer by
+    /// layer give the same outputs and gradients bit for bit, and draw the same masks.
+    #[test]
+    fn fused_gpt2_trunk_equals_the_per_layer_nodes_bit_for_bit() {
+        use crate::{CausalTransformer, Gpt2Config, TokenLayout};
+        set_kernel_set(KernelSet::Fast);
+        let dev = Device::Cpu;
+        let cfg = Gpt2Config {
+            n_embd: 32,
+            n_layer: 2,
+            n_head: 4,
+            n_inner: 64,
+            ..Gpt2Config::gr1_calvin()
+        };
+        let varmap = VarMap::new();
+        let vb = VarBuilder::from_varmap(&varmap, DType::F32, &dev);
+        let trunk = CausalTransformer::new(&cfg, vb.pp("transformer")).unwrap();
+        for (name, var) in varmap.data().lock().unwrap().iter() {
+            if name.contains("ln_") || name.ends_with("bias") {
+                let t = Tensor::randn(0f32, 0.5, var.dims(), &dev).unwrap();
+                var.set(&(var.as_tensor() + t).unwrap()).unwrap();
+            }
+        }
+        let layout = TokenLayout::evaluation(9, true);
+        let key_mask = layout
+            .key_mask(&Tensor::new(&[[1u8, 1], [1, 0]], &dev).unwrap(), DType::F32)
+            .unwrap();
+        let s = 2 * layout.tokens_per_step();
+        let x = Var::from_tensor(&Tensor::randn(0f32, 1.0, (2, s, 32), &dev).unwrap()).unwrap();
+        let r = Tensor::randn(0f32, 1.0, (2, s, 32), &dev).unwrap();
+        let run = |layers_only: bool| {
+            LAYERS_ONLY.with(|c| c.set(layers_only));
+            crate::dropout::set_seed(17);
+            let h = trunk.forward(x.as_tensor(), &key_mask, true).unwrap();
+            LAYERS_ONLY.with(|c| c.set(false));
+            outputs_and_grads(&h, &r, &x, &varmap)
+        };
+        let before = calls();
+        let fused = run(false);
+        assert_eq!(calls(), before + 2, "both blocks ran fused");
+        let layers = run(true);
+        assert_eq!(calls(), before + 2);
+        assert_eq!(fused.len(), 2 + 2 * 12 + 2, "blocks and ln_f");
+        assert_same(&fused, &layers);
+        // Dropout is on: another mask stream gives another result.
+        crate::dropout::set_seed(18);
+        let other = trunk.forward(x.as_tensor(), &key_mask, true).unwrap();
+        assert_ne!(values(&other), fused[0].1);
+    }
+}
