@@ -12,7 +12,7 @@
 
 use candle_core::{Module, Result, Tensor};
 use candle_nn::{Init, VarBuilder};
-use gr1_transformer::attention::{multi_head_attention, ScoreMask};
+use gr1_transformer::attention::{multi_head_attention_kv, ScoreMask};
 use gr1_transformer::{Activation, LayerNorm, Linear};
 use serde::{Deserialize, Serialize};
 
@@ -95,17 +95,8 @@ impl PerceiverAttention {
         let latents = self.norm_latents.forward(latents)?;
         let q = self.to_q.forward(&latents)?;
         let kv = self.to_kv.forward(&Tensor::cat(&[&media, &latents], 1)?)?;
-        let inner = q.dim(2)?;
-        let (k, v) = (kv.narrow(2, 0, inner)?, kv.narrow(2, inner, inner)?);
-        let out = multi_head_attention(
-            &q,
-            &k,
-            &v,
-            self.heads,
-            self.scale,
-            ScoreMask::default(),
-            None,
-        )?;
+        let out =
+            multi_head_attention_kv(&q, &kv, self.heads, self.scale, ScoreMask::default(), None)?;
         self.to_out.forward(&out)
     }
 }

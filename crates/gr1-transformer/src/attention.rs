@@ -3,7 +3,7 @@
 
 use std::sync::{Arc, Mutex};
 
-use candle_core::{CpuStorage, CustomOp1, CustomOp3, Layout, Result, Shape, Tensor, D};
+use candle_core::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor, D};
 
 use crate::norm::softmax_last_dim;
 
@@ -95,6 +95,12 @@ fn batch_chunk(t: &Tensor, b: usize, start: usize, len: usize) -> Result<Tensor>
     }
 }
 
+/// The two `(b, n, c)` halves of a packed `(b, n, 2 c)` key|value projection.
+fn halves(kv: &Tensor) -> Result<(Tensor, Tensor)> {
+    let c = kv.dim(D::Minus1)? / 2;
+    Ok((kv.narrow(2, 0, c)?, kv.narrow(2, c, c)?))
+}
+
 /// The three `(b, n, c)` thirds of a packed `(b, n, 3 c)` projection.
 fn thirds(qkv: &Tensor) -> Result<(Tensor, Tensor, Tensor)> {
     let c = qkv.dim(D::Minus1)? / 3;
@@ -129,6 +135,13 @@ impl RecomputedAttention {
     ) -> Result<Tensor> {
         self.prepare(&q.detach(), &k.detach(), &v.detach(), dropout)?;
         q.apply_op3_arc(k, v, Arc::new(Box::new(self)))
+    }
+
+    /// The node over `q` and a packed `(b, n_k, 2 c)` key|value projection.
+    fn apply_q_kv(mut self, q: &Tensor, kv: &Tensor, dropout: Option<f32>) -> Result<Tensor> {
+        let (k, v) = halves(&kv.detach())?;
+        self.prepare(&q.detach(), &k, &v, dropout)?;
+        q.apply_op2_arc(kv, Arc::new(Box::new(self)))
     }
 
     /// Self-attention on a packed `(b, n, 3 c)` projection for an op that records its own
@@ -392,6 +405,34 @@ impl CustomOp1 for RecomputedAttention {
     }
 }
 
+impl CustomOp2 for RecomputedAttention {
+    fn name(&self) -> &'static str {
+        "gr1-recomputed-cross-attention"
+    }
+
+    fn cpu_fwd(
+        &self,
+        _: &CpuStorage,
+        _: &Layout,
+        _: &CpuStorage,
+        _: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        crate::kernels::hand_over(&self.out, "attention")
+    }
+
+    fn bwd(
+        &self,
+        q: &Tensor,
+        kv: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let (k, v) = halves(kv)?;
+        let [dq, dk, dv] = self.grads(q, &k, &v, grad)?;
+        Ok((Some(dq), Some(Tensor::cat(&[dk, dv], 2)?)))
+    }
+}
+
 /// `(b, n, heads * d)` -> `(b, heads, n, d)` with the head-major channel split
 /// (channel = head * d + i) that PyTorch's `view(b, n, heads, d).transpose(1, 2)` gives.
 pub fn split_heads(xs: &Tensor, heads: usize) -> Result<Tensor> {
@@ -467,6 +508,26 @@ pub fn multi_head_self_attention(
     }
     let (q, k, v) = thirds(qkv)?;
     multi_head_attention(&q, &k, &v, heads, scale, mask, dropout)
+}
+
+/// [`multi_head_attention`] with keys and values in one packed `(b, n_k, 2 * heads * d)`
+/// projection (k, then v, along the last dimension), as the perceiver resampler's `to_kv`
+/// gives them. In training the node takes the projection itself, so its gradient comes back in
+/// one piece rather than as two zero-padded halves.
+pub fn multi_head_attention_kv(
+    q: &Tensor,
+    kv: &Tensor,
+    heads: usize,
+    scale: f64,
+    mask: ScoreMask<'_>,
+    dropout: Option<f32>,
+) -> Result<Tensor> {
+    if recompute(&[q, kv], mask) {
+        let op = RecomputedAttention::new(heads, scale, mask);
+        return op.apply_q_kv(q, kv, dropout.filter(|p| *p > 0.0));
+    }
+    let (k, v) = halves(kv)?;
+    multi_head_attention(q, &k, &v, heads, scale, mask, dropout)
 }
 
 /// The differentiable composition over packed projections.
@@ -636,6 +697,26 @@ mod tests {
             crate::dropout::set_seed(9);
             let reference = composed(q.as_tensor(), &k, &v, h, scale, mask, dropout).unwrap();
             check(&node, &reference, &[("q", &q), ("kv", &kv)], &what);
+            // The same from the packed kv itself (the CustomOp2 node): the CustomOp3 node's
+            // output and gradients, bit for bit.
+            let mut op = RecomputedAttention::new(h, scale, mask);
+            op.chunk_scores = chunk_scores;
+            op.fused = fused;
+            crate::dropout::set_seed(9);
+            let packed = op
+                .apply_q_kv(q.as_tensor(), kv.as_tensor(), dropout)
+                .unwrap();
+            check(&packed, &reference, &[("q", &q), ("kv", &kv)], &what);
+            let flat = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            assert_eq!(flat(&packed), flat(&node), "{what}: packed kv output");
+            let (gp, gn) = (
+                weighted_sum(&packed).backward().unwrap(),
+                weighted_sum(&node).backward().unwrap(),
+            );
+            for var in [&q, &kv] {
+                let (a, b) = (gp.get(var).unwrap(), gn.get(var).unwrap());
+                assert_eq!(flat(a), flat(b), "{what}: packed kv gradients");
+            }
         }
     }
 

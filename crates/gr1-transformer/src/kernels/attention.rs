@@ -1,8 +1,8 @@
 //! Fused multi-head attention for f32 CPU tensors, on the packed `(b, n, heads * d)` layout the
 //! projections produce (no head transposes, no intermediate `(b, h, n, n)` tensors).
 //!
-//! One task per (batch, head), run in parallel: gather that head's q, k, v rows, `S = q k^T *
-//! scale` with a single-threaded GEMM (the `gemm` crate candle itself uses), the mask
+//! One task per (batch, head), run in parallel: `S = q k^T * scale` from that head's q and k
+//! columns where they lie (strided operands, no copy) with a single-threaded GEMM (the `gemm` crate candle itself uses), the mask
 //! (`S * keep + bias`, GPT-2's -1e4 replacement), a row softmax ([`super::math::softmax_rows`]),
 //! and `S v` written straight into the head's columns of the output.
 
@@ -32,12 +32,6 @@ impl<'a> View<'a> {
             row_stride: stride[1],
             dims: (dims[0], dims[1], dims[2]),
         })
-    }
-
-    /// Row `r` of batch `b`, channels `[c0, c0 + len)`.
-    fn row(&self, b: usize, r: usize, c0: usize, len: usize) -> &[f32] {
-        let start = self.offset + b * self.batch_stride + r * self.row_stride + c0;
-        &self.data[start..start + len]
     }
 }
 
@@ -110,6 +104,13 @@ unsafe fn product(
     }
 }
 
+/// One head of a packed view: row `r`, channel `i` at `ptr + r * rs + i`.
+#[derive(Clone, Copy)]
+struct Head {
+    ptr: *const f32,
+    rs: usize,
+}
+
 /// The checked inputs of one attention: packed q, k, v views and the masks.
 struct Parsed<'a> {
     q: View<'a>,
@@ -130,31 +131,39 @@ impl Parsed<'_> {
         (b, nq, self.k.dims.1, c)
     }
 
-    /// Head `h` of batch element `bi` of `view`, `(n, d)` contiguous.
-    fn gather(&self, view: &View, bi: usize, h: usize) -> Vec<f32> {
+    /// Head `h` of batch element `bi` of `view` in place: an `(n, d)` matrix with row stride
+    /// `rs` (the products read it where it lies, without a copy).
+    fn head(&self, view: &View, bi: usize, h: usize) -> Head {
         let n = view.dims.1;
-        let mut m = Vec::with_capacity(n * self.d);
-        for r in 0..n {
-            m.extend_from_slice(view.row(bi, r, h * self.d, self.d));
+        let start = view.offset + bi * view.batch_stride + h * self.d;
+        let end = start + n.saturating_sub(1) * view.row_stride + self.d;
+        assert!(
+            n == 0 || end <= view.data.len(),
+            "attention: head outside its tensor"
+        );
+        Head {
+            // SAFETY: start <= end <= len (checked above; start alone when n == 0).
+            ptr: unsafe { view.data.as_ptr().add(start.min(view.data.len())) },
+            rs: view.row_stride,
         }
-        m
     }
 
     /// `softmax(q k^T * scale * keep + bias)` of one head, `(nq, nk)`.
-    fn probabilities(&self, bi: usize, qh: &[f32], kh: &[f32]) -> Vec<f32> {
+    fn probabilities(&self, bi: usize, qh: Head, kh: Head) -> Vec<f32> {
         let (_, nq, nk, _) = self.dims();
         let d = self.d;
         let mut scores = vec![0f32; nq * nk];
-        // SAFETY: qh (nq x d), kh (nk x d) and scores (nq x nk) are contiguous row-major.
+        // SAFETY: qh (nq x d) and kh (nk x d) are heads of their views ([`Self::head`]),
+        // scores (nq x nk) is contiguous row-major.
         unsafe {
             product(
                 (nq, nk, d),
                 scores.as_mut_ptr(),
                 nk,
-                qh.as_ptr(),
-                (1, d),
-                kh.as_ptr(),
-                (d, 1),
+                qh.ptr,
+                (1, qh.rs),
+                kh.ptr,
+                (kh.rs, 1),
                 self.scale,
             );
         }
@@ -323,13 +332,14 @@ pub fn attention_with_dropout(
         (0..b * p.heads).into_par_iter().for_each(move |task| {
             let (bi, h) = (task / p.heads, task % p.heads);
             let (qh, kh, vh) = (
-                p.gather(&p.q, bi, h),
-                p.gather(&p.k, bi, h),
-                p.gather(&p.v, bi, h),
+                p.head(&p.q, bi, h),
+                p.head(&p.k, bi, h),
+                p.head(&p.v, bi, h),
             );
-            let mut probs = p.probabilities(bi, &qh, &kh);
+            let mut probs = p.probabilities(bi, qh, kh);
             apply_drop(&mut probs, drop, task);
-            // SAFETY: task (bi, h) writes rows bi*nq.. and columns h*d..(h+1)*d only.
+            // SAFETY: vh is a head of its view; task (bi, h) writes rows bi*nq.. and columns
+            // h*d..(h+1)*d only.
             unsafe {
                 product(
                     (nq, d, nk),
@@ -337,8 +347,8 @@ pub fn attention_with_dropout(
                     c,
                     probs.as_ptr(),
                     (1, nk),
-                    vh.as_ptr(),
-                    (1, d),
+                    vh.ptr,
+                    (1, vh.rs),
                     1.0,
                 );
             }
@@ -388,16 +398,17 @@ pub fn attention_backward(
         (0..b * p.heads).into_par_iter().for_each(move |task| {
             let (bi, h) = (task / p.heads, task % p.heads);
             let (qh, kh, vh) = (
-                p.gather(&p.q, bi, h),
-                p.gather(&p.k, bi, h),
-                p.gather(&p.v, bi, h),
+                p.head(&p.q, bi, h),
+                p.head(&p.k, bi, h),
+                p.head(&p.v, bi, h),
             );
-            let gh = p.gather(gv, bi, h);
-            let probs = p.probabilities(bi, &qh, &kh);
+            let gh = p.head(gv, bi, h);
+            let probs = p.probabilities(bi, qh, kh);
             let mut dropped = probs.clone();
             apply_drop(&mut dropped, drop, task);
             let mut dp = vec![0f32; nq * nk];
-            // SAFETY: every buffer is contiguous row-major of the sizes named; task (bi, h)
+            // SAFETY: qh, kh, vh, gh are heads of their views, every other buffer is contiguous
+            // row-major of the sizes named; task (bi, h)
             // writes rows of batch element bi and columns h*d..(h+1)*d of dq, dk, dv only.
             unsafe {
                 // dV (nk x d) = (P D)^T (nk x nq) G (nq x d)
@@ -407,8 +418,8 @@ pub fn attention_backward(
                     c,
                     dropped.as_ptr(),
                     (nk, 1),
-                    gh.as_ptr(),
-                    (1, d),
+                    gh.ptr,
+                    (1, gh.rs),
                     1.0,
                 );
                 // dP (nq x nk) = G (nq x d) V^T (d x nk)
@@ -416,10 +427,10 @@ pub fn attention_backward(
                     (nq, nk, d),
                     dp.as_mut_ptr(),
                     nk,
-                    gh.as_ptr(),
-                    (1, d),
-                    vh.as_ptr(),
-                    (d, 1),
+                    gh.ptr,
+                    (1, gh.rs),
+                    vh.ptr,
+                    (vh.rs, 1),
                     1.0,
                 );
             }
@@ -445,8 +456,8 @@ pub fn attention_backward(
                     c,
                     dp.as_ptr(),
                     (1, nk),
-                    kh.as_ptr(),
-                    (1, d),
+                    kh.ptr,
+                    (1, kh.rs),
                     1.0,
                 );
                 // dK (nk x d) = dS^T (nk x nq) Q (nq x d)
@@ -456,8 +467,8 @@ pub fn attention_backward(
                     c,
                     dp.as_ptr(),
                     (nk, 1),
-                    qh.as_ptr(),
-                    (1, d),
+                    qh.ptr,
+                    (1, qh.rs),
                     1.0,
                 );
             }
