@@ -1,7 +1,7 @@
 //! The demo's settings: how much data, which tasks, how many steps, how many chains. `quick()`
-//! is sized to finish within 5 minutes on a 2-core machine (92 s measured; 0.026 s per
-//! fine-tuning step of 16 samples from the feature cache without video prediction, 0.12 s per
-//! pre-training step), `full()` within 30 (403 s measured; 0.081 s per fine-tuning step with
+//! is sized to finish within 5 minutes on a 2-core machine (77 s measured; 0.022 s per
+//! fine-tuning step of 16 samples from the feature cache without video prediction, 0.11 s per
+//! pre-training step), `full()` within 30 (335 s measured; 0.065 s per fine-tuning step with
 //! video prediction).
 
 use gr1_sim::lang::Phrasing;
@@ -124,20 +124,20 @@ impl DemoConfig {
     }
 
     /// About how long the demo takes on a 2-core machine, in seconds, from the per-step times
-    /// measured there (pre-training 0.12 s; fine-tuning from the feature cache 0.081 s with video
-    /// prediction, 0.026 s without; 0.12 s per evaluated chain and policy; data and caching
+    /// measured there (pre-training 0.11 s; fine-tuning from the feature cache 0.065 s with video
+    /// prediction, 0.022 s without; 0.085 s per evaluated chain and policy; data and caching
     /// about 5 s plus 0.03 s an episode).
     pub fn estimated_seconds(&self) -> f64 {
         let runs = self.finetunes();
-        let step = |video: bool| if video { 0.081 } else { 0.026 };
+        let step = |video: bool| if video { 0.065 } else { 0.022 };
         let finetune: f64 = runs
             .iter()
             .map(|r| step(r.1) * self.finetune_steps as f64)
             .sum();
         5.0 + 0.03 * (self.episodes + self.val_episodes) as f64
-            + 0.12 * self.pretrain_steps as f64
+            + 0.11 * self.pretrain_steps as f64
             + finetune
-            + (runs.len() + 1) as f64 * 0.12 * self.chains as f64
+            + (runs.len() + 1) as f64 * 0.085 * self.chains as f64
     }
 
     /// The demo's model configuration.
