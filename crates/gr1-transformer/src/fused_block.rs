@@ -150,8 +150,8 @@ pub(crate) fn applies(spec: &BlockSpec<'_>, x: &Tensor) -> bool {
 
 /// The intermediates of the forward pass that the backward pass reads.
 struct Saved {
-    /// The block input, `ln_1`'s output, the q|k|v projection, the attention output.
-    x: Tensor,
+    /// `ln_1`'s output, the q|k|v projection, the attention output (the block input is the
+    /// node's first input).
     a: Tensor,
     qkv: Tensor,
     o: Tensor,
@@ -202,7 +202,8 @@ fn layer_norm(x: &Tensor, (w, b): (&Tensor, &Tensor), eps: f64) -> Result<Tensor
 pub(crate) fn forward(spec: &BlockSpec<'_>, x: &Tensor) -> Result<Tensor> {
     #[cfg(test)]
     tests::CALLS.with(|c| c.set(c.get() + 1));
-    let params: Vec<Tensor> = spec.params().iter().map(|t| t.detach()).collect();
+    let originals = spec.params();
+    let params: Vec<Tensor> = originals.iter().map(|t| t.detach()).collect();
     let slots = Slots::new(spec.has_bias());
     let xd = x.detach();
     let linear = |x: &Tensor, (w, b): (usize, Option<usize>)| {
@@ -233,8 +234,7 @@ pub(crate) fn forward(spec: &BlockSpec<'_>, x: &Tensor) -> Result<Tensor> {
     let drop_mlp = residual_dropout(spec.resid_dropout, &f)?;
     let y = (&x1 + times(f, &drop_mlp)?)?;
 
-    let flat: Vec<Tensor> = spec
-        .params()
+    let flat: Vec<Tensor> = originals
         .iter()
         .map(|t| t.flatten_all())
         .collect::<Result<_>>()?;
@@ -247,7 +247,6 @@ pub(crate) fn forward(spec: &BlockSpec<'_>, x: &Tensor) -> Result<Tensor> {
         activation: spec.activation,
         attention,
         saved: Saved {
-            x: xd,
             a,
             qkv,
             o,
@@ -264,9 +263,9 @@ pub(crate) fn forward(spec: &BlockSpec<'_>, x: &Tensor) -> Result<Tensor> {
 }
 
 impl BlockNode {
-    /// `(dx, [dparam...])` for the output's gradient `dy`; parameter gradients only when
-    /// `need_params`.
-    fn grads(&self, dy: &Tensor, need_params: bool) -> Result<(Tensor, Vec<Tensor>)> {
+    /// `(dx, [dparam...])` for the block input `x` and the output's gradient `dy`; parameter
+    /// gradients only when `need_params`.
+    fn grads(&self, x: &Tensor, dy: &Tensor, need_params: bool) -> Result<(Tensor, Vec<Tensor>)> {
         let s = &self.saved;
         let Slots {
             ln_1,
@@ -304,7 +303,7 @@ impl BlockNode {
         let dqkv = self.attention.packed_grads(&s.qkv, &d_o)?;
         let da = linear(&s.a, qkv, &dqkv)?;
         let (dx_ln, dw1, db1) =
-            crate::kernels::layer_norm_backward(&s.x, &self.params[ln_1.0], self.eps, &da)?;
+            crate::kernels::layer_norm_backward(x, &self.params[ln_1.0], self.eps, &da)?;
         let dx = (dx1 + dx_ln)?;
         if !need_params {
             return Ok((dx, Vec::new()));
@@ -348,7 +347,8 @@ impl CustomOp2 for BlockNode {
         _res: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>)> {
-        let (dx, dparams) = self.grads(&grad.detach(), packed.track_op())?;
+        let input = x.detach().contiguous()?;
+        let (dx, dparams) = self.grads(&input, &grad.detach(), packed.track_op())?;
         let dpacked = if packed.track_op() {
             let flat: Vec<Tensor> = dparams
                 .iter()
