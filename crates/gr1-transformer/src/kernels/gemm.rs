@@ -2,8 +2,7 @@
 //! output initialised with the bias rows and accumulated into by the GEMM (`beta = 1`), as
 //! PyTorch's `addmm` does. This saves the zero fill of the output and a separate pass for the
 //! bias that candle's `matmul` + `broadcast_add` make. The GEMM is Intel MKL's `cblas_sgemm`
-//! with the `mkl` feature, otherwise the `gemm` crate (candle's own), its rows split into one
-//! band per thread (see `ROW_BAND_ALIGN`).
+//! with the `mkl` feature, otherwise the `gemm` crate (candle's own).
 
 use candle_core::{CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
 
@@ -110,66 +109,38 @@ unsafe fn sgemm(
             (1, n as isize)
         };
         let threads = rayon::current_num_threads();
-        let bands = if m * n * k > 1 << 20 && threads > 1 {
-            threads.min(m.div_ceil(ROW_BAND_ALIGN))
+        let par = if m * n * k > 1 << 20 && threads > 1 {
+            gemm::Parallelism::Rayon(threads)
         } else {
-            1
+            gemm::Parallelism::None
         };
-        let band = m.div_ceil(bands).next_multiple_of(ROW_BAND_ALIGN);
-        let (a_ptr, b_ptr, c_addr) = (
-            a.data.as_ptr() as usize,
-            b.data.as_ptr() as usize,
-            c as usize,
-        );
-        let one_band = |i: usize| {
-            let (r0, r1) = (i * band, ((i + 1) * band).min(m));
-            if r0 >= r1 {
-                return;
-            }
-            // SAFETY: operand sizes checked above, c's by the caller; strides describe
-            // row-major buffers, and rows r0..r1 of op(a) and c lie within them. With
-            // read_dst false, gemm does not read c. Bands write disjoint rows of c.
-            unsafe {
-                gemm::gemm(
-                    r1 - r0,
-                    n,
-                    k,
-                    (c_addr as *mut f32).add(r0 * n),
-                    1,
-                    n as isize,
-                    accumulate,
-                    (a_ptr as *const f32).offset(r0 as isize * lhs_rs),
-                    lhs_cs,
-                    lhs_rs,
-                    b_ptr as *const f32,
-                    rhs_cs,
-                    rhs_rs,
-                    1.0,
-                    1.0,
-                    false,
-                    false,
-                    false,
-                    gemm::Parallelism::None,
-                );
-            }
-        };
-        if bands == 1 {
-            one_band(0);
-        } else {
-            use rayon::prelude::*;
-            (0..bands).into_par_iter().for_each(one_band);
+        // SAFETY: operand sizes checked above, c's by the caller; strides describe row-major
+        // buffers. With read_dst false, gemm does not read c.
+        unsafe {
+            gemm::gemm(
+                m,
+                n,
+                k,
+                c,
+                1,
+                n as isize,
+                accumulate,
+                a.data.as_ptr(),
+                lhs_cs,
+                lhs_rs,
+                b.data.as_ptr(),
+                rhs_cs,
+                rhs_rs,
+                1.0,
+                1.0,
+                false,
+                false,
+                false,
+                par,
+            );
         }
     }
 }
-
-/// Rows of the output per thread are a multiple of this. The `gemm` crate's result for an
-/// element depends only on `k` (its depth blocking), not on which rows or columns one call
-/// covers, so splitting the rows over the threads gives the single call's bits (a test checks
-/// it). On the shapes of training (16,400 x 384 <-> 1536, and the weight gradients' 16,400-long
-/// sums) this banding ran 0-12% faster than the crate's own threading on 2 cores, and a
-/// fine-tuning step of the official configuration 10-12% faster (docs/PERFORMANCE.md).
-#[cfg(not(feature = "mkl"))]
-const ROW_BAND_ALIGN: usize = 16;
 
 /// `op(a) * op(b)` into a fresh `(m x n)` vector, without zero-filling it first.
 fn product(a: Operand<'_>, b: Operand<'_>, m: usize, n: usize, k: usize) -> Vec<f32> {
@@ -534,121 +505,5 @@ impl CustomOp3 for LinearOp {
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         self.backward(x, w, Some(b), grad)
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    fn data(len: usize, seed: usize) -> Vec<f32> {
-        (0..len)
-            .map(|i| ((i * 7919 + seed * 104_729) % 2001) as f32 / 1000.0 - 1.0)
-            .collect()
-    }
-
-    /// The product in f64, from the operands as stored.
-    fn reference(a: Operand<'_>, b: Operand<'_>, m: usize, n: usize, k: usize) -> Vec<f64> {
-        let at = |i: usize, p: usize| {
-            f64::from(if a.transposed {
-                a.data[p * m + i]
-            } else {
-                a.data[i * k + p]
-            })
-        };
-        let bt = |p: usize, j: usize| {
-            f64::from(if b.transposed {
-                b.data[j * k + p]
-            } else {
-                b.data[p * n + j]
-            })
-        };
-        let mut c = vec![0f64; m * n];
-        for i in 0..m {
-            for j in 0..n {
-                c[i * n + j] = (0..k).map(|p| at(i, p) * bt(p, j)).sum();
-            }
-        }
-        c
-    }
-
-    /// Banding the rows over the threads gives the bits of one single-threaded call, for every
-    /// orientation, with and without accumulating, on sizes that are not multiples of the band
-    /// alignment, with 3 threads (so the last band is short).
-    #[cfg(not(feature = "mkl"))]
-    #[test]
-    fn banded_products_equal_one_call_bit_for_bit() {
-        let pool = rayon::ThreadPoolBuilder::new()
-            .num_threads(3)
-            .build()
-            .unwrap();
-        for (m, n, k) in [
-            (203usize, 77usize, 300usize),
-            (50, 1031, 65),
-            (1, 2048, 600),
-        ] {
-            let (ad, bd) = (data(m * k, 1), data(k * n, 2));
-            for (ta, tb) in [(false, false), (false, true), (true, false), (true, true)] {
-                let (a, b) = (
-                    Operand {
-                        data: &ad,
-                        transposed: ta,
-                    },
-                    Operand {
-                        data: &bd,
-                        transposed: tb,
-                    },
-                );
-                for accumulate in [false, true] {
-                    let start = data(m * n, 3);
-                    let mut banded = start.clone();
-                    pool.install(|| unsafe {
-                        sgemm(a, b, banded.as_mut_ptr(), m, n, k, accumulate)
-                    });
-                    let mut single = start.clone();
-                    let (lcs, lrs) = if ta { (m as isize, 1) } else { (1, k as isize) };
-                    let (rcs, rrs) = if tb { (k as isize, 1) } else { (1, n as isize) };
-                    unsafe {
-                        gemm::gemm(
-                            m,
-                            n,
-                            k,
-                            single.as_mut_ptr(),
-                            1,
-                            n as isize,
-                            accumulate,
-                            ad.as_ptr(),
-                            lcs,
-                            lrs,
-                            bd.as_ptr(),
-                            rcs,
-                            rrs,
-                            1.0,
-                            1.0,
-                            false,
-                            false,
-                            false,
-                            gemm::Parallelism::None,
-                        )
-                    };
-                    let case = format!("{m}x{n}x{k} ta {ta} tb {tb} acc {accumulate}");
-                    assert!(
-                        banded
-                            .iter()
-                            .zip(&single)
-                            .all(|(x, y)| x.to_bits() == y.to_bits()),
-                        "{case}: banded differs from one call"
-                    );
-                    let r = reference(a, b, m, n, k);
-                    for ((&got, &want), &s) in banded.iter().zip(&r).zip(&start) {
-                        let want = want + if accumulate { f64::from(s) } else { 0.0 };
-                        assert!(
-                            (f64::from(got) - want).abs() < 1e-3,
-                            "{case}: {got} vs {want}"
-                        );
-                    }
-                }
-            }
-        }
     }
 }
