@@ -13,6 +13,7 @@
 use candle_core::{Module, Result, Tensor};
 use candle_nn::{Init, VarBuilder};
 use gr1_transformer::attention::{multi_head_attention_kv, ScoreMask};
+use gr1_transformer::media_kv::media_latent_kv;
 use gr1_transformer::{Activation, LayerNorm, Linear};
 use serde::{Deserialize, Serialize};
 
@@ -91,10 +92,22 @@ impl PerceiverAttention {
 
     /// `media` `(b, n, dim)`, `latents` `(b, l, dim)` -> `(b, l, dim)` (before the residual).
     pub fn forward(&self, media: &Tensor, latents: &Tensor) -> Result<Tensor> {
-        let media = self.norm_media.forward(media)?;
+        self.forward_shifted(media, None, latents)
+    }
+
+    /// [`Self::forward`] on `features + pos` (`pos` one `dim` vector for every row), the media
+    /// embedding added here: in training, the normalisation and key/value projection of the
+    /// media are then one node that never forms the media rows' gradients
+    /// ([`gr1_transformer::media_kv`]).
+    pub fn forward_shifted(
+        &self,
+        features: &Tensor,
+        pos: Option<&Tensor>,
+        latents: &Tensor,
+    ) -> Result<Tensor> {
         let latents = self.norm_latents.forward(latents)?;
         let q = self.to_q.forward(&latents)?;
-        let kv = self.to_kv.forward(&Tensor::cat(&[&media, &latents], 1)?)?;
+        let kv = media_latent_kv(features, pos, &self.norm_media, &latents, &self.to_kv)?;
         let out =
             multi_head_attention_kv(&q, &kv, self.heads, self.scale, ScoreMask::default(), None)?;
         self.to_out.forward(&out)
@@ -181,12 +194,18 @@ impl PerceiverResampler {
                 self.cfg.dim
             )
         }
-        let media = media.broadcast_add(&self.media_pos_emb.narrow(0, 0, m)?)?;
-        let media = media.reshape((b * m, n, d))?;
+        // One medium: `media_pos_emb` is one vector for every patch, added inside each layer's
+        // key/value node; several: added here, per medium.
+        let pos = self.media_pos_emb.narrow(0, 0, m)?;
+        let (media, pos) = if m == 1 {
+            (media.reshape((b, n, d))?, Some(pos.reshape(d)?))
+        } else {
+            (media.broadcast_add(&pos)?.reshape((b * m, n, d))?, None)
+        };
         let l = self.cfg.num_latents;
         let mut latents = self.latents.broadcast_as((b * m, l, d))?.contiguous()?;
         for (attn, ff) in &self.layers {
-            latents = (attn.forward(&media, &latents)? + &latents)?;
+            latents = (attn.forward_shifted(&media, pos.as_ref(), &latents)? + &latents)?;
             latents = (ff.forward(&latents)? + &latents)?;
         }
         self.norm.forward(&latents)?.reshape((b, m, l, d))

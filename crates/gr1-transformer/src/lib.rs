@@ -3,8 +3,9 @@
 //! The causal GPT-2 trunk of GR-1 (Wu et al., ICLR 2024) with the official parameter names and
 //! numerics, GR-1's per-timestep token layout and key mask, and the transformer building blocks
 //! the other GR-1 crates share: a timm ViT block, `Conv1D`/`Linear` layers in the checkpoint
-//! orientations, scaled dot-product attention, and a LayerNorm/softmax that keep gradients when
-//! training needs them (candle's fused kernels do not record a backward pass).
+//! orientations, scaled dot-product attention, the perceiver resampler's media key/value
+//! projection as one training node (`media_kv`), and a LayerNorm/softmax that keep gradients
+//! when training needs them (candle's fused kernels do not record a backward pass).
 //!
 //! Use it on its own to put GR-1's trunk into another model:
 //!
@@ -38,6 +39,7 @@ pub mod gpt2;
 pub mod kernels;
 pub mod layout;
 pub mod linear;
+pub mod media_kv;
 pub mod norm;
 pub mod vit_block;
 

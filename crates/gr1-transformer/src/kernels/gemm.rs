@@ -31,20 +31,20 @@ mod ffi {
 /// A row-major matrix operand of a product: `(rows x cols)` as stored, used as is or
 /// transposed.
 #[derive(Clone, Copy)]
-struct Operand<'a> {
+pub(crate) struct Operand<'a> {
     data: &'a [f32],
     transposed: bool,
 }
 
 impl<'a> Operand<'a> {
-    fn plain(data: &'a [f32]) -> Self {
+    pub(crate) fn plain(data: &'a [f32]) -> Self {
         Self {
             data,
             transposed: false,
         }
     }
 
-    fn t(data: &'a [f32]) -> Self {
+    pub(crate) fn t(data: &'a [f32]) -> Self {
         Self {
             data,
             transposed: true,
@@ -143,7 +143,7 @@ unsafe fn sgemm(
 }
 
 /// `op(a) * op(b)` into a fresh `(m x n)` vector, without zero-filling it first.
-fn product(a: Operand<'_>, b: Operand<'_>, m: usize, n: usize, k: usize) -> Vec<f32> {
+pub(crate) fn product(a: Operand<'_>, b: Operand<'_>, m: usize, n: usize, k: usize) -> Vec<f32> {
     if k == 0 {
         return vec![0.0; m * n];
     }
@@ -154,7 +154,7 @@ fn product(a: Operand<'_>, b: Operand<'_>, m: usize, n: usize, k: usize) -> Vec<
     })
 }
 
-fn f32_data(t: &Tensor) -> Option<(candle_core::StorageRef<'_>, usize, usize)> {
+pub(crate) fn f32_data(t: &Tensor) -> Option<(candle_core::StorageRef<'_>, usize, usize)> {
     let (s, l) = t.storage_and_layout();
     let (start, end) = l.contiguous_offsets()?;
     match &*s {
@@ -163,7 +163,7 @@ fn f32_data(t: &Tensor) -> Option<(candle_core::StorageRef<'_>, usize, usize)> {
     }
 }
 
-fn slice<'a>(s: &'a candle_core::StorageRef<'_>, start: usize, end: usize) -> &'a [f32] {
+pub(crate) fn slice<'a>(s: &'a candle_core::StorageRef<'_>, start: usize, end: usize) -> &'a [f32] {
     match &**s {
         candle_core::Storage::Cpu(candle_core::CpuStorage::F32(v)) => &v[start..end],
         _ => unreachable!("checked by f32_data"),

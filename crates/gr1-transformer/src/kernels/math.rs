@@ -260,6 +260,31 @@ multiversion! {
 }
 
 multiversion! {
+    /// LayerNorm of each row of `features + pos` (one `pos` for every row), as
+    /// [`layer_norm_rows`] computes it: the output `(x - mean) * rstd * weight + bias` into `y`,
+    /// and `x̂ = (x - mean) * rstd` and `rstd` into `xhat` and `rstd` for a backward pass;
+    /// `affine` is `(weight, bias)`.
+    pub fn layer_norm_rows_shifted(features: &[f32], pos: &[f32], affine: (&[f32], &[f32]), y: &mut [MaybeUninit<f32>], xhat: &mut [MaybeUninit<f32>], rstd: &mut [MaybeUninit<f32>], eps: f32) {
+        let (weight, bias) = affine;
+        let dim = weight.len();
+        for (((row, yr), xr), r) in features.chunks_exact(dim).zip(y.chunks_exact_mut(dim)).zip(xhat.chunks_exact_mut(dim)).zip(rstd.iter_mut()) {
+            // The shifted row goes into y first, then y is overwritten with the output.
+            for ((o, &f), &p) in yr.iter_mut().zip(row).zip(pos) {
+                o.write(f + p);
+            }
+            // SAFETY: every element of the row was written just above.
+            let shifted = unsafe { assume_init(yr) };
+            let (xh, s) = centre_row(shifted, xr, eps);
+            r.write(s);
+            for ((o, v), (&w, &b)) in shifted.iter_mut().zip(xh.iter_mut()).zip(weight.iter().zip(bias)) {
+                *v *= s;
+                *o = *v * w + b;
+            }
+        }
+    }
+}
+
+multiversion! {
     /// LayerNorm's backward pass over the rows of `x` with the output's gradient `g`:
     /// `x̂ = (x - mean) * rstd` recomputed as the forward pass computes it, then
     /// `dx = rstd (g w - mean(g w) - x̂ mean(g w x̂))` into `dx`, and each row's `g x̂` and `g`
