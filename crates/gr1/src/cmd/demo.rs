@@ -14,7 +14,8 @@ pub struct Args {
     /// Report folder (report.json, report.md, rollouts/, images/, model/, data/, runs/).
     #[arg(long, default_value = "gr1-demo")]
     out: PathBuf,
-    /// The small run (about 3 minutes on 2 cores) instead of the default (about 15).
+    /// The small run (about 1.5 minutes on 2 cores) instead of the default (about 6; 12 with
+    /// --ablation).
     #[arg(long)]
     quick: bool,
     /// Also train and evaluate Table 4's ablations: no pre-training, no video prediction.
