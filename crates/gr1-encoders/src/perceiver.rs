@@ -194,10 +194,10 @@ impl PerceiverResampler {
                 self.cfg.dim
             )
         }
-        // One medium: `media_pos_emb` is one vector for every patch, added inside each layer's
-        // key/value node; several: added here, per medium.
+        // In training with one medium, `media_pos_emb` is one vector for every patch, added
+        // inside each layer's key/value node; otherwise added here once (per medium).
         let pos = self.media_pos_emb.narrow(0, 0, m)?;
-        let (media, pos) = if m == 1 {
+        let (media, pos) = if m == 1 && self.media_pos_emb.track_op() {
             (media.reshape((b, n, d))?, Some(pos.reshape(d)?))
         } else {
             (media.broadcast_add(&pos)?.reshape((b * m, n, d))?, None)

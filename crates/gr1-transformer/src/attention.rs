@@ -578,10 +578,7 @@ mod tests {
         merge_heads(&scaled_dot_product(&q, &k, &v, scale, mask, None).unwrap()).unwrap()
     }
 
-    fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
-        let d = (a - b).and_then(|d| d.abs()?.max_all()?.to_scalar::<f32>());
-        d.unwrap()
-    }
+    use crate::test_util::max_abs_diff;
 
     #[test]
     fn fused_attention_matches_the_reference_on_odd_sizes() {

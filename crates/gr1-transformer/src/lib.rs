@@ -49,3 +49,13 @@ pub use layout::{TokenKind, TokenLayout};
 pub use linear::{Conv1D, Linear};
 pub use norm::LayerNorm;
 pub use vit_block::{VitBlock, VitBlockConfig};
+
+#[cfg(test)]
+mod test_util {
+    /// The largest absolute elementwise difference of two f32 tensors of one shape.
+    pub fn max_abs_diff(a: &candle_core::Tensor, b: &candle_core::Tensor) -> f32 {
+        (a - b)
+            .and_then(|d| d.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>())
+            .unwrap()
+    }
+}

@@ -211,11 +211,7 @@ mod tests {
         Ok((y, grads))
     }
 
-    fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
-        (a - b)
-            .and_then(|d| d.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>())
-            .unwrap()
-    }
+    use crate::test_util::max_abs_diff;
 
     #[test]
     fn trainable_linear_matches_the_composition_and_its_gradients() -> Result<()> {

@@ -139,7 +139,6 @@ fn apply_node(
                 }
             });
     });
-    drop((fs, ls));
     let y = Tensor::from_vec(y, (b, rows, d), features.device())?;
     let kv = linear_forward(&y, to_kv.weight(), None, true)?;
     let packed = Tensor::cat(
@@ -344,19 +343,6 @@ mod tests {
             .collect()
     }
 
-    fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
-        (a - b)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .max(0)
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap()
-    }
-
     /// The node's output equals the layers' bit for bit, and its gradients of `pos`, the
     /// LayerNorm, `W` and the latents agree with the layers' (LayerNorm node, concatenation,
     /// linear node) to float rounding, on sizes that are not multiples of the vector width.
@@ -417,7 +403,7 @@ mod tests {
             );
             assert_eq!(a.dims(), e.dims(), "{name}");
             let scale = e.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()?;
-            let diff = max_diff(a, e);
+            let diff = crate::test_util::max_abs_diff(a, e);
             assert!(
                 scale > 0.0 && diff <= 2e-5 * scale.max(1.0),
                 "{name}: {diff} of {scale}"
