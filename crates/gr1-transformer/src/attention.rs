@@ -101,6 +101,16 @@ fn halves(kv: &Tensor) -> Result<(Tensor, Tensor)> {
     Ok((kv.narrow(2, 0, c)?, kv.narrow(2, c, c)?))
 }
 
+/// The signature of [`crate::kernels::attention::attention_backward`] and its packed form.
+type BackwardKernel<R> = fn(
+    (&Tensor, &Tensor, &Tensor),
+    &Tensor,
+    usize,
+    f64,
+    (Option<&Tensor>, Option<&Tensor>),
+    Option<crate::kernels::attention::DropMask<'_>>,
+) -> Option<Result<R>>;
+
 /// The three `(b, n, c)` thirds of a packed `(b, n, 3 c)` projection.
 fn thirds(qkv: &Tensor) -> Result<(Tensor, Tensor, Tensor)> {
     let c = qkv.dim(D::Minus1)? / 3;
@@ -165,8 +175,17 @@ impl RecomputedAttention {
 
     /// The gradient of the packed projection `qkv` for the output's gradient `grad`.
     pub(crate) fn packed_grads(&self, qkv: &Tensor, grad: &Tensor) -> Result<Tensor> {
-        let (q, k, v) = thirds(qkv)?;
-        let [dq, dk, dv] = self.grads(&q, &k, &v, grad)?;
+        let (q, k, v) = thirds(&qkv.detach())?;
+        let g = grad.detach();
+        let fused = self.fused_backward(
+            crate::kernels::attention::attention_backward_packed,
+            (&q, &k, &v),
+            &g,
+        );
+        if let Some(packed) = fused {
+            return packed;
+        }
+        let [dq, dk, dv] = self.grads(&q, &k, &v, &g)?;
         Tensor::cat(&[dq, dk, dv], 2)
     }
 
@@ -316,20 +335,27 @@ impl RecomputedAttention {
         }
     }
 
+    /// One of the fused backward kernels on this node's heads, masks and dropout mask; None
+    /// where they do not apply.
+    fn fused_backward<R>(
+        &self,
+        kernel: BackwardKernel<R>,
+        qkv: (&Tensor, &Tensor, &Tensor),
+        g: &Tensor,
+    ) -> Option<Result<R>> {
+        let masks = (self.keep.as_ref(), self.bias.as_ref());
+        self.with_drop_bytes(|drop| kernel(qkv, g, self.heads, self.scale, masks, drop))
+    }
+
     /// `(dq, dk, dv)`, each in the packed `(b, n, c)` layout of its input: the fused kernel
     /// where it applies, else the composition over chunks of the batch.
     fn grads(&self, q: &Tensor, k: &Tensor, v: &Tensor, grad: &Tensor) -> Result<[Tensor; 3]> {
         let (q, k, v, g) = (q.detach(), k.detach(), v.detach(), grad.detach());
-        let fused = self.with_drop_bytes(|drop| {
-            crate::kernels::attention::attention_backward(
-                (&q, &k, &v),
-                &g,
-                self.heads,
-                self.scale,
-                (self.keep.as_ref(), self.bias.as_ref()),
-                drop,
-            )
-        });
+        let fused = self.fused_backward(
+            crate::kernels::attention::attention_backward,
+            (&q, &k, &v),
+            &g,
+        );
         if let Some(grads) = fused {
             return grads;
         }

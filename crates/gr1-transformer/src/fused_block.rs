@@ -290,7 +290,7 @@ impl BlockNode {
         let df = times(dy.clone(), &s.drop_mlp)?;
         let dg = linear(&s.g, fc2, &df)?;
         let dh = match self.activation {
-            Activation::Relu => relu_backward(&s.h, &dg)?,
+            Activation::Relu => crate::kernels::relu_backward(&s.h, &dg)?,
             _ => crate::kernels::gelu_backward(&s.h, &dg)?,
         };
         let dc = linear(&s.c, fc1, &dh)?;
@@ -318,11 +318,6 @@ impl BlockNode {
             .collect::<Result<_>>()?;
         Ok((dx, grads))
     }
-}
-
-/// candle's ReLU derivative: `grad * (x >= 0)`.
-fn relu_backward(x: &Tensor, grad: &Tensor) -> Result<Tensor> {
-    grad * x.ge(&x.zeros_like()?)?.to_dtype(x.dtype())?
 }
 
 impl CustomOp2 for BlockNode {

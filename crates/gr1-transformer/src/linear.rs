@@ -215,7 +215,7 @@ mod tests {
 
     #[test]
     fn trainable_linear_matches_the_composition_and_its_gradients() -> Result<()> {
-        use crate::kernels::{set_kernel_set, KernelSet};
+        use crate::kernels::{set_kernel_set, KernelSet, THREAD_KERNELS};
         use candle_core::Var;
         // (leading dims of x, in, out), including one row and sizes that are not multiples of 16.
         for (lead, in_dim, out_dim) in [(vec![1], 1, 1), (vec![2, 7], 5, 3), (vec![3, 33], 40, 17)]
@@ -234,9 +234,11 @@ mod tests {
                 let b = with_bias.then_some(b.as_tensor());
                 set_kernel_set(KernelSet::Fast);
                 let (y, g) = run(x.as_tensor(), w.as_tensor(), b, transposed)?;
-                set_kernel_set(KernelSet::Candle);
-                let (y_ref, g_ref) = run(x.as_tensor(), w.as_tensor(), b, transposed)?;
-                set_kernel_set(KernelSet::Fast);
+                // candle's kernels on this thread only (the other tests keep gr1's).
+                THREAD_KERNELS.with(|k| k.set(Some(KernelSet::Candle)));
+                let reference = run(x.as_tensor(), w.as_tensor(), b, transposed);
+                THREAD_KERNELS.with(|k| k.set(None));
+                let (y_ref, g_ref) = reference?;
                 let what = format!("{lead:?} {in_dim}->{out_dim} transposed {transposed}");
                 assert!(max_abs_diff(&y, &y_ref) < 1e-5, "{what}: output");
                 let mut params = vec![x.as_tensor(), w.as_tensor()];

@@ -4,10 +4,17 @@
 //! One task per (batch, head), run in parallel: `S = q k^T * scale` from that head's q and k
 //! columns where they lie (strided operands, no copy) with a single-threaded GEMM (the `gemm` crate candle itself uses), the mask
 //! (`S * keep + bias`, GPT-2's -1e4 replacement), a row softmax ([`super::math::softmax_rows`]),
-//! and `S v` written straight into the head's columns of the output.
+//! and `S v` written straight into the head's columns of the output. On AVX-512 CPUs, heads of up
+//! to 64 channels take the register-blocked products of [`super::head_products`] instead, on
+//! operands packed once per head (`k^T` and `v^T` as rows of keys, `k`, `q`, `v` and the
+//! gradient as rows padded to 16 lanes).
+
+use std::cell::RefCell;
 
 use candle_core::{CpuStorage, Layout, Result, Storage, Tensor};
 use rayon::prelude::*;
+
+use super::head_products::{self as hp, Rows, Scalars};
 
 /// A read-only f32 view of a 3-D tensor `(b, n, c)` whose last dimension is contiguous.
 struct View<'a> {
@@ -124,7 +131,92 @@ struct Parsed<'a> {
     bias: Option<(&'a [f32], bool)>,
 }
 
+/// Per-thread buffers of the packed-head path: packed operands and `(nq, nk)` score rows.
+#[derive(Default)]
+struct Scratch {
+    kt: Vec<f32>,
+    vt: Vec<f32>,
+    kp: Vec<f32>,
+    vp: Vec<f32>,
+    qp: Vec<f32>,
+    gp: Vec<f32>,
+    s: Vec<f32>,
+    p: Vec<f32>,
+    pd: Vec<f32>,
+}
+
+thread_local! {
+    static SCRATCH: RefCell<Scratch> = RefCell::new(Scratch::default());
+}
+
+/// Row and vector blocks of the products whose output is one head, `d` wide.
+fn head_block(d: usize) -> (usize, usize) {
+    let v = d.div_ceil(16);
+    (if v <= 2 { 8 } else { 4 }, v)
+}
+
 impl Parsed<'_> {
+    /// Whether the packed-head products apply: AVX-512, heads of at most 64 channels, and
+    /// something to compute.
+    fn packed_heads(&self) -> bool {
+        #[cfg(test)]
+        if tests::GEMM_HEADS.with(|c| c.get()) {
+            return false;
+        }
+        let (b, nq, nk, _) = self.dims();
+        hp::available() && self.d <= 64 && b > 0 && nq > 0 && nk > 0
+    }
+
+    /// The probabilities of one head as [`Self::probabilities`] computes them, into `p` (rows
+    /// of stride `nkp`), with `k^T` packed in `kt` (rows of `nkp`) and `s` as scratch.
+    fn packed_probabilities(
+        &self,
+        bi: usize,
+        qh: Head,
+        (kt, nkp): (&[f32], usize),
+        s: &mut Vec<f32>,
+        p: &mut Vec<f32>,
+    ) {
+        let (_, nq, nk, _) = self.dims();
+        s.resize(nq * nkp, 0.0);
+        p.resize(nq * nkp, 0.0);
+        // SAFETY: qh is a head of its view (nq rows of d), kt holds d rows of nkp >= nk
+        // values, s nq rows of nkp.
+        unsafe {
+            hp::product(
+                (nq, nk, self.d),
+                Scalars {
+                    ptr: qh.ptr,
+                    rs: qh.rs,
+                    cs: 1,
+                },
+                Rows {
+                    ptr: kt.as_ptr(),
+                    rs: nkp,
+                },
+                s.as_mut_ptr(),
+                nkp,
+                self.scale,
+                hp::WIDE,
+            );
+        }
+        for (r, row) in s.chunks_exact_mut(nkp).enumerate() {
+            let row = &mut row[..nk];
+            if let Some(keep) = self.keep {
+                for (x, &kp) in row.iter_mut().zip(&keep[r * nk..(r + 1) * nk]) {
+                    *x *= kp;
+                }
+            }
+            if let Some((bias, per_batch)) = self.bias {
+                let base = if per_batch { bi * nq * nk } else { 0 } + r * nk;
+                for (x, &bv) in row.iter_mut().zip(&bias[base..base + nk]) {
+                    *x += bv;
+                }
+            }
+        }
+        hp::softmax_padded_rows(s, p, nk, nkp);
+    }
+
     /// `(b, nq, nk, c)`.
     fn dims(&self) -> (usize, usize, usize, usize) {
         let (b, nq, c) = self.q.dims;
@@ -280,6 +372,23 @@ pub fn u8_slice<'a>(s: &'a candle_core::StorageRef<'_>, start: usize, end: usize
     }
 }
 
+/// [`apply_drop`] on rows of stride `nkp` holding `nk` values each.
+fn apply_drop_rows(
+    p: &mut [f32],
+    drop: Option<DropMask<'_>>,
+    task: usize,
+    (nq, nk, nkp): (usize, usize, usize),
+) {
+    if let Some((mask, factor)) = drop {
+        let block = &mask[task * nq * nk..(task + 1) * nq * nk];
+        for (row, m) in p.chunks_exact_mut(nkp).zip(block.chunks_exact(nk)) {
+            for (v, &m) in row.iter_mut().zip(m) {
+                *v *= m as f32 * factor;
+            }
+        }
+    }
+}
+
 /// Multiplies head `task`'s probabilities by its block of the dropout mask.
 fn apply_drop(p: &mut [f32], drop: Option<DropMask<'_>>, task: usize) {
     if let Some((mask, factor)) = drop {
@@ -327,8 +436,9 @@ pub fn attention_with_dropout(
             )
         }
         let d = p.d;
-        let mut out = vec![0f32; b * nq * c];
-        let out_ptr = SyncPtr(out.as_mut_ptr());
+        let mut out = super::unwritten(b * nq * c);
+        let out_ptr = SyncPtr(out.as_mut_ptr() as *mut f32);
+        let packed = p.packed_heads();
         (0..b * p.heads).into_par_iter().for_each(move |task| {
             let (bi, h) = (task / p.heads, task % p.heads);
             let (qh, kh, vh) = (
@@ -336,6 +446,37 @@ pub fn attention_with_dropout(
                 p.head(&p.k, bi, h),
                 p.head(&p.v, bi, h),
             );
+            if packed {
+                SCRATCH.with(|sc| {
+                    let sc = &mut *sc.borrow_mut();
+                    // SAFETY: kh, vh are heads of their views (nk rows of d); the product
+                    // reads p's nq rows of nkp >= nk and vp's nk rows of dp, and writes rows
+                    // of batch element bi, columns h*d..(h+1)*d of the output only.
+                    unsafe {
+                        let nkp = hp::pack_transposed(kh.ptr, kh.rs, (nk, d), &mut sc.kt);
+                        let dp = hp::pack_rows(vh.ptr, vh.rs, (nk, d), &mut sc.vp);
+                        p.packed_probabilities(bi, qh, (&sc.kt, nkp), &mut sc.s, &mut sc.p);
+                        apply_drop_rows(&mut sc.p, drop, task, (nq, nk, nkp));
+                        hp::product(
+                            (nq, d, nk),
+                            Scalars {
+                                ptr: sc.p.as_ptr(),
+                                rs: nkp,
+                                cs: 1,
+                            },
+                            Rows {
+                                ptr: sc.vp.as_ptr(),
+                                rs: dp,
+                            },
+                            out_ptr.get().add(bi * nq * c + h * d),
+                            c,
+                            1.0,
+                            head_block(d),
+                        );
+                    }
+                });
+                return;
+            }
             let mut probs = p.probabilities(bi, qh, kh);
             apply_drop(&mut probs, drop, task);
             // SAFETY: vh is a head of its view; task (bi, h) writes rows bi*nq.. and columns
@@ -353,7 +494,8 @@ pub fn attention_with_dropout(
                 );
             }
         });
-        Tensor::from_vec(out, (b, nq, c), &dev)
+        // SAFETY: the tasks (batch element, head) cover every row and column.
+        Tensor::from_vec(unsafe { super::assume_written(out) }, (b, nq, c), &dev)
     })
 }
 
@@ -370,6 +512,51 @@ pub fn attention_backward(
     (keep, bias): (Option<&Tensor>, Option<&Tensor>),
     drop: Option<DropMask<'_>>,
 ) -> Option<Result<[Tensor; 3]>> {
+    backward((q, k, v), g, heads, scale, (keep, bias), drop, false).map(|r| {
+        let mut t = r?;
+        let dv = t.pop();
+        let dk = t.pop();
+        match (t.pop(), dk, dv) {
+            (Some(dq), Some(dk), Some(dv)) => Ok([dq, dk, dv]),
+            _ => candle_core::bail!("attention backward: three gradients expected"),
+        }
+    })
+}
+
+/// [`attention_backward`] for a self-attention (`q`, `k`, `v` with as many rows), its three
+/// gradients written side by side into one `(b, n, 3 c)` tensor: the gradient of a packed
+/// q|k|v projection, without concatenating three.
+#[allow(clippy::too_many_arguments)]
+pub fn attention_backward_packed(
+    (q, k, v): (&Tensor, &Tensor, &Tensor),
+    g: &Tensor,
+    heads: usize,
+    scale: f64,
+    (keep, bias): (Option<&Tensor>, Option<&Tensor>),
+    drop: Option<DropMask<'_>>,
+) -> Option<Result<Tensor>> {
+    if q.dims().get(1) != k.dims().get(1) {
+        return None;
+    }
+    backward((q, k, v), g, heads, scale, (keep, bias), drop, true).map(|r| {
+        r.and_then(|mut t| {
+            t.pop()
+                .ok_or_else(|| candle_core::Error::Msg("attention backward: no gradient".into()))
+        })
+    })
+}
+
+/// The backward pass: three `(b, n, c)` gradients, or with `packed` one `(b, n, 3 c)`.
+#[allow(clippy::too_many_arguments)]
+fn backward(
+    (q, k, v): (&Tensor, &Tensor, &Tensor),
+    g: &Tensor,
+    heads: usize,
+    scale: f64,
+    (keep, bias): (Option<&Tensor>, Option<&Tensor>),
+    drop: Option<DropMask<'_>>,
+    packed_out: bool,
+) -> Option<Result<Vec<Tensor>>> {
     let dev = q.device().clone();
     let g = match g.contiguous() {
         Ok(g) => g,
@@ -386,15 +573,32 @@ pub fn attention_backward(
             )
         }
         let d = p.d;
-        let mut dq = vec![0f32; b * nq * c];
-        let mut dk = vec![0f32; b * nk * c];
-        let mut dv = vec![0f32; b * nk * c];
-        let ptrs = (
-            SyncPtr(dq.as_mut_ptr()),
-            SyncPtr(dk.as_mut_ptr()),
-            SyncPtr(dv.as_mut_ptr()),
-        );
+        // Row stride of the outputs: c, or 3 c with dq, dk, dv side by side in one buffer.
+        let (rs, mut bufs) = if packed_out {
+            (3 * c, vec![super::unwritten(b * nq * 3 * c)])
+        } else {
+            let sizes = [b * nq * c, b * nk * c, b * nk * c];
+            (c, sizes.map(super::unwritten).into())
+        };
+        let ptrs = if packed_out {
+            let base = bufs[0].as_mut_ptr() as *mut f32;
+            // SAFETY: c and 2 c lie within the first row of the (b, n, 3 c) buffer.
+            unsafe {
+                (
+                    SyncPtr(base),
+                    SyncPtr(base.add(c)),
+                    SyncPtr(base.add(2 * c)),
+                )
+            }
+        } else {
+            (
+                SyncPtr(bufs[0].as_mut_ptr() as *mut f32),
+                SyncPtr(bufs[1].as_mut_ptr() as *mut f32),
+                SyncPtr(bufs[2].as_mut_ptr() as *mut f32),
+            )
+        };
         let gv = &gv;
+        let packed = p.packed_heads();
         (0..b * p.heads).into_par_iter().for_each(move |task| {
             let (bi, h) = (task / p.heads, task % p.heads);
             let (qh, kh, vh) = (
@@ -403,6 +607,26 @@ pub fn attention_backward(
                 p.head(&p.v, bi, h),
             );
             let gh = p.head(gv, bi, h);
+            if packed {
+                SCRATCH.with(|sc| {
+                    let sc = &mut *sc.borrow_mut();
+                    // SAFETY: qh, kh, vh, gh are heads of their views; every packed operand
+                    // and score buffer is sized by the packing and packed_probabilities; the
+                    // products write rows of batch element bi, columns h*d..(h+1)*d of dq,
+                    // dk, dv only.
+                    unsafe {
+                        packed_head_backward(
+                            p,
+                            (bi, h, task),
+                            [qh, kh, vh, gh],
+                            drop,
+                            sc,
+                            (ptrs, rs),
+                        )
+                    };
+                });
+                return;
+            }
             let probs = p.probabilities(bi, qh, kh);
             let mut dropped = probs.clone();
             apply_drop(&mut dropped, drop, task);
@@ -414,8 +638,8 @@ pub fn attention_backward(
                 // dV (nk x d) = (P D)^T (nk x nq) G (nq x d)
                 product(
                     (nk, d, nq),
-                    ptrs.2.get().add(bi * nk * c + h * d),
-                    c,
+                    ptrs.2.get().add(bi * nk * rs + h * d),
+                    rs,
                     dropped.as_ptr(),
                     (nk, 1),
                     gh.ptr,
@@ -452,8 +676,8 @@ pub fn attention_backward(
                 // dQ (nq x d) = dS (nq x nk) K (nk x d)
                 product(
                     (nq, d, nk),
-                    ptrs.0.get().add(bi * nq * c + h * d),
-                    c,
+                    ptrs.0.get().add(bi * nq * rs + h * d),
+                    rs,
                     dp.as_ptr(),
                     (1, nk),
                     kh.ptr,
@@ -463,8 +687,8 @@ pub fn attention_backward(
                 // dK (nk x d) = dS^T (nk x nq) Q (nq x d)
                 product(
                     (nk, d, nq),
-                    ptrs.1.get().add(bi * nk * c + h * d),
-                    c,
+                    ptrs.1.get().add(bi * nk * rs + h * d),
+                    rs,
                     dp.as_ptr(),
                     (nk, 1),
                     qh.ptr,
@@ -473,17 +697,228 @@ pub fn attention_backward(
                 );
             }
         });
-        Ok([
-            Tensor::from_vec(dq, (b, nq, c), &dev)?,
-            Tensor::from_vec(dk, (b, nk, c), &dev)?,
-            Tensor::from_vec(dv, (b, nk, c), &dev)?,
-        ])
+        let shapes = if packed_out {
+            vec![(b, nq, 3 * c)]
+        } else {
+            vec![(b, nq, c), (b, nk, c), (b, nk, c)]
+        };
+        bufs.into_iter()
+            .zip(shapes)
+            // SAFETY: the tasks (batch element, head) cover every row and column of each.
+            .map(|(buf, shape)| {
+                Tensor::from_vec(unsafe { super::assume_written(buf) }, shape, &dev)
+            })
+            .collect()
     })
+}
+
+/// One head's backward pass on the packed-head products (see [`attention_backward`]).
+///
+/// # Safety
+/// The heads must be heads of `p`'s views and of the gradient's, and `ptrs` the outputs
+/// `(b, nq, c)`, `(b, nk, c)`, `(b, nk, c)` with row stride `rs`.
+unsafe fn packed_head_backward(
+    p: &Parsed,
+    (bi, h, task): (usize, usize, usize),
+    [qh, kh, vh, gh]: [Head; 4],
+    drop: Option<DropMask<'_>>,
+    sc: &mut Scratch,
+    (ptrs, rs): ((SyncPtr, SyncPtr, SyncPtr), usize),
+) {
+    let (_, nq, nk, _) = p.dims();
+    let d = p.d;
+    let block = head_block(d);
+    // SAFETY: the caller's contract; the packed buffers hold what the products read.
+    unsafe {
+        let nkp = hp::pack_transposed(kh.ptr, kh.rs, (nk, d), &mut sc.kt);
+        hp::pack_transposed(vh.ptr, vh.rs, (nk, d), &mut sc.vt);
+        let dp = hp::pack_rows(kh.ptr, kh.rs, (nk, d), &mut sc.kp);
+        hp::pack_rows(qh.ptr, qh.rs, (nq, d), &mut sc.qp);
+        hp::pack_rows(gh.ptr, gh.rs, (nq, d), &mut sc.gp);
+        p.packed_probabilities(bi, qh, (&sc.kt, nkp), &mut sc.s, &mut sc.p);
+        let dropped = if drop.is_some() {
+            sc.pd.clear();
+            sc.pd.extend_from_slice(&sc.p);
+            apply_drop_rows(&mut sc.pd, drop, task, (nq, nk, nkp));
+            &sc.pd
+        } else {
+            &sc.p
+        };
+        // dV (nk x d) = (P D)^T G
+        hp::product(
+            (nk, d, nq),
+            Scalars {
+                ptr: dropped.as_ptr(),
+                rs: 1,
+                cs: nkp,
+            },
+            Rows {
+                ptr: sc.gp.as_ptr(),
+                rs: dp,
+            },
+            ptrs.2.get().add(bi * nk * rs + h * d),
+            rs,
+            1.0,
+            block,
+        );
+        // dP (nq x nk) = G V^T, into s.
+        hp::product(
+            (nq, nk, d),
+            Scalars {
+                ptr: gh.ptr,
+                rs: gh.rs,
+                cs: 1,
+            },
+            Rows {
+                ptr: sc.vt.as_ptr(),
+                rs: nkp,
+            },
+            sc.s.as_mut_ptr(),
+            nkp,
+            1.0,
+            hp::WIDE,
+        );
+        apply_drop_rows(&mut sc.s, drop, task, (nq, nk, nkp));
+        // dS = P (dP - rowsum(dP P)) keep * scale, in place of dP.
+        for (r, (dpr, pr)) in
+            sc.s.chunks_exact_mut(nkp)
+                .zip(sc.p.chunks_exact(nkp))
+                .enumerate()
+        {
+            let (dpr, pr) = (&mut dpr[..nk], &pr[..nk]);
+            let row: f32 = dpr.iter().zip(pr).map(|(a, b)| a * b).sum();
+            match p.keep {
+                Some(keep) => {
+                    for ((x, &pv), &kp) in dpr.iter_mut().zip(pr).zip(&keep[r * nk..(r + 1) * nk]) {
+                        *x = pv * (*x - row) * kp * p.scale;
+                    }
+                }
+                None => {
+                    for (x, &pv) in dpr.iter_mut().zip(pr) {
+                        *x = pv * (*x - row) * p.scale;
+                    }
+                }
+            }
+        }
+        // dQ (nq x d) = dS K
+        hp::product(
+            (nq, d, nk),
+            Scalars {
+                ptr: sc.s.as_ptr(),
+                rs: nkp,
+                cs: 1,
+            },
+            Rows {
+                ptr: sc.kp.as_ptr(),
+                rs: dp,
+            },
+            ptrs.0.get().add(bi * nq * rs + h * d),
+            rs,
+            1.0,
+            block,
+        );
+        // dK (nk x d) = dS^T Q
+        hp::product(
+            (nk, d, nq),
+            Scalars {
+                ptr: sc.s.as_ptr(),
+                rs: 1,
+                cs: nkp,
+            },
+            Rows {
+                ptr: sc.qp.as_ptr(),
+                rs: dp,
+            },
+            ptrs.1.get().add(bi * nk * rs + h * d),
+            rs,
+            1.0,
+            block,
+        );
+    }
 }
 
 fn as_f32_checked(s: &Storage) -> Option<&[f32]> {
     match s {
         Storage::Cpu(CpuStorage::F32(v)) => Some(v),
         _ => None,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use std::cell::Cell;
+
+    use candle_core::{Device, Tensor};
+
+    thread_local! {
+        /// Set: every head takes the `gemm` crate's products (the path of CPUs without AVX-512).
+        pub(super) static GEMM_HEADS: Cell<bool> = const { Cell::new(false) };
+    }
+
+    fn values(t: &Tensor) -> Vec<f32> {
+        t.flatten_all().unwrap().to_vec1().unwrap()
+    }
+
+    fn sample(n: usize, seed: usize) -> Vec<f32> {
+        (0..n)
+            .map(|i| ((i * 7919 + seed * 104_729) % 2003) as f32 / 1001.5 - 1.0)
+            .collect()
+    }
+
+    /// The packed-head products against the general GEMM path, forward and backward, with a
+    /// causal keep, a per-batch bias and dropout, on heads of 24 and 64 channels and row counts
+    /// that leave remainders in every block; and the packed gradient equals the three gradients
+    /// side by side.
+    #[test]
+    fn packed_heads_match_the_gemm_path() {
+        let dev = Device::Cpu;
+        for &(b, n, heads, d) in &[
+            (2usize, 37usize, 3usize, 24usize),
+            (1, 21, 2, 64),
+            (2, 9, 4, 7),
+        ] {
+            let c = heads * d;
+            let qkv = Tensor::from_vec(sample(b * n * 3 * c, 1), (b, n, 3 * c), &dev).unwrap();
+            let (q, k, v) = (
+                qkv.narrow(2, 0, c).unwrap(),
+                qkv.narrow(2, c, c).unwrap(),
+                qkv.narrow(2, 2 * c, c).unwrap(),
+            );
+            let g = Tensor::from_vec(sample(b * n * c, 2), (b, n, c), &dev).unwrap();
+            let keep: Vec<f32> = (0..n * n).map(|i| (i % n <= i / n) as u8 as f32).collect();
+            let keep = Tensor::from_vec(keep, (n, n), &dev).unwrap();
+            let bias = Tensor::from_vec(sample(b * n * n, 3), (b, 1, n, n), &dev).unwrap();
+            let mask: Vec<u8> = (0..b * heads * n * n).map(|i| (i % 7 != 3) as u8).collect();
+            let drop = Some((&mask[..], 1.0 / 0.9));
+            let scale = 1.0 / (d as f64).sqrt();
+            let run = |gemm: bool| {
+                GEMM_HEADS.with(|c| c.set(gemm));
+                let masks = (Some(&keep), Some(&bias));
+                let out = super::attention_with_dropout(&q, &k, &v, heads, scale, masks, drop);
+                let grads = super::attention_backward((&q, &k, &v), &g, heads, scale, masks, drop);
+                let packed =
+                    super::attention_backward_packed((&q, &k, &v), &g, heads, scale, masks, drop);
+                GEMM_HEADS.with(|c| c.set(false));
+                let [dq, dk, dv] = grads.unwrap().unwrap();
+                let packed = packed.unwrap().unwrap();
+                let side_by_side = Tensor::cat(&[&dq, &dk, &dv], 2).unwrap();
+                assert_eq!(values(&packed), values(&side_by_side), "packed gradient");
+                [out.unwrap().unwrap(), dq, dk, dv]
+            };
+            let (fast, general) = (run(false), run(true));
+            for (name, (a, e)) in ["output", "dq", "dk", "dv"]
+                .iter()
+                .zip(fast.iter().zip(&general))
+            {
+                let (a, e) = (values(a), values(e));
+                let diff = a
+                    .iter()
+                    .zip(&e)
+                    .map(|(x, y)| (x - y).abs())
+                    .fold(0f32, f32::max);
+                assert!(diff < 1e-5, "{b} {n} {heads} {d} {name}: {diff}");
+                assert!(a.iter().any(|x| *x != 0.0), "{name} is all zero");
+            }
+        }
     }
 }

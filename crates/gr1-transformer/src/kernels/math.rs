@@ -171,6 +171,16 @@ multiversion! {
 }
 
 multiversion! {
+    /// `out[i] = g[i] * (x[i] >= 0)`, ReLU's backward pass as candle computes it (a product
+    /// with 1 or 0, so the sign of a zero and NaN gradients come out the same).
+    pub fn relu_backward_slice(x: &[f32], g: &[f32], out: &mut [MaybeUninit<f32>]) {
+        for ((o, &v), &g) in out.iter_mut().zip(x).zip(g) {
+            o.write(g * if v >= 0.0 { 1.0 } else { 0.0 });
+        }
+    }
+}
+
+multiversion! {
     /// `out[i] = x[i] * sigmoid(1.702 x[i])` (CLIP's QuickGELU).
     pub fn quick_gelu_slice(x: &[f32], out: &mut [MaybeUninit<f32>]) {
         for (o, &v) in out.iter_mut().zip(x) {

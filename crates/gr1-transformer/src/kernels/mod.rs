@@ -34,8 +34,20 @@ pub fn set_kernel_set(k: KernelSet) {
     KERNELS.store(matches!(k, KernelSet::Fast) as u8, Ordering::Relaxed);
 }
 
+#[cfg(test)]
+thread_local! {
+    /// A kernel set for this thread only, so that a unit test comparing the two sets does not
+    /// switch the kernels of the tests running beside it.
+    pub(crate) static THREAD_KERNELS: std::cell::Cell<Option<KernelSet>> =
+        const { std::cell::Cell::new(None) };
+}
+
 /// The kernels in use.
 pub fn kernel_set() -> KernelSet {
+    #[cfg(test)]
+    if let Some(k) = THREAD_KERNELS.with(|k| k.get()) {
+        return k;
+    }
     if KERNELS.load(Ordering::Relaxed) == 1 {
         KernelSet::Fast
     } else {
@@ -91,13 +103,29 @@ pub(crate) fn hand_over(
 /// Runs `fill(out)` on a fresh vector of `n` f32 that `fill` must write entirely, without
 /// zeroing it first (the zero fill costs as much as a cheap element-wise kernel itself).
 pub(crate) fn filled(n: usize, fill: impl FnOnce(&mut [MaybeUninit<f32>])) -> Vec<f32> {
+    let mut v = unwritten(n);
+    fill(&mut v);
+    // SAFETY: `fill` wrote every element (the contract of every caller).
+    unsafe { assume_written(v) }
+}
+
+/// A vector of `n` f32 not yet written (for outputs that parallel tasks write through
+/// pointers; [`assume_written`] turns it into values).
+pub(crate) fn unwritten(n: usize) -> Vec<MaybeUninit<f32>> {
     let mut v: Vec<MaybeUninit<f32>> = Vec::with_capacity(n);
     // SAFETY: MaybeUninit needs no initialisation.
     unsafe { v.set_len(n) };
-    fill(&mut v);
+    v
+}
+
+/// The values of a vector from [`unwritten`].
+///
+/// # Safety
+/// Every element must have been written.
+pub(crate) unsafe fn assume_written(v: Vec<MaybeUninit<f32>>) -> Vec<f32> {
     let mut v = std::mem::ManuallyDrop::new(v);
-    // SAFETY: `fill` wrote every element (the contract of every caller below), and
-    // MaybeUninit<f32> has the layout of f32.
+    // SAFETY: every element is initialised (the caller's contract), and MaybeUninit<f32> has
+    // the layout of f32.
     unsafe { Vec::from_raw_parts(v.as_mut_ptr() as *mut f32, v.len(), v.capacity()) }
 }
 
@@ -285,22 +313,40 @@ impl CustomOp1 for GeluOp {
 
 /// The backward pass of the exact GELU at `x` for the output's gradient `grad`.
 pub(crate) fn gelu_backward(x: &Tensor, grad: &Tensor) -> Result<Tensor> {
+    activation_backward(x, grad, "gelu backward", math::gelu_backward_slice)
+}
+
+/// The backward pass of ReLU at `x` for the output's gradient `grad`, candle's derivative
+/// (`grad * (x >= 0)`, the same bits) in one pass.
+pub(crate) fn relu_backward(x: &Tensor, grad: &Tensor) -> Result<Tensor> {
+    activation_backward(x, grad, "relu backward", math::relu_backward_slice)
+}
+
+/// `f(x, grad)` chunk by chunk in parallel, for element-wise backward passes.
+fn activation_backward(
+    x: &Tensor,
+    grad: &Tensor,
+    what: &str,
+    f: fn(&[f32], &[f32], &mut [MaybeUninit<f32>]),
+) -> Result<Tensor> {
     let x = x.contiguous()?;
     let g = grad.detach().contiguous()?;
     let (xs, xl) = x.storage_and_layout();
     let (gs, gl) = g.storage_and_layout();
     let (xd, gd) = match (&*xs, &*gs) {
-        (candle_core::Storage::Cpu(xs), candle_core::Storage::Cpu(gs)) => (
-            contiguous_f32(xs, xl, "gelu backward")?,
-            contiguous_f32(gs, gl, "gelu backward")?,
-        ),
-        _ => candle_core::bail!("gelu backward: CPU tensors only"),
+        (candle_core::Storage::Cpu(xs), candle_core::Storage::Cpu(gs)) => {
+            (contiguous_f32(xs, xl, what)?, contiguous_f32(gs, gl, what)?)
+        }
+        _ => candle_core::bail!("{what}: CPU tensors only"),
     };
+    if xd.len() != gd.len() {
+        candle_core::bail!("{what}: {} values and a gradient of {}", xd.len(), gd.len())
+    }
     const CHUNK: usize = 1 << 14;
     let dx = filled(xd.len(), |out| {
         out.par_chunks_mut(CHUNK)
             .zip(xd.par_chunks(CHUNK).zip(gd.par_chunks(CHUNK)))
-            .for_each(|(o, (x, g))| math::gelu_backward_slice(x, g, o))
+            .for_each(|(o, (x, g))| f(x, g, o))
     });
     Tensor::from_vec(dx, x.shape(), x.device())
 }
@@ -345,6 +391,7 @@ pub fn layer_norm(x: &Tensor, weight: &Tensor, bias: &Tensor, eps: f64) -> Optio
 pub mod attention;
 pub mod bf16;
 pub mod gemm;
+mod head_products;
 
 #[cfg(test)]
 mod tests {
