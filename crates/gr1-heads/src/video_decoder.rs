@@ -159,13 +159,22 @@ impl VideoDecoder {
             .decoder_embed
             .forward(query_outputs)?
             .reshape((b * l, q, h))?;
+        // The mask tokens are the same in every frame: the first block takes them once.
         let mask_tokens = self
             .mask_token
-            .reshape((1, 1, h))?
-            .broadcast_add(&self.decoder_pos_embed)?
-            .broadcast_as((b * l, n, h))?;
-        let mut xs = Tensor::cat(&[&queries, &mask_tokens], 1)?;
-        for block in &self.decoder_blocks {
+            .reshape((1, h))?
+            .broadcast_add(&self.decoder_pos_embed.reshape((n, h))?)?;
+        let mut xs = match self.decoder_blocks.first() {
+            Some(first) => first.forward_with_shared_tail(&queries, &mask_tokens)?,
+            None => Tensor::cat(
+                &[
+                    &queries,
+                    &mask_tokens.unsqueeze(0)?.broadcast_as((b * l, n, h))?,
+                ],
+                1,
+            )?,
+        };
+        for block in self.decoder_blocks.iter().skip(1) {
             xs = block.forward(&xs)?;
         }
         let xs = self.decoder_norm.forward(&xs.narrow(1, q, n)?)?;

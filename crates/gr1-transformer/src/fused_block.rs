@@ -12,7 +12,7 @@
 
 use std::sync::{Arc, Mutex};
 
-use candle_core::{CpuStorage, CustomOp2, Layout, Result, Shape, Tensor};
+use candle_core::{CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
 
 use crate::activation::Activation;
 use crate::attention::{RecomputedAttention, ScoreMask};
@@ -151,8 +151,10 @@ pub(crate) fn applies(spec: &BlockSpec<'_>, x: &Tensor) -> bool {
 /// The intermediates of the forward pass that the backward pass reads.
 struct Saved {
     /// `ln_1`'s output, the q|k|v projection, the attention output (the block input is the
-    /// node's first input).
+    /// node's first input). With a shared tail, `a` covers the leading rows only.
     a: Tensor,
+    /// With a shared tail ([`forward_shared_tail`]): `ln_1` of the tail's rows, once.
+    tail_a: Option<Tensor>,
     qkv: Tensor,
     o: Tensor,
     /// After the first residual, `ln_2`'s output, the MLP's pre-activation and activation.
@@ -200,20 +202,60 @@ fn layer_norm(x: &Tensor, (w, b): (&Tensor, &Tensor), eps: f64) -> Result<Tensor
 /// are drawn in the per-layer path's order: attention probabilities, then the attention
 /// branch, then the MLP branch.
 pub(crate) fn forward(spec: &BlockSpec<'_>, x: &Tensor) -> Result<Tensor> {
+    let (node, packed) = node(spec, x, None)?;
+    x.apply_op2_arc(&packed, Arc::new(Box::new(node)))
+}
+
+/// The block applied to `[head; tail]` for `head` `(b, q, dim)` and one `tail` `(n, dim)`
+/// shared by every batch element (the video decoders' mask tokens), as one node: `ln_1` and
+/// the q|k|v projection of the tail's rows run once instead of `b` times, and their backward
+/// pass on the gradient summed over the batch. The result is the block's on the concatenation
+/// (to float rounding: the sums run in another order); the gradients of `head`, `tail` and the
+/// parameters likewise.
+pub(crate) fn forward_shared_tail(
+    spec: &BlockSpec<'_>,
+    head: &Tensor,
+    tail: &Tensor,
+) -> Result<Tensor> {
+    let (node, packed) = node(spec, head, Some(tail))?;
+    head.apply_op3_arc(tail, &packed, Arc::new(Box::new(node)))
+}
+
+/// `tail` `(n, c)` repeated for each of `b` batch elements after `head` `(b, q, c)`.
+fn with_tail(head: &Tensor, tail: &Tensor) -> Result<Tensor> {
+    let (b, _, _) = head.dims3()?;
+    let (n, c) = tail.dims2()?;
+    Tensor::cat(&[head, &tail.unsqueeze(0)?.broadcast_as((b, n, c))?], 1)
+}
+
+/// The forward pass on detached tensors: the node and the packed parameters it goes over.
+fn node(spec: &BlockSpec<'_>, x: &Tensor, tail: Option<&Tensor>) -> Result<(BlockNode, Tensor)> {
     #[cfg(test)]
     tests::CALLS.with(|c| c.set(c.get() + 1));
     let originals = spec.params();
     let params: Vec<Tensor> = originals.iter().map(|t| t.detach()).collect();
     let slots = Slots::new(spec.has_bias());
-    let xd = x.detach();
     let linear = |x: &Tensor, (w, b): (usize, Option<usize>)| {
         linear_forward(x, &params[w], b.map(|b| &params[b]), spec.transposed)
     };
     let norm =
         |x: &Tensor, (w, b): (usize, usize)| layer_norm(x, (&params[w], &params[b]), spec.eps);
 
-    let a = norm(&xd, slots.ln_1)?;
-    let qkv = linear(&a, slots.qkv)?;
+    let (xd, a, qkv, tail_a) = match tail {
+        None => {
+            let xd = x.detach();
+            let a = norm(&xd, slots.ln_1)?;
+            let qkv = linear(&a, slots.qkv)?;
+            (xd, a, qkv, None)
+        }
+        Some(tail) => {
+            let (hd, td) = (x.detach(), tail.detach());
+            let a = norm(&hd, slots.ln_1)?;
+            let tail_a = norm(&td, slots.ln_1)?;
+            let qkv = with_tail(&linear(&a, slots.qkv)?, &linear(&tail_a, slots.qkv)?)?;
+            (with_tail(&hd, &td)?, a, qkv, Some(tail_a))
+        }
+    };
     let (attention, o) = RecomputedAttention::prepared_self(
         &qkv,
         spec.heads,
@@ -248,6 +290,7 @@ pub(crate) fn forward(spec: &BlockSpec<'_>, x: &Tensor) -> Result<Tensor> {
         attention,
         saved: Saved {
             a,
+            tail_a,
             qkv,
             o,
             x1,
@@ -259,13 +302,44 @@ pub(crate) fn forward(spec: &BlockSpec<'_>, x: &Tensor) -> Result<Tensor> {
         },
         out: Mutex::new(Some(y)),
     };
-    x.apply_op2_arc(&packed, Arc::new(Box::new(node)))
+    Ok((node, packed))
+}
+
+/// `t` `(b, m, c)` summed over its first dimension into `(m, c)`, batch element by batch
+/// element in order, rows in parallel.
+fn sum_over_batch(t: &Tensor) -> Result<Tensor> {
+    let (b, m, c) = t.dims3()?;
+    let t = t.contiguous()?;
+    let (ts, ta, tb) = crate::kernels::gemm::f32_data(&t)
+        .ok_or_else(|| candle_core::Error::Msg("fused block: f32 CPU gradient expected".into()))?;
+    let data = crate::kernels::gemm::slice(&ts, ta, tb);
+    let mut out = vec![0f32; m * c];
+    {
+        use rayon::prelude::*;
+        out.par_chunks_mut(c.max(1))
+            .enumerate()
+            .for_each(|(r, row)| {
+                for bi in 0..b {
+                    let src = &data[(bi * m + r) * c..(bi * m + r + 1) * c];
+                    for (o, &v) in row.iter_mut().zip(src) {
+                        *o += v;
+                    }
+                }
+            });
+    }
+    Tensor::from_vec(out, (m, c), t.device())
 }
 
 impl BlockNode {
     /// `(dx, [dparam...])` for the block input `x` and the output's gradient `dy`; parameter
     /// gradients only when `need_params`.
-    fn grads(&self, x: &Tensor, dy: &Tensor, need_params: bool) -> Result<(Tensor, Vec<Tensor>)> {
+    fn grads(
+        &self,
+        x: &Tensor,
+        tail: Option<&Tensor>,
+        dy: &Tensor,
+        need_params: bool,
+    ) -> Result<(Tensor, Option<Tensor>, Vec<Tensor>)> {
         let s = &self.saved;
         let Slots {
             ln_1,
@@ -301,12 +375,43 @@ impl BlockNode {
         let dp = times(dx1.clone(), &s.drop_attn)?;
         let d_o = linear(&s.o, proj, &dp)?;
         let dqkv = self.attention.packed_grads(&s.qkv, &d_o)?;
-        let da = linear(&s.a, qkv, &dqkv)?;
-        let (dx_ln, dw1, db1) =
-            crate::kernels::layer_norm_backward(x, &self.params[ln_1.0], self.eps, &da)?;
-        let dx = (dx1 + dx_ln)?;
+        let ln_1_backward = |x: &Tensor, da: &Tensor| {
+            crate::kernels::layer_norm_backward(x, &self.params[ln_1.0], self.eps, da)
+        };
+        let (dx, dtail, dw1, db1) = match (tail, &s.tail_a) {
+            (Some(tail), Some(tail_a)) => {
+                // The head's rows as they are; the tail's rows summed over the batch first.
+                let q = x.dim(1)?;
+                let n = tail.dim(0)?;
+                let (w, has_bias) = (&self.params[qkv.0], qkv.1.is_some());
+                let dqkv_head = dqkv.narrow(1, 0, q)?.contiguous()?;
+                let dqkv_tail = sum_over_batch(&dqkv.narrow(1, q, n)?)?;
+                let (da, dw_h, db_h) =
+                    linear_backward(&s.a, w, has_bias, self.transposed, &dqkv_head, need)?;
+                let (da_tail, dw_t, db_t) =
+                    linear_backward(tail_a, w, has_bias, self.transposed, &dqkv_tail, need)?;
+                let missing = || candle_core::Error::Msg("fused block: no input gradient".into());
+                let (da, da_tail) = (da.ok_or_else(missing)?, da_tail.ok_or_else(missing)?);
+                if let (Some(a), Some(b)) = (dw_h, dw_t) {
+                    grads[qkv.0] = Some((a + b)?);
+                }
+                if let (Some(i), Some(a), Some(b)) = (qkv.1, db_h, db_t) {
+                    grads[i] = Some((a + b)?);
+                }
+                let (dx_ln, dw_h, db_h) = ln_1_backward(x, &da)?;
+                let (dt_ln, dw_t, db_t) = ln_1_backward(tail, &da_tail)?;
+                let dx = (dx1.narrow(1, 0, q)? + dx_ln)?;
+                let dtail = (sum_over_batch(&dx1.narrow(1, q, n)?)? + dt_ln)?;
+                (dx, Some(dtail), (dw_h + dw_t)?, (db_h + db_t)?)
+            }
+            _ => {
+                let da = linear(&s.a, qkv, &dqkv)?;
+                let (dx_ln, dw1, db1) = ln_1_backward(x, &da)?;
+                ((dx1 + dx_ln)?, None, dw1, db1)
+            }
+        };
         if !need_params {
-            return Ok((dx, Vec::new()));
+            return Ok((dx, dtail, Vec::new()));
         }
         grads[ln_1.0] = Some(dw1);
         grads[ln_1.1] = Some(db1);
@@ -316,7 +421,16 @@ impl BlockNode {
             .into_iter()
             .map(|g| g.ok_or_else(|| candle_core::Error::Msg("fused block: missing grad".into())))
             .collect::<Result<_>>()?;
-        Ok((dx, grads))
+        Ok((dx, dtail, grads))
+    }
+
+    /// The packed parameters' gradient from the per-parameter ones.
+    fn pack(&self, dparams: &[Tensor]) -> Result<Tensor> {
+        let flat: Vec<Tensor> = dparams
+            .iter()
+            .map(|t| t.flatten_all())
+            .collect::<Result<_>>()?;
+        Tensor::cat(&flat, 0)
     }
 }
 
@@ -343,17 +457,45 @@ impl CustomOp2 for BlockNode {
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>)> {
         let input = x.detach().contiguous()?;
-        let (dx, dparams) = self.grads(&input, &grad.detach(), packed.track_op())?;
-        let dpacked = if packed.track_op() {
-            let flat: Vec<Tensor> = dparams
-                .iter()
-                .map(|t| t.flatten_all())
-                .collect::<Result<_>>()?;
-            Some(Tensor::cat(&flat, 0)?)
-        } else {
-            None
-        };
+        let (dx, _, dparams) = self.grads(&input, None, &grad.detach(), packed.track_op())?;
+        let dpacked = packed.track_op().then(|| self.pack(&dparams)).transpose()?;
         Ok((x.track_op().then_some(dx), dpacked))
+    }
+}
+
+impl CustomOp3 for BlockNode {
+    fn name(&self) -> &'static str {
+        "gr1-fused-block-shared-tail"
+    }
+
+    fn cpu_fwd(
+        &self,
+        _: &CpuStorage,
+        _: &Layout,
+        _: &CpuStorage,
+        _: &Layout,
+        _: &CpuStorage,
+        _: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        crate::kernels::hand_over(&self.out, "fused block")
+    }
+
+    fn bwd(
+        &self,
+        head: &Tensor,
+        tail: &Tensor,
+        packed: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let (h, t) = (head.detach().contiguous()?, tail.detach().contiguous()?);
+        let (dh, dt, dparams) = self.grads(&h, Some(&t), &grad.detach(), packed.track_op())?;
+        let dpacked = packed.track_op().then(|| self.pack(&dparams)).transpose()?;
+        Ok((
+            head.track_op().then_some(dh),
+            dt.filter(|_| tail.track_op()),
+            dpacked,
+        ))
     }
 }
 
@@ -459,6 +601,71 @@ mod tests {
         assert_eq!(calls(), before + 2, "forward_layers runs no fused block");
         assert_eq!(fused.len(), 2 + 2 * 12);
         assert_same(&fused, &layers);
+    }
+
+    /// A shared tail (the decoders' mask tokens): the node's output and the gradients of the
+    /// head, the tail and every parameter agree with the block layer by layer on the
+    /// concatenation, to float rounding; none of them is all zero.
+    #[test]
+    fn shared_tail_equals_the_block_on_the_concatenation() {
+        set_kernel_set(KernelSet::Fast);
+        let dev = Device::Cpu;
+        let cfg = VitBlockConfig {
+            dim: 24,
+            num_heads: 3,
+            mlp_ratio: 2.0,
+            qkv_bias: true,
+            layer_norm_eps: 1e-5,
+        };
+        let varmap = VarMap::new();
+        let block =
+            VitBlock::new(&cfg, VarBuilder::from_varmap(&varmap, DType::F32, &dev)).unwrap();
+        for (name, var) in varmap.data().lock().unwrap().iter() {
+            if name.contains("norm") || name.ends_with("bias") {
+                let t = Tensor::randn(0f32, 0.5, var.dims(), &dev).unwrap();
+                var.set(&(var.as_tensor() + t).unwrap()).unwrap();
+            }
+        }
+        let head = Var::from_tensor(&Tensor::randn(0f32, 1.0, (5, 3, 24), &dev).unwrap()).unwrap();
+        let tail = Var::from_tensor(&Tensor::randn(0f32, 1.0, (17, 24), &dev).unwrap()).unwrap();
+        let r = Tensor::randn(0f32, 1.0, (5, 20, 24), &dev).unwrap();
+        let run = |shared: bool| {
+            let y = if shared {
+                block
+                    .forward_with_shared_tail(head.as_tensor(), tail.as_tensor())
+                    .unwrap()
+            } else {
+                let t = tail
+                    .as_tensor()
+                    .unsqueeze(0)
+                    .unwrap()
+                    .broadcast_as((5, 17, 24))
+                    .unwrap();
+                block
+                    .forward_layers(&Tensor::cat(&[head.as_tensor(), &t], 1).unwrap())
+                    .unwrap()
+            };
+            let grads = y.mul(&r).unwrap().sum_all().unwrap().backward().unwrap();
+            let mut out = vec![("output".to_string(), values(&y))];
+            out.push(("head".into(), values(grads.get(head.as_tensor()).unwrap())));
+            out.push(("tail".into(), values(grads.get(tail.as_tensor()).unwrap())));
+            for (name, var) in varmap.data().lock().unwrap().iter() {
+                out.push((name.clone(), values(grads.get(var.as_tensor()).unwrap())));
+            }
+            out
+        };
+        let before = calls();
+        let shared = run(true);
+        assert_eq!(calls(), before + 1, "the shared-tail node ran");
+        let layers = run(false);
+        assert_eq!(shared.len(), 3 + 12);
+        for ((name, a), (_, b)) in shared.iter().zip(&layers) {
+            assert_eq!(a.len(), b.len(), "{name}");
+            let scale = b.iter().fold(1f32, |m, v| m.max(v.abs()));
+            let diff = a.iter().zip(b).fold(0f32, |m, (x, y)| m.max((x - y).abs()));
+            assert!(diff <= 2e-6 * scale, "{name}: {diff} (scale {scale})");
+            assert!(a.iter().any(|v| *v != 0.0), "{name} is all zero");
+        }
     }
 
     /// With frozen parameters only the input's gradient is made, and it is the same.

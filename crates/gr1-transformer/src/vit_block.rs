@@ -123,6 +123,28 @@ impl VitBlock {
     }
 }
 
+impl VitBlock {
+    /// The block on `[head; tail]`: `head` `(b, q, dim)` and one `tail` `(n, dim)` repeated for
+    /// every batch element (the video decoders' mask tokens). In training on the CPU the
+    /// tail's `norm1` and q|k|v projection run once rather than `b` times
+    /// ([`crate::fused_block`]); otherwise it is [`Module::forward`] on the concatenation.
+    pub fn forward_with_shared_tail(&self, head: &Tensor, tail: &Tensor) -> Result<Tensor> {
+        let spec = self.spec();
+        if self.norm1.eps() == self.norm2.eps()
+            && fused_block::applies(&spec, head)
+            && crate::kernels::fast_f32_cpu(&[tail])
+        {
+            return fused_block::forward_shared_tail(&spec, head, tail);
+        }
+        let (b, _, _) = head.dims3()?;
+        let (n, c) = tail.dims2()?;
+        self.forward(&Tensor::cat(
+            &[head, &tail.unsqueeze(0)?.broadcast_as((b, n, c))?],
+            1,
+        )?)
+    }
+}
+
 impl Module for VitBlock {
     /// `(b, n, dim)` -> `(b, n, dim)`. In training on the CPU (f32, gr1's kernels) the block
     /// is one autograd node ([`crate::fused_block`]); otherwise [`VitBlock::forward_layers`].
