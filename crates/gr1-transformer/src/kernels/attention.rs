@@ -185,11 +185,7 @@ impl Parsed<'_> {
         unsafe {
             hp::product(
                 (nq, nk, self.d),
-                Scalars {
-                    ptr: qh.ptr,
-                    rs: qh.rs,
-                    cs: 1,
-                },
+                Scalars::rows(qh.ptr, qh.rs),
                 Rows {
                     ptr: kt.as_ptr(),
                     rs: nkp,
@@ -200,20 +196,7 @@ impl Parsed<'_> {
                 hp::WIDE,
             );
         }
-        for (r, row) in s.chunks_exact_mut(nkp).enumerate() {
-            let row = &mut row[..nk];
-            if let Some(keep) = self.keep {
-                for (x, &kp) in row.iter_mut().zip(&keep[r * nk..(r + 1) * nk]) {
-                    *x *= kp;
-                }
-            }
-            if let Some((bias, per_batch)) = self.bias {
-                let base = if per_batch { bi * nq * nk } else { 0 } + r * nk;
-                for (x, &bv) in row.iter_mut().zip(&bias[base..base + nk]) {
-                    *x += bv;
-                }
-            }
-        }
+        self.mask_scores(bi, s, nkp);
         hp::softmax_padded_rows(s, p, nk, nkp);
     }
 
@@ -259,18 +242,54 @@ impl Parsed<'_> {
                 self.scale,
             );
         }
-        if let Some(keep) = self.keep {
-            for (s, &kp) in scores.iter_mut().zip(keep) {
-                *s *= kp;
-            }
-        }
-        if let Some((bias, per_batch)) = self.bias {
-            let base = if per_batch { bi * nq * nk } else { 0 };
-            for (s, &bv) in scores.iter_mut().zip(&bias[base..base + nq * nk]) {
-                *s += bv;
-            }
-        }
+        self.mask_scores(bi, &mut scores, nk);
         super::filled(nq * nk, |p| super::math::softmax_rows(&scores, p, nk))
+    }
+
+    /// `S * keep + bias` on the scores of batch element `bi`, rows of `stride` values of which
+    /// the first `nk` are scores.
+    fn mask_scores(&self, bi: usize, scores: &mut [f32], stride: usize) {
+        let (_, nq, nk, _) = self.dims();
+        for (r, row) in scores.chunks_exact_mut(stride).enumerate() {
+            let row = &mut row[..nk];
+            if let Some(keep) = self.keep {
+                for (x, &kp) in row.iter_mut().zip(&keep[r * nk..(r + 1) * nk]) {
+                    *x *= kp;
+                }
+            }
+            if let Some((bias, per_batch)) = self.bias {
+                let base = if per_batch { bi * nq * nk } else { 0 } + r * nk;
+                for (x, &bv) in row.iter_mut().zip(&bias[base..base + nk]) {
+                    *x += bv;
+                }
+            }
+        }
+    }
+
+    /// The softmax's backward pass in place of `dp` (rows of `stride` values, the first `nk`
+    /// used), with `p` the probabilities: `dS = P (dP - rowsum(dP P)) keep * scale`.
+    fn softmax_backward(&self, dp: &mut [f32], p: &[f32], stride: usize) {
+        let nk = self.dims().2;
+        for (r, (dpr, pr)) in dp
+            .chunks_exact_mut(stride)
+            .zip(p.chunks_exact(stride))
+            .enumerate()
+        {
+            let (dpr, pr) = (&mut dpr[..nk], &pr[..nk]);
+            let row: f32 = dpr.iter().zip(pr).map(|(a, b)| a * b).sum();
+            match self.keep {
+                Some(keep) => {
+                    for ((x, &pv), &kp) in dpr.iter_mut().zip(pr).zip(&keep[r * nk..(r + 1) * nk]) {
+                        *x = pv * (*x - row) * kp * self.scale;
+                    }
+                }
+                None => {
+                    for (x, &pv) in dpr.iter_mut().zip(pr) {
+                        *x = pv * (*x - row) * self.scale;
+                    }
+                }
+            }
+        }
     }
 }
 
@@ -459,11 +478,7 @@ pub fn attention_with_dropout(
                         apply_drop_rows(&mut sc.p, drop, task, (nq, nk, nkp));
                         hp::product(
                             (nq, d, nk),
-                            Scalars {
-                                ptr: sc.p.as_ptr(),
-                                rs: nkp,
-                                cs: 1,
-                            },
+                            Scalars::rows(sc.p.as_ptr(), nkp),
                             Rows {
                                 ptr: sc.vp.as_ptr(),
                                 rs: dp,
@@ -659,18 +674,7 @@ fn backward(
                 );
             }
             apply_drop(&mut dp, drop, task);
-            // dS = P (dP - rowsum(dP P)) keep * scale, in place of dP.
-            for (r, (dpr, pr)) in dp
-                .chunks_exact_mut(nk)
-                .zip(probs.chunks_exact(nk))
-                .enumerate()
-            {
-                let row: f32 = dpr.iter().zip(pr).map(|(a, b)| a * b).sum();
-                for (j, (x, &pv)) in dpr.iter_mut().zip(pr).enumerate() {
-                    let kp = p.keep.map_or(1.0, |keep| keep[r * nk + j]);
-                    *x = pv * (*x - row) * kp * p.scale;
-                }
-            }
+            p.softmax_backward(&mut dp, &probs, nk);
             // SAFETY: as above.
             unsafe {
                 // dQ (nq x d) = dS (nq x nk) K (nk x d)
@@ -747,11 +751,7 @@ unsafe fn packed_head_backward(
         // dV (nk x d) = (P D)^T G
         hp::product(
             (nk, d, nq),
-            Scalars {
-                ptr: dropped.as_ptr(),
-                rs: 1,
-                cs: nkp,
-            },
+            Scalars::transposed(dropped.as_ptr(), nkp),
             Rows {
                 ptr: sc.gp.as_ptr(),
                 rs: dp,
@@ -764,11 +764,7 @@ unsafe fn packed_head_backward(
         // dP (nq x nk) = G V^T, into s.
         hp::product(
             (nq, nk, d),
-            Scalars {
-                ptr: gh.ptr,
-                rs: gh.rs,
-                cs: 1,
-            },
+            Scalars::rows(gh.ptr, gh.rs),
             Rows {
                 ptr: sc.vt.as_ptr(),
                 rs: nkp,
@@ -779,35 +775,11 @@ unsafe fn packed_head_backward(
             hp::WIDE,
         );
         apply_drop_rows(&mut sc.s, drop, task, (nq, nk, nkp));
-        // dS = P (dP - rowsum(dP P)) keep * scale, in place of dP.
-        for (r, (dpr, pr)) in
-            sc.s.chunks_exact_mut(nkp)
-                .zip(sc.p.chunks_exact(nkp))
-                .enumerate()
-        {
-            let (dpr, pr) = (&mut dpr[..nk], &pr[..nk]);
-            let row: f32 = dpr.iter().zip(pr).map(|(a, b)| a * b).sum();
-            match p.keep {
-                Some(keep) => {
-                    for ((x, &pv), &kp) in dpr.iter_mut().zip(pr).zip(&keep[r * nk..(r + 1) * nk]) {
-                        *x = pv * (*x - row) * kp * p.scale;
-                    }
-                }
-                None => {
-                    for (x, &pv) in dpr.iter_mut().zip(pr) {
-                        *x = pv * (*x - row) * p.scale;
-                    }
-                }
-            }
-        }
+        p.softmax_backward(&mut sc.s, &sc.p, nkp);
         // dQ (nq x d) = dS K
         hp::product(
             (nq, d, nk),
-            Scalars {
-                ptr: sc.s.as_ptr(),
-                rs: nkp,
-                cs: 1,
-            },
+            Scalars::rows(sc.s.as_ptr(), nkp),
             Rows {
                 ptr: sc.kp.as_ptr(),
                 rs: dp,
@@ -820,11 +792,7 @@ unsafe fn packed_head_backward(
         // dK (nk x d) = dS^T Q
         hp::product(
             (nk, d, nq),
-            Scalars {
-                ptr: sc.s.as_ptr(),
-                rs: 1,
-                cs: nkp,
-            },
+            Scalars::transposed(sc.s.as_ptr(), nkp),
             Rows {
                 ptr: sc.qp.as_ptr(),
                 rs: dp,

@@ -29,6 +29,18 @@ pub(crate) struct Scalars {
     pub(crate) cs: usize,
 }
 
+impl Scalars {
+    /// A row-major matrix: `a(r, t)` at `ptr + r * rs + t`.
+    pub(crate) fn rows(ptr: *const f32, rs: usize) -> Self {
+        Self { ptr, rs, cs: 1 }
+    }
+
+    /// The transpose of a row-major matrix with row stride `cs`: `a(r, t)` at `ptr + t * cs + r`.
+    pub(crate) fn transposed(ptr: *const f32, cs: usize) -> Self {
+        Self { ptr, rs: 1, cs }
+    }
+}
+
 /// Rows of `y`: row `t` at `ptr + t * rs`, read 16 lanes at a time (so every row must have
 /// `width` rounded up to 16 readable values).
 #[derive(Clone, Copy)]
