@@ -67,10 +67,15 @@ impl Accumulated {
         Ok(per_grad.iter().fold(0f64, |sq, s| sq + s).sqrt())
     }
 
-    /// Multiplies every gradient by `s`.
+    /// Multiplies every gradient by `s` (f32 CPU gradients in place: each is this
+    /// accumulator's own, or a view of a node's gradient that nothing else reads).
     pub fn scale(&mut self, s: f64) -> Result<()> {
         for g in self.grads.values_mut() {
-            *g = (&*g * s)?;
+            if optim_kernels::applies(g) && g.is_contiguous() {
+                optim_kernels::scale_in_place(g, s)?;
+            } else {
+                *g = (&*g * s)?;
+            }
         }
         Ok(())
     }
@@ -237,6 +242,38 @@ mod tests {
         assert!(!decays("embed_timestep.weight", 2));
         assert!(!decays("obs_queries.weight", 2));
         assert!(!decays("perceiver_resampler.latents", 2));
+    }
+
+    /// Clipping's rescale in place gives candle's `g * s` bit for bit, on a gradient that
+    /// spans several kernel chunks (with -0 and a non-contiguous one, which take the
+    /// composition), and scales the norm by `s`.
+    #[test]
+    fn scale_in_place_equals_the_composition() {
+        let dev = Device::Cpu;
+        let n = 70_001usize;
+        let v: Vec<f32> = (0..n)
+            .map(|i| ((i * 7919) % 2003) as f32 / 1001.5 - 1.0)
+            .chain([-0.0])
+            .collect();
+        let g = Tensor::from_vec(v, n + 1, &dev).unwrap();
+        let t = Tensor::from_vec((0..12).map(|i| i as f32).collect(), (3, 4), &dev)
+            .unwrap()
+            .t()
+            .unwrap();
+        let mut acc = Accumulated::default();
+        acc.grads.insert("g".into(), g.copy().unwrap());
+        acc.grads.insert("t".into(), t.clone());
+        let before = acc.norm().unwrap();
+        let s = 0.337_f64;
+        acc.scale(s).unwrap();
+        let bits = |t: &Tensor| -> Vec<u32> {
+            let v: Vec<f32> = t.flatten_all().unwrap().to_vec1().unwrap();
+            v.iter().map(|x| x.to_bits()).collect()
+        };
+        assert_eq!(bits(&acc.grads["g"]), bits(&(&g * s).unwrap()));
+        assert_eq!(bits(&acc.grads["t"]), bits(&(&t * s).unwrap()));
+        let after = acc.norm().unwrap();
+        assert!((after / before - s).abs() < 1e-6, "{after} / {before}");
     }
 
     fn params(seed: u64) -> (BTreeMap<String, Var>, Vec<BTreeMap<String, Tensor>>) {

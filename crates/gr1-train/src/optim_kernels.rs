@@ -8,7 +8,9 @@
 //! composition, so the result is bit for bit the same (a test says so). Other devices and
 //! dtypes take the composition.
 
-use candle_core::{CpuStorage, DType, Device, InplaceOp2, InplaceOp3, Layout, Result, Tensor};
+use candle_core::{
+    CpuStorage, DType, Device, InplaceOp1, InplaceOp2, InplaceOp3, Layout, Result, Tensor,
+};
 use rayon::prelude::*;
 
 /// Elements per parallel task: large enough that a task outweighs its scheduling.
@@ -176,6 +178,34 @@ pub fn adamw_update(
             lr: lr as f32,
         },
     )
+}
+
+/// `g = g * s`, in place.
+struct Scale(f32);
+
+impl InplaceOp1 for Scale {
+    fn name(&self) -> &'static str {
+        "gradient-scale"
+    }
+
+    fn cpu_fwd(&self, s: &mut CpuStorage, l: &Layout) -> Result<()> {
+        let g = f32_slice_mut(s, l, "scaled gradient")?;
+        let m = self.0;
+        g.par_chunks_mut(CHUNK).for_each(|g| {
+            for g in g {
+                // candle's `g * s` is `affine(s, 0)`: the product, then + 0 (which turns -0
+                // into +0), so the values are the same bit for bit.
+                *g = *g * m + 0.0;
+            }
+        });
+        Ok(())
+    }
+}
+
+/// Multiplies the contiguous f32 CPU tensor `g` by `s` in place, in parallel: gradient
+/// clipping's rescale without a new tensor per parameter.
+pub fn scale_in_place(g: &Tensor, s: f64) -> Result<()> {
+    g.inplace_op1(&Scale(s as f32))
 }
 
 /// The sum of squares of an f32 CPU tensor in f64, added in element order (as candle's

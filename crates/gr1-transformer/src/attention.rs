@@ -1,10 +1,11 @@
 //! Scaled dot-product attention over `(batch, heads, tokens, head_dim)` tensors, the core that
 //! the GPT-2 trunk, the ViT blocks, the CLIP text encoder and the perceiver resampler share.
 
-use std::sync::{Arc, Mutex};
+use std::sync::Arc;
 
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor, D};
 
+use crate::kernels::Pending;
 use crate::norm::softmax_last_dim;
 
 /// What is applied to the attention scores before the softmax.
@@ -78,7 +79,7 @@ pub(crate) struct RecomputedAttention {
     /// (`1 / (1 - p)`), drawn where the composition would draw its f32 mask.
     drop: Option<(Tensor, f64)>,
     /// The forward result, computed before the op is applied and handed over once.
-    out: Mutex<Option<Tensor>>,
+    out: Pending,
     /// [`CHUNK_SCORES`], smaller in tests.
     chunk_scores: usize,
     /// Whether the fused kernels may run (the composition over chunks otherwise; tests).
@@ -129,7 +130,7 @@ impl RecomputedAttention {
             keep: mask.keep.cloned(),
             bias: mask.bias.cloned(),
             drop: None,
-            out: Mutex::new(None),
+            out: Pending::none(),
             chunk_scores: CHUNK_SCORES,
             fused: true,
         }
@@ -168,8 +169,7 @@ impl RecomputedAttention {
         let mut op = Self::new(heads, scale, mask);
         let (q, k, v) = thirds(&qkv.detach())?;
         op.prepare(&q, &k, &v, dropout.filter(|p| *p > 0.0))?;
-        let out = op.out.lock().expect("unpoisoned").take();
-        let out = out.ok_or_else(|| candle_core::Error::Msg("attention: no result".into()))?;
+        let out = op.out.take_tensor("attention", qkv.device())?;
         Ok((op, out))
     }
 
@@ -227,7 +227,7 @@ impl RecomputedAttention {
                 })?
                 .remove(0),
         };
-        self.out = Mutex::new(Some(out));
+        self.out = Pending::tensor(out);
         Ok(())
     }
 
@@ -269,7 +269,7 @@ impl RecomputedAttention {
                     Some((m, factor)) => Some((m.narrow(0, s, len)?, *factor)),
                     None => None,
                 },
-                out: Mutex::new(None),
+                out: Pending::none(),
                 chunk_scores: self.chunk_scores,
                 fused: false,
             };
@@ -401,7 +401,7 @@ impl CustomOp3 for RecomputedAttention {
         _: &CpuStorage,
         _: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        crate::kernels::hand_over(&self.out, "attention")
+        self.out.take("attention")
     }
 
     fn bwd(
@@ -423,7 +423,7 @@ impl CustomOp1 for RecomputedAttention {
     }
 
     fn cpu_fwd(&self, _: &CpuStorage, _: &Layout) -> Result<(CpuStorage, Shape)> {
-        crate::kernels::hand_over(&self.out, "attention")
+        self.out.take("attention")
     }
 
     fn bwd(&self, qkv: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
@@ -443,7 +443,7 @@ impl CustomOp2 for RecomputedAttention {
         _: &CpuStorage,
         _: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        crate::kernels::hand_over(&self.out, "attention")
+        self.out.take("attention")
     }
 
     fn bwd(
@@ -453,8 +453,18 @@ impl CustomOp2 for RecomputedAttention {
         _res: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>)> {
-        let (k, v) = halves(kv)?;
-        let [dq, dk, dv] = self.grads(q, &k, &v, grad)?;
+        let (k, v) = halves(&kv.detach())?;
+        let (q, g) = (q.detach(), grad.detach());
+        let fused = self.fused_backward(
+            crate::kernels::attention::attention_backward_kv,
+            (&q, &k, &v),
+            &g,
+        );
+        if let Some(grads) = fused {
+            let [dq, dkv] = grads?;
+            return Ok((Some(dq), Some(dkv)));
+        }
+        let [dq, dk, dv] = self.grads(&q, &k, &v, &g)?;
         Ok((Some(dq), Some(Tensor::cat(&[dk, dv], 2)?)))
     }
 }

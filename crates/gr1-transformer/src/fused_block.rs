@@ -10,13 +10,14 @@
 //! backward kernels directly. The kernels and their order are those of the per-layer nodes,
 //! so outputs and gradients are the same bit for bit (a test says so).
 
-use std::sync::{Arc, Mutex};
+use std::sync::Arc;
 
 use candle_core::{CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
 
 use crate::activation::Activation;
 use crate::attention::{RecomputedAttention, ScoreMask};
 use crate::kernels::gemm::{linear_backward, linear_forward};
+use crate::kernels::Pending;
 
 /// One linear layer of a block: its weight (`(out, in)` when the block's `transposed`, as
 /// `torch.nn.Linear` stores it, else `(in, out)`, as GPT-2's `Conv1D`) and optional bias.
@@ -176,7 +177,7 @@ struct BlockNode {
     activation: Activation,
     attention: RecomputedAttention,
     saved: Saved,
-    out: Mutex<Option<Tensor>>,
+    out: Pending,
 }
 
 fn residual_dropout(p: Option<f32>, t: &Tensor) -> Result<Option<Tensor>> {
@@ -265,7 +266,11 @@ fn node(spec: &BlockSpec<'_>, x: &Tensor, tail: Option<&Tensor>) -> Result<(Bloc
     )?;
     let p = linear(&o, slots.proj)?;
     let drop_attn = residual_dropout(spec.resid_dropout, &p)?;
-    let x1 = (&xd + times(p, &drop_attn)?)?;
+    let x1 = Tensor::from_vec(
+        crate::kernels::residual(&xd, &p, drop_attn.as_ref())?,
+        xd.shape(),
+        xd.device(),
+    )?;
     let c = norm(&x1, slots.ln_2)?;
     let h = linear(&c, slots.fc1)?;
     let g = match spec.activation {
@@ -274,7 +279,8 @@ fn node(spec: &BlockSpec<'_>, x: &Tensor, tail: Option<&Tensor>) -> Result<(Bloc
     };
     let f = linear(&g, slots.fc2)?;
     let drop_mlp = residual_dropout(spec.resid_dropout, &f)?;
-    let y = (&x1 + times(f, &drop_mlp)?)?;
+    let y = crate::kernels::residual(&x1, &f, drop_mlp.as_ref())?;
+    let shape = x1.shape().clone();
 
     let flat: Vec<Tensor> = originals
         .iter()
@@ -300,7 +306,7 @@ fn node(spec: &BlockSpec<'_>, x: &Tensor, tail: Option<&Tensor>) -> Result<(Bloc
             drop_attn,
             drop_mlp,
         },
-        out: Mutex::new(Some(y)),
+        out: Pending::values(y, shape),
     };
     Ok((node, packed))
 }
@@ -446,7 +452,7 @@ impl CustomOp2 for BlockNode {
         _: &CpuStorage,
         _: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        crate::kernels::hand_over(&self.out, "fused block")
+        self.out.take("fused block")
     }
 
     fn bwd(
@@ -477,7 +483,7 @@ impl CustomOp3 for BlockNode {
         _: &CpuStorage,
         _: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        crate::kernels::hand_over(&self.out, "fused block")
+        self.out.take("fused block")
     }
 
     fn bwd(

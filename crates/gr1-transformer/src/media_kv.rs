@@ -23,13 +23,13 @@
 //! layers' own kernels in their order, so the output is the same bit for bit; the gradients
 //! agree with the layers' to float rounding (tests below).
 
-use std::sync::{Arc, Mutex};
+use std::sync::Arc;
 
 use candle_core::{CpuStorage, CustomOp3, Layout, Module, Result, Shape, Tensor};
 use rayon::prelude::*;
 
-use crate::kernels::gemm::{f32_data, linear_forward, product, slice, Operand};
-use crate::kernels::{filled, math};
+use crate::kernels::gemm::{f32_data, linear_values, product, slice, Operand};
+use crate::kernels::{filled, math, Pending};
 use crate::{LayerNorm, Linear};
 
 /// `to_kv([norm_media(features + pos); latents])`, `(b, n + m, 2 inner)`: `features`
@@ -140,7 +140,7 @@ fn apply_node(
             });
     });
     let y = Tensor::from_vec(y, (b, rows, d), features.device())?;
-    let kv = linear_forward(&y, to_kv.weight(), None, true)?;
+    let (kv, kv_shape) = linear_values(&y, to_kv.weight(), None, true)?;
     let packed = Tensor::cat(
         &[
             norm.weight().flatten_all()?,
@@ -153,7 +153,7 @@ fn apply_node(
         dims: (b, n, m, d, to_kv.weight().dims2()?.0),
         xhat,
         rstd,
-        out: Mutex::new(Some(kv)),
+        out: Pending::values(kv, kv_shape),
     };
     pos.flatten_all()?
         .apply_op3_arc(&packed, &latents_in, Arc::new(Box::new(node)))
@@ -172,7 +172,7 @@ struct MediaKvNode {
     dims: (usize, usize, usize, usize, usize),
     xhat: Vec<f32>,
     rstd: Vec<f32>,
-    out: Mutex<Option<Tensor>>,
+    out: Pending,
 }
 
 /// Per batch element: `Σ_r g_r`, `Σ_r rstd_r g_r`, `Σ_r rstd_r a_r`, `Σ_r rstd_r c_r x̂_r`.
@@ -310,7 +310,7 @@ impl CustomOp3 for MediaKvNode {
         _: &CpuStorage,
         _: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        crate::kernels::hand_over(&self.out, "media kv")
+        self.out.take("media kv")
     }
 
     fn bwd(

@@ -520,22 +520,14 @@ pub fn attention_with_dropout(
 /// scale`, `dQ = dS K`, `dK = dS^T Q`.
 #[allow(clippy::too_many_arguments)]
 pub fn attention_backward(
-    (q, k, v): (&Tensor, &Tensor, &Tensor),
+    qkv: (&Tensor, &Tensor, &Tensor),
     g: &Tensor,
     heads: usize,
     scale: f64,
-    (keep, bias): (Option<&Tensor>, Option<&Tensor>),
+    masks: (Option<&Tensor>, Option<&Tensor>),
     drop: Option<DropMask<'_>>,
 ) -> Option<Result<[Tensor; 3]>> {
-    backward((q, k, v), g, heads, scale, (keep, bias), drop, false).map(|r| {
-        let mut t = r?;
-        let dv = t.pop();
-        let dk = t.pop();
-        match (t.pop(), dk, dv) {
-            (Some(dq), Some(dk), Some(dv)) => Ok([dq, dk, dv]),
-            _ => candle_core::bail!("attention backward: three gradients expected"),
-        }
-    })
+    gradients(qkv, g, heads, scale, masks, drop, GradLayout::Separate)
 }
 
 /// [`attention_backward`] for a self-attention (`q`, `k`, `v` with as many rows), its three
@@ -543,25 +535,67 @@ pub fn attention_backward(
 /// q|k|v projection, without concatenating three.
 #[allow(clippy::too_many_arguments)]
 pub fn attention_backward_packed(
-    (q, k, v): (&Tensor, &Tensor, &Tensor),
+    qkv: (&Tensor, &Tensor, &Tensor),
     g: &Tensor,
     heads: usize,
     scale: f64,
-    (keep, bias): (Option<&Tensor>, Option<&Tensor>),
+    masks: (Option<&Tensor>, Option<&Tensor>),
     drop: Option<DropMask<'_>>,
 ) -> Option<Result<Tensor>> {
-    if q.dims().get(1) != k.dims().get(1) {
+    if qkv.0.dims().get(1) != qkv.1.dims().get(1) {
         return None;
     }
-    backward((q, k, v), g, heads, scale, (keep, bias), drop, true).map(|r| {
-        r.and_then(|mut t| {
-            t.pop()
-                .ok_or_else(|| candle_core::Error::Msg("attention backward: no gradient".into()))
+    gradients(qkv, g, heads, scale, masks, drop, GradLayout::Qkv).map(|r| r.map(|[t]| t))
+}
+
+/// [`attention_backward`] for a cross-attention whose keys and values are the two halves of one
+/// packed `(b, nk, 2 c)` projection: `dq` and that projection's gradient, written side by side
+/// into one tensor instead of concatenated from two.
+#[allow(clippy::too_many_arguments)]
+pub fn attention_backward_kv(
+    qkv: (&Tensor, &Tensor, &Tensor),
+    g: &Tensor,
+    heads: usize,
+    scale: f64,
+    masks: (Option<&Tensor>, Option<&Tensor>),
+    drop: Option<DropMask<'_>>,
+) -> Option<Result<[Tensor; 2]>> {
+    gradients(qkv, g, heads, scale, masks, drop, GradLayout::Kv)
+}
+
+/// [`backward`]'s `N` gradients of `layout` as an array.
+#[allow(clippy::too_many_arguments)]
+fn gradients<const N: usize>(
+    qkv: (&Tensor, &Tensor, &Tensor),
+    g: &Tensor,
+    heads: usize,
+    scale: f64,
+    masks: (Option<&Tensor>, Option<&Tensor>),
+    drop: Option<DropMask<'_>>,
+    layout: GradLayout,
+) -> Option<Result<[Tensor; N]>> {
+    backward(qkv, g, heads, scale, masks, drop, layout).map(|r| {
+        r?.try_into().map_err(|t: Vec<Tensor>| {
+            candle_core::Error::Msg(format!(
+                "attention backward: {N} gradients expected, got {}",
+                t.len()
+            ))
         })
     })
 }
 
-/// The backward pass: three `(b, n, c)` gradients, or with `packed` one `(b, n, 3 c)`.
+/// How the backward pass lays out its gradients.
+#[derive(Clone, Copy, PartialEq, Eq)]
+enum GradLayout {
+    /// `dq`, `dk`, `dv`, each `(b, n, c)`.
+    Separate,
+    /// One `(b, n, 3 c)`: the gradient of a packed q|k|v projection.
+    Qkv,
+    /// `dq` `(b, nq, c)` and one `(b, nk, 2 c)`: the gradient of a packed k|v projection.
+    Kv,
+}
+
+/// The backward pass, its gradients laid out as `layout` says.
 #[allow(clippy::too_many_arguments)]
 fn backward(
     (q, k, v): (&Tensor, &Tensor, &Tensor),
@@ -570,7 +604,7 @@ fn backward(
     scale: f64,
     (keep, bias): (Option<&Tensor>, Option<&Tensor>),
     drop: Option<DropMask<'_>>,
-    packed_out: bool,
+    layout: GradLayout,
 ) -> Option<Result<Vec<Tensor>>> {
     let dev = q.device().clone();
     let g = match g.contiguous() {
@@ -588,29 +622,29 @@ fn backward(
             )
         }
         let d = p.d;
-        // Row stride of the outputs: c, or 3 c with dq, dk, dv side by side in one buffer.
-        let (rs, mut bufs) = if packed_out {
-            (3 * c, vec![super::unwritten(b * nq * 3 * c)])
-        } else {
-            let sizes = [b * nq * c, b * nk * c, b * nk * c];
-            (c, sizes.map(super::unwritten).into())
+        // Row strides (dq's, dk's and dv's) and the buffers: three of (b, n, c), one of
+        // (b, n, 3 c) with dq, dk, dv side by side, or dq and one (b, nk, 2 c) with dk, dv.
+        let (rs, sizes) = match layout {
+            GradLayout::Separate => ((c, c), vec![b * nq * c, b * nk * c, b * nk * c]),
+            GradLayout::Qkv => ((3 * c, 3 * c), vec![b * nq * 3 * c]),
+            GradLayout::Kv => ((c, 2 * c), vec![b * nq * c, b * nk * 2 * c]),
         };
-        let ptrs = if packed_out {
-            let base = bufs[0].as_mut_ptr() as *mut f32;
-            // SAFETY: c and 2 c lie within the first row of the (b, n, 3 c) buffer.
-            unsafe {
-                (
-                    SyncPtr(base),
-                    SyncPtr(base.add(c)),
-                    SyncPtr(base.add(2 * c)),
-                )
+        let mut bufs: Vec<_> = sizes.into_iter().map(super::unwritten).collect();
+        let base: Vec<*mut f32> = bufs
+            .iter_mut()
+            .map(|b| b.as_mut_ptr() as *mut f32)
+            .collect();
+        // SAFETY: c and 2 c lie within the first row of a buffer of rows of 3 c (2 c).
+        let ptrs = unsafe {
+            match layout {
+                GradLayout::Separate => (SyncPtr(base[0]), SyncPtr(base[1]), SyncPtr(base[2])),
+                GradLayout::Qkv => (
+                    SyncPtr(base[0]),
+                    SyncPtr(base[0].add(c)),
+                    SyncPtr(base[0].add(2 * c)),
+                ),
+                GradLayout::Kv => (SyncPtr(base[0]), SyncPtr(base[1]), SyncPtr(base[1].add(c))),
             }
-        } else {
-            (
-                SyncPtr(bufs[0].as_mut_ptr() as *mut f32),
-                SyncPtr(bufs[1].as_mut_ptr() as *mut f32),
-                SyncPtr(bufs[2].as_mut_ptr() as *mut f32),
-            )
         };
         let gv = &gv;
         let packed = p.packed_heads();
@@ -653,8 +687,8 @@ fn backward(
                 // dV (nk x d) = (P D)^T (nk x nq) G (nq x d)
                 product(
                     (nk, d, nq),
-                    ptrs.2.get().add(bi * nk * rs + h * d),
-                    rs,
+                    ptrs.2.get().add(bi * nk * rs.1 + h * d),
+                    rs.1,
                     dropped.as_ptr(),
                     (nk, 1),
                     gh.ptr,
@@ -680,8 +714,8 @@ fn backward(
                 // dQ (nq x d) = dS (nq x nk) K (nk x d)
                 product(
                     (nq, d, nk),
-                    ptrs.0.get().add(bi * nq * rs + h * d),
-                    rs,
+                    ptrs.0.get().add(bi * nq * rs.0 + h * d),
+                    rs.0,
                     dp.as_ptr(),
                     (1, nk),
                     kh.ptr,
@@ -691,8 +725,8 @@ fn backward(
                 // dK (nk x d) = dS^T (nk x nq) Q (nq x d)
                 product(
                     (nk, d, nq),
-                    ptrs.1.get().add(bi * nk * rs + h * d),
-                    rs,
+                    ptrs.1.get().add(bi * nk * rs.1 + h * d),
+                    rs.1,
                     dp.as_ptr(),
                     (nk, 1),
                     qh.ptr,
@@ -701,10 +735,10 @@ fn backward(
                 );
             }
         });
-        let shapes = if packed_out {
-            vec![(b, nq, 3 * c)]
-        } else {
-            vec![(b, nq, c), (b, nk, c), (b, nk, c)]
+        let shapes = match layout {
+            GradLayout::Separate => vec![(b, nq, c), (b, nk, c), (b, nk, c)],
+            GradLayout::Qkv => vec![(b, nq, 3 * c)],
+            GradLayout::Kv => vec![(b, nq, c), (b, nk, 2 * c)],
         };
         bufs.into_iter()
             .zip(shapes)
@@ -720,14 +754,14 @@ fn backward(
 ///
 /// # Safety
 /// The heads must be heads of `p`'s views and of the gradient's, and `ptrs` the outputs
-/// `(b, nq, c)`, `(b, nk, c)`, `(b, nk, c)` with row stride `rs`.
+/// `(b, nq, c)`, `(b, nk, c)`, `(b, nk, c)` with row strides `rs` (dq's, then dk's and dv's).
 unsafe fn packed_head_backward(
     p: &Parsed,
     (bi, h, task): (usize, usize, usize),
     [qh, kh, vh, gh]: [Head; 4],
     drop: Option<DropMask<'_>>,
     sc: &mut Scratch,
-    (ptrs, rs): ((SyncPtr, SyncPtr, SyncPtr), usize),
+    (ptrs, rs): ((SyncPtr, SyncPtr, SyncPtr), (usize, usize)),
 ) {
     let (_, nq, nk, _) = p.dims();
     let d = p.d;
@@ -756,8 +790,8 @@ unsafe fn packed_head_backward(
                 ptr: sc.gp.as_ptr(),
                 rs: dp,
             },
-            ptrs.2.get().add(bi * nk * rs + h * d),
-            rs,
+            ptrs.2.get().add(bi * nk * rs.1 + h * d),
+            rs.1,
             1.0,
             block,
         );
@@ -784,8 +818,8 @@ unsafe fn packed_head_backward(
                 ptr: sc.kp.as_ptr(),
                 rs: dp,
             },
-            ptrs.0.get().add(bi * nq * rs + h * d),
-            rs,
+            ptrs.0.get().add(bi * nq * rs.0 + h * d),
+            rs.0,
             1.0,
             block,
         );
@@ -797,8 +831,8 @@ unsafe fn packed_head_backward(
                 ptr: sc.qp.as_ptr(),
                 rs: dp,
             },
-            ptrs.1.get().add(bi * nk * rs + h * d),
-            rs,
+            ptrs.1.get().add(bi * nk * rs.1 + h * d),
+            rs.1,
             1.0,
             block,
         );
@@ -833,10 +867,43 @@ mod tests {
             .collect()
     }
 
+    /// A cross-attention (fewer queries than keys, as the perceiver's latents over the media):
+    /// the packed k|v gradient is dk and dv side by side and dq is the separate one, on both
+    /// head paths.
+    #[test]
+    fn packed_kv_gradient_is_dk_and_dv_side_by_side() {
+        let dev = Device::Cpu;
+        let (b, nq, nk, heads, d) = (2usize, 5usize, 13usize, 2usize, 24usize);
+        let c = heads * d;
+        let q = Tensor::from_vec(sample(b * nq * c, 4), (b, nq, c), &dev).unwrap();
+        let kv = Tensor::from_vec(sample(b * nk * 2 * c, 5), (b, nk, 2 * c), &dev).unwrap();
+        let (k, v) = (kv.narrow(2, 0, c).unwrap(), kv.narrow(2, c, c).unwrap());
+        let g = Tensor::from_vec(sample(b * nq * c, 6), (b, nq, c), &dev).unwrap();
+        let scale = 1.0 / (d as f64).sqrt();
+        for gemm in [false, true] {
+            GEMM_HEADS.with(|c| c.set(gemm));
+            let none = (None, None);
+            let three = super::attention_backward((&q, &k, &v), &g, heads, scale, none, None);
+            let two = super::attention_backward_kv((&q, &k, &v), &g, heads, scale, none, None);
+            GEMM_HEADS.with(|c| c.set(false));
+            let [dq, dk, dv] = three.unwrap().unwrap();
+            let [dq2, dkv] = two.unwrap().unwrap();
+            assert_eq!(dkv.dims(), &[b, nk, 2 * c]);
+            assert_eq!(values(&dq2), values(&dq), "dq (gemm path {gemm})");
+            let side_by_side = Tensor::cat(&[&dk, &dv], 2).unwrap();
+            assert_eq!(
+                values(&dkv),
+                values(&side_by_side),
+                "dk|dv (gemm path {gemm})"
+            );
+            assert!(values(&dkv).iter().any(|x| *x != 0.0));
+        }
+    }
+
     /// The packed-head products against the general GEMM path, forward and backward, with a
     /// causal keep, a per-batch bias and dropout, on heads of 24 and 64 channels and row counts
-    /// that leave remainders in every block; and the packed gradient equals the three gradients
-    /// side by side.
+    /// that leave remainders in every block; and the packed q|k|v and k|v gradients equal the
+    /// gradients side by side.
     #[test]
     fn packed_heads_match_the_gemm_path() {
         let dev = Device::Cpu;
@@ -866,11 +933,20 @@ mod tests {
                 let grads = super::attention_backward((&q, &k, &v), &g, heads, scale, masks, drop);
                 let packed =
                     super::attention_backward_packed((&q, &k, &v), &g, heads, scale, masks, drop);
+                let kv = super::attention_backward_kv((&q, &k, &v), &g, heads, scale, masks, drop);
                 GEMM_HEADS.with(|c| c.set(false));
                 let [dq, dk, dv] = grads.unwrap().unwrap();
                 let packed = packed.unwrap().unwrap();
                 let side_by_side = Tensor::cat(&[&dq, &dk, &dv], 2).unwrap();
                 assert_eq!(values(&packed), values(&side_by_side), "packed gradient");
+                let [dq_kv, dkv] = kv.unwrap().unwrap();
+                assert_eq!(values(&dq_kv), values(&dq), "dq beside a packed k|v");
+                let kv_side_by_side = Tensor::cat(&[&dk, &dv], 2).unwrap();
+                assert_eq!(
+                    values(&dkv),
+                    values(&kv_side_by_side),
+                    "packed k|v gradient"
+                );
                 [out.unwrap().unwrap(), dq, dk, dv]
             };
             let (fast, general) = (run(false), run(true));

@@ -170,17 +170,24 @@ pub(crate) fn slice<'a>(s: &'a candle_core::StorageRef<'_>, start: usize, end: u
     }
 }
 
-/// `rows` copies of `bias`, the initial value of a linear layer's output.
+/// `rows` copies of `bias`, the initial value of a linear layer's output, written in parallel
+/// blocks of rows (on one thread, the copy of a decoder layer's 50 MB output held the other
+/// core idle before its product).
 fn bias_rows(bias: &[f32], rows: usize) -> Vec<f32> {
+    use rayon::prelude::*;
     super::filled(rows * bias.len(), |y| {
         if bias.is_empty() {
             return;
         }
-        for row in y.chunks_exact_mut(bias.len()) {
-            for (o, &b) in row.iter_mut().zip(bias) {
-                o.write(b);
-            }
-        }
+        let rows_per_task = (super::PAR_MIN / bias.len()).max(1);
+        y.par_chunks_mut(rows_per_task * bias.len())
+            .for_each(|block| {
+                for row in block.chunks_exact_mut(bias.len()) {
+                    for (o, &b) in row.iter_mut().zip(bias) {
+                        o.write(b);
+                    }
+                }
+            });
     })
 }
 
@@ -387,12 +394,40 @@ pub(crate) fn linear_forward(
     b: Option<&Tensor>,
     transposed: bool,
 ) -> Result<Tensor> {
+    let (values, shape) = linear_values(x, w, b, transposed)?;
+    Tensor::from_vec(values, shape, x.device())
+}
+
+/// [`linear_forward`]'s values and shape, for an op that hands them over as its own result.
+pub(crate) fn linear_values(
+    x: &Tensor,
+    w: &Tensor,
+    b: Option<&Tensor>,
+    transposed: bool,
+) -> Result<(Vec<f32>, Shape)> {
     let (x, w) = (x.detach().contiguous()?, w.detach().contiguous()?);
     let b = b.map(|b| b.detach().contiguous()).transpose()?;
+    fn cpu<'a>(s: &'a candle_core::StorageRef<'_>, what: &str) -> Result<&'a CpuStorage> {
+        match &**s {
+            candle_core::Storage::Cpu(c) => Ok(c),
+            _ => candle_core::bail!("linear: {what} is not a CPU tensor"),
+        }
+    }
+    let (xs, xl) = x.storage_and_layout();
+    let (ws, wl) = w.storage_and_layout();
+    let bs = b.as_ref().map(|b| b.storage_and_layout());
+    let bias = match &bs {
+        Some((s, l)) => Some((cpu(s, "the bias")?, *l)),
+        None => None,
+    };
     let op = LinearOp { transposed };
-    match &b {
-        Some(b) => x.apply_op3_no_bwd(&w, b, &op),
-        None => x.apply_op2_no_bwd(&w, &op),
+    match op.forward(
+        (cpu(&xs, "the input")?, xl),
+        (cpu(&ws, "the weight")?, wl),
+        bias,
+    )? {
+        (CpuStorage::F32(v), shape) => Ok((v, shape)),
+        _ => candle_core::bail!("linear: f32 expected"),
     }
 }
 

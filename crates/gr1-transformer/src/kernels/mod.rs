@@ -55,6 +55,17 @@ pub fn kernel_set() -> KernelSet {
     }
 }
 
+/// `f` on the values of `t` where it is a contiguous f32 CPU tensor, borrowed without a copy;
+/// None for any other tensor (so that a caller falls back to candle's ops).
+pub fn with_f32_values<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> R) -> Option<R> {
+    let (storage, layout) = t.storage_and_layout();
+    let (a, b) = layout.contiguous_offsets()?;
+    match &*storage {
+        candle_core::Storage::Cpu(CpuStorage::F32(v)) => Some(f(&v[a..b])),
+        _ => None,
+    }
+}
+
 /// gr1's kernels are selected and every one of `xs` is an f32 CPU tensor (tracked or not).
 pub(crate) fn fast_f32_cpu(xs: &[&Tensor]) -> bool {
     kernel_set() == KernelSet::Fast
@@ -82,22 +93,117 @@ fn contiguous_f32<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [
     }
 }
 
-/// The storage of a result that an op computed on detached inputs before it was applied (so
-/// that the op's `cpu_fwd` only hands it over), taken from `slot` once.
-pub(crate) fn hand_over(
-    slot: &std::sync::Mutex<Option<Tensor>>,
-    what: &str,
-) -> Result<(CpuStorage, Shape)> {
-    let out = slot.lock().expect("unpoisoned").take();
-    let out = out.ok_or_else(|| candle_core::Error::Msg(format!("{what}: applied twice")))?;
-    let out = out.contiguous()?;
-    let (storage, layout) = out.storage_and_layout();
-    match &*storage {
-        candle_core::Storage::Cpu(s) if layout.start_offset() == 0 => {
-            Ok((s.clone(), layout.shape().clone()))
-        }
-        _ => candle_core::bail!("{what}: expected a contiguous CPU result"),
+/// A result that an op computed on detached inputs before it was applied, so that the op's
+/// `cpu_fwd` only hands it over, once. Values computed straight into a vector are handed over
+/// as they are; a tensor's storage is shared, so it is copied (on the calling thread: keep
+/// those small).
+pub(crate) struct Pending(std::sync::Mutex<Option<PendingResult>>);
+
+enum PendingResult {
+    Values(Vec<f32>, Shape),
+    Tensor(Tensor),
+}
+
+impl Pending {
+    /// Nothing yet.
+    pub(crate) fn none() -> Self {
+        Self(std::sync::Mutex::new(None))
     }
+
+    /// `values` of `shape`, handed over without a copy.
+    pub(crate) fn values(values: Vec<f32>, shape: impl Into<Shape>) -> Self {
+        Self(std::sync::Mutex::new(Some(PendingResult::Values(
+            values,
+            shape.into(),
+        ))))
+    }
+
+    /// A tensor, copied when handed over.
+    pub(crate) fn tensor(t: Tensor) -> Self {
+        Self(std::sync::Mutex::new(Some(PendingResult::Tensor(t))))
+    }
+
+    /// The result as the storage of the op's output, taken once (`what` names the op).
+    pub(crate) fn take(&self, what: &str) -> Result<(CpuStorage, Shape)> {
+        let out = self.0.lock().expect("unpoisoned").take();
+        match out {
+            None => candle_core::bail!("{what}: applied twice"),
+            Some(PendingResult::Values(v, shape)) => {
+                if v.len() != shape.elem_count() {
+                    candle_core::bail!("{what}: {} values for {shape:?}", v.len())
+                }
+                Ok((CpuStorage::F32(v), shape))
+            }
+            Some(PendingResult::Tensor(out)) => {
+                let out = out.contiguous()?;
+                let (storage, layout) = out.storage_and_layout();
+                match &*storage {
+                    candle_core::Storage::Cpu(s) if layout.start_offset() == 0 => {
+                        Ok((s.clone(), layout.shape().clone()))
+                    }
+                    _ => candle_core::bail!("{what}: expected a contiguous CPU result"),
+                }
+            }
+        }
+    }
+
+    /// The result as a tensor on `dev`, taken once.
+    pub(crate) fn take_tensor(&self, what: &str, dev: &candle_core::Device) -> Result<Tensor> {
+        match self.0.lock().expect("unpoisoned").take() {
+            None => candle_core::bail!("{what}: taken twice"),
+            Some(PendingResult::Values(v, shape)) => Tensor::from_vec(v, shape, dev),
+            Some(PendingResult::Tensor(t)) => Ok(t),
+        }
+    }
+}
+
+/// `x + f ⊙ mask` (`x + f` without a mask) for f32 CPU tensors of one shape, as one parallel
+/// pass into a fresh vector: a pre-norm block's residual connection with its dropout. The
+/// product is rounded before the sum, as candle's `x + f * mask` rounds it, so the values are
+/// the same bit for bit.
+pub(crate) fn residual(x: &Tensor, f: &Tensor, mask: Option<&Tensor>) -> Result<Vec<f32>> {
+    let (x, f) = (x.contiguous()?, f.contiguous()?);
+    let mask = mask.map(|m| m.contiguous()).transpose()?;
+    if x.shape() != f.shape() || mask.as_ref().is_some_and(|m| m.shape() != x.shape()) {
+        candle_core::bail!(
+            "residual: {:?} + {:?} * {:?}",
+            x.dims(),
+            f.dims(),
+            mask.as_ref().map(|m| m.dims().to_vec())
+        )
+    }
+    fn data(t: &Tensor) -> Result<(candle_core::StorageRef<'_>, usize, usize)> {
+        gemm::f32_data(t).ok_or_else(|| {
+            candle_core::Error::Msg("residual: contiguous f32 CPU tensors expected".into())
+        })
+    }
+    let (xs, xa, xb) = data(&x)?;
+    let (fs, fa, fb) = data(&f)?;
+    let (xd, fd) = (gemm::slice(&xs, xa, xb), gemm::slice(&fs, fa, fb));
+    let md = match &mask {
+        Some(m) => Some(data(m)?),
+        None => None,
+    };
+    let md = md.as_ref().map(|(s, a, b)| gemm::slice(s, *a, *b));
+    Ok(filled(xd.len(), |out| {
+        out.par_chunks_mut(PAR_MIN).enumerate().for_each(|(i, o)| {
+            let at = i * PAR_MIN;
+            let (xc, fc) = (&xd[at..at + o.len()], &fd[at..at + o.len()]);
+            match md {
+                Some(md) => {
+                    let mc = &md[at..at + o.len()];
+                    for (((o, &x), &f), &m) in o.iter_mut().zip(xc).zip(fc).zip(mc) {
+                        o.write(x + f * m);
+                    }
+                }
+                None => {
+                    for ((o, &x), &f) in o.iter_mut().zip(xc).zip(fc) {
+                        o.write(x + f);
+                    }
+                }
+            }
+        })
+    }))
 }
 
 /// Runs `fill(out)` on a fresh vector of `n` f32 that `fill` must write entirely, without
