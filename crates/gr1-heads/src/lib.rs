@@ -2,7 +2,7 @@
 //!
 //! The output side of GR-1 (Wu et al., ICLR 2024): the [`ActionHead`] that reads the [ACT] token,
 //! the [`VideoDecoder`] that predicts the future frame's patches from the [OBS] tokens, the pixel
-//! targets it is trained against ([`targets`]) and the [`losses`].
+//! targets it is trained against ([`targets`]) and the [`losses`] ([`video_loss`] for L_video).
 //!
 //! ```
 //! use candle_core::{DType, Device, Tensor};
@@ -30,6 +30,7 @@ pub mod losses;
 pub mod sincos;
 pub mod targets;
 pub mod video_decoder;
+pub mod video_loss;
 
 pub use action_head::{gripper_command, ActionHead, ActionHeadConfig, ActionPrediction};
 pub use video_decoder::{VideoDecoder, VideoDecoderConfig};

@@ -39,13 +39,85 @@ pub fn normalize_patches(patches: &Tensor) -> Result<Tensor> {
 }
 
 /// The video target for images `(..., c, h, w)`: patchified and, if `normalize`, normalised.
+///
+/// For contiguous f32 CPU images (and gr1's kernels selected) this is one parallel pass that
+/// gathers each patch and normalises it where it lies, its mean and deviation summed in f64;
+/// otherwise, and with candle's kernels, the composition of [`patchify`] and
+/// [`normalize_patches`] (a strided copy and five passes over the patches, on one thread).
 pub fn pixel_targets(images: &Tensor, patch: usize, normalize: bool) -> Result<Tensor> {
+    let fast = gr1_transformer::kernels::kernel_set() == gr1_transformer::kernels::KernelSet::Fast;
+    if fast && images.rank() >= 3 {
+        let shape = patch_shape(images.dims(), patch)?;
+        let values = gr1_transformer::kernels::with_f32_values(images, |v| {
+            gather_patches(v, images.dims(), patch, normalize)
+        });
+        if let Some(values) = values {
+            return Tensor::from_vec(values, shape, images.device());
+        }
+    }
     let patches = patchify(images, patch)?;
     if normalize {
         normalize_patches(&patches)
     } else {
         Ok(patches)
     }
+}
+
+/// The shape [`patchify`] gives images of `dims`.
+fn patch_shape(dims: &[usize], patch: usize) -> Result<Vec<usize>> {
+    let (lead, tail) = dims.split_at(dims.len() - 3);
+    let (c, h, w) = (tail[0], tail[1], tail[2]);
+    if patch == 0 || h % patch != 0 || w % patch != 0 {
+        candle_core::bail!("image {h}x{w} is not a multiple of the patch size {patch}")
+    }
+    let mut shape = lead.to_vec();
+    shape.extend([(h / patch) * (w / patch), patch * patch * c]);
+    Ok(shape)
+}
+
+/// The patches of row-major images `(..., c, h, w)` in [`patchify`]'s order, each normalised
+/// as [`normalize_patches`] does when `normalize`; one task per row of patches.
+fn gather_patches(images: &[f32], dims: &[usize], patch: usize, normalize: bool) -> Vec<f32> {
+    use rayon::prelude::*;
+    let (c, h, w) = (
+        dims[dims.len() - 3],
+        dims[dims.len() - 2],
+        dims[dims.len() - 1],
+    );
+    let (gw, p) = (w / patch, patch);
+    let per_patch = p * p * c;
+    let mut out = vec![0f32; images.len()];
+    out.par_chunks_mut((gw * per_patch).max(1))
+        .enumerate()
+        .for_each(|(row, out_row)| {
+            // row = image * gh + gy
+            let (img, gy) = (row / (h / p), row % (h / p));
+            let image = &images[img * c * h * w..(img + 1) * c * h * w];
+            for (gx, target) in out_row.chunks_exact_mut(per_patch).enumerate() {
+                for py in 0..p {
+                    for px in 0..p {
+                        let (y, x) = (gy * p + py, gx * p + px);
+                        for ch in 0..c {
+                            target[(py * p + px) * c + ch] = image[(ch * h + y) * w + x];
+                        }
+                    }
+                }
+                if normalize {
+                    let n = per_patch as f64;
+                    let mean = target.iter().map(|&v| v as f64).sum::<f64>() / n;
+                    let var = target
+                        .iter()
+                        .map(|&v| (v as f64 - mean).powi(2))
+                        .sum::<f64>()
+                        / (n - 1.0);
+                    let denom = var.sqrt() + 1e-6;
+                    for v in target.iter_mut() {
+                        *v = ((*v as f64 - mean) / denom) as f32;
+                    }
+                }
+            }
+        });
+    out
 }
 
 /// Undoes [`normalize_patches`] for display with a reference patch's statistics, as MAE's
@@ -102,6 +174,39 @@ mod tests {
             back.flatten_all()?.to_vec1::<f32>()?,
             img.flatten_all()?.to_vec1::<f32>()?
         );
+        Ok(())
+    }
+
+    /// The one-pass kernel against the composition of patchify and normalisation, on two
+    /// leading dimensions, 3 channels and a patch that leaves no remainder.
+    #[test]
+    fn one_pass_targets_match_the_composition() -> Result<()> {
+        let dims = [2usize, 3, 3, 12, 8];
+        let n: usize = dims.iter().product();
+        let v: Vec<f32> = (0..n)
+            .map(|i| ((i * 7919) % 1013) as f32 / 97.0 - 5.0)
+            .collect();
+        let img = Tensor::from_vec(v, &dims[..], &Device::Cpu)?;
+        for normalize in [false, true] {
+            let fast = pixel_targets(&img, 4, normalize)?;
+            let patches = patchify(&img, 4)?;
+            let reference = if normalize {
+                normalize_patches(&patches)?
+            } else {
+                patches
+            };
+            assert_eq!(fast.dims(), reference.dims());
+            let (a, e) = (
+                fast.flatten_all()?.to_vec1::<f32>()?,
+                reference.flatten_all()?.to_vec1::<f32>()?,
+            );
+            let diff = a
+                .iter()
+                .zip(&e)
+                .map(|(x, y)| (x - y).abs())
+                .fold(0f32, f32::max);
+            assert!(diff < 2e-6, "normalize {normalize}: {diff}");
+        }
         Ok(())
     }
 

@@ -14,6 +14,7 @@ use candle_core::{DType, Result, Tensor, D};
 use gr1_data::Batch;
 use gr1_heads::losses::{bce_with_logits, masked_timestep_mean, smooth_l1};
 use gr1_heads::targets::pixel_targets;
+use gr1_heads::video_loss::video_loss;
 use gr1_model::{Gr1Config, Gr1Outputs};
 
 use crate::config::LossWeights;
@@ -39,8 +40,7 @@ fn scalar(t: &Tensor) -> Result<f64> {
 
 fn video_term(pred: &Tensor, future: &Tensor, mask: &Tensor, cfg: &Gr1Config) -> Result<Tensor> {
     let target = pixel_targets(future, cfg.decoder.patch_size, cfg.norm_pixel_loss)?;
-    let err = (pred - target)?.sqr()?.mean(D::Minus1)?; // (b, l, n)
-    masked_timestep_mean(&err, mask)
+    video_loss(pred, &target, mask)
 }
 
 /// The loss of `out` against `batch`, and its parts.

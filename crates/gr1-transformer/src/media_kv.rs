@@ -28,7 +28,7 @@ use std::sync::Arc;
 use candle_core::{CpuStorage, CustomOp3, Layout, Module, Result, Shape, Tensor};
 use rayon::prelude::*;
 
-use crate::kernels::gemm::{f32_data, linear_values, product, slice, Operand};
+use crate::kernels::gemm::{f32_data, linear_values, product, row_sum_product, slice, Operand};
 use crate::kernels::{filled, math, Pending};
 use crate::{LayerNorm, Linear};
 
@@ -213,7 +213,7 @@ impl MediaKvNode {
         };
         let (w_gamma, w_beta) = (w_times(gamma), w_times(beta));
         // M = G^T X̂ over all rows (the latents' rows of X̂ are zero), (o x d).
-        let mm = product(Operand::t(gd), Operand::plain(&self.xhat), o, d, b * rows);
+        let mm = row_sum_product(gd, &self.xhat, (o, d, b * rows));
         // The latents' rows of G, (b m x o): their part of dW and their own gradient.
         let mut gl = Vec::with_capacity(b * m * o);
         for bi in 0..b {

@@ -53,7 +53,8 @@ impl<'a> Operand<'a> {
 }
 
 /// `c (m x n) = [c +] op(a) (m x k) * op(b) (k x n)`, row-major; an operand stored transposed
-/// is `(k x m)` or `(n x k)`. With `accumulate` false, `c` is only written, never read.
+/// is `(k x m)` or `(n x k)`. With `accumulate` false, `c` is only written, never read. The
+/// `gemm` crate runs it on up to `threads` threads (MKL on its own).
 ///
 /// # Safety
 /// `c` must point to `m * n` writable f32, initialised when `accumulate`.
@@ -61,15 +62,16 @@ unsafe fn sgemm(
     a: Operand<'_>,
     b: Operand<'_>,
     c: *mut f32,
-    m: usize,
-    n: usize,
-    k: usize,
+    (m, n, k): (usize, usize, usize),
     accumulate: bool,
+    threads: usize,
 ) {
     assert!(
         a.data.len() >= m * k && b.data.len() >= n * k,
         "sgemm: buffer sizes"
     );
+    #[cfg(feature = "mkl")]
+    let _ = threads;
     #[cfg(feature = "mkl")]
     {
         let (transa, lda) = if a.transposed { (112, m) } else { (111, k) };
@@ -108,7 +110,6 @@ unsafe fn sgemm(
         } else {
             (1, n as isize)
         };
-        let threads = rayon::current_num_threads();
         let par = if m * n * k > 1 << 20 && threads > 1 {
             gemm::Parallelism::Rayon(threads)
         } else {
@@ -144,14 +145,57 @@ unsafe fn sgemm(
 
 /// `op(a) * op(b)` into a fresh `(m x n)` vector, without zero-filling it first.
 pub(crate) fn product(a: Operand<'_>, b: Operand<'_>, m: usize, n: usize, k: usize) -> Vec<f32> {
+    product_on(a, b, (m, n, k), rayon::current_num_threads())
+}
+
+/// [`product`] on up to `threads` threads.
+fn product_on(
+    a: Operand<'_>,
+    b: Operand<'_>,
+    (m, n, k): (usize, usize, usize),
+    threads: usize,
+) -> Vec<f32> {
     if k == 0 {
         return vec![0.0; m * n];
     }
     super::filled(m * n, |c| {
         // SAFETY: c holds m * n elements; sgemm with accumulate = false writes every one of
         // them and reads none.
-        unsafe { sgemm(a, b, c.as_mut_ptr() as *mut f32, m, n, k, false) }
+        unsafe { sgemm(a, b, c.as_mut_ptr() as *mut f32, (m, n, k), false, threads) }
     })
+}
+
+/// Sums over at least this many rows run as two halves (see [`row_sum_product`]).
+const SPLIT_ROWS: usize = 2048;
+
+/// `aᵀ b` `(m x n)` for `a` `(k x m)` and `b` `(k x n)`, row-major: a weight gradient, whose
+/// sum runs over the `k` rows of the batch (8,240 for a decoder layer at batch 4). The `gemm`
+/// crate splits such a product over its output, where each thread then streams all `k` rows;
+/// timed alone on the decoders' shapes it ran at 145-185 GFLOP/s on two cores against
+/// 180-260 for the forward products. Here a long sum runs as two halves of the rows, each on
+/// half the threads, added in order: 160-220 GFLOP/s on the same shapes. The halves do not
+/// depend on the thread count, so neither do the values.
+pub(crate) fn row_sum_product(a: &[f32], b: &[f32], (m, n, k): (usize, usize, usize)) -> Vec<f32> {
+    use rayon::prelude::*;
+    if k < SPLIT_ROWS {
+        return product(Operand::t(a), Operand::plain(b), m, n, k);
+    }
+    let h = k / 2;
+    let threads = rayon::current_num_threads();
+    let first_threads = (threads / 2).max(1);
+    let ((a1, a2), (b1, b2)) = (a.split_at(h * m), b.split_at(h * n));
+    let (mut first, second) = rayon::join(
+        || product_on(Operand::t(a1), Operand::plain(b1), (m, n, h), first_threads),
+        || {
+            let rest = threads.saturating_sub(first_threads).max(1);
+            product_on(Operand::t(a2), Operand::plain(b2), (m, n, k - h), rest)
+        },
+    );
+    first
+        .par_chunks_mut(super::PAR_MIN)
+        .zip(second.par_chunks(super::PAR_MIN))
+        .for_each(|(f, s)| f.iter_mut().zip(s).for_each(|(f, s)| *f += s));
+    first
 }
 
 pub(crate) fn f32_data(t: &Tensor) -> Option<(candle_core::StorageRef<'_>, usize, usize)> {
@@ -216,10 +260,9 @@ fn linear_f32(
                         Operand::plain(x),
                         w,
                         y.as_mut_ptr(),
-                        rows,
-                        out_dim,
-                        in_dim,
+                        (rows, out_dim, in_dim),
                         true,
+                        rayon::current_num_threads(),
                     )
                 };
             }
@@ -471,9 +514,9 @@ pub(crate) fn linear_backward(
     };
     let dw = if need_w {
         let dw = if transposed {
-            product(Operand::t(gd), Operand::plain(xd), out_dim, in_dim, rows)
+            row_sum_product(gd, xd, (out_dim, in_dim, rows))
         } else {
-            product(Operand::t(xd), Operand::plain(gd), in_dim, out_dim, rows)
+            row_sum_product(xd, gd, (in_dim, out_dim, rows))
         };
         Some(Tensor::from_vec(dw, w.shape(), dev)?)
     } else {
@@ -540,5 +583,70 @@ impl CustomOp3 for LinearOp {
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         self.backward(x, w, Some(b), grad)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn sample(n: usize, seed: usize) -> Vec<f32> {
+        (0..n)
+            .map(|i| ((i * 7919 + seed * 104_729) % 2003) as f32 / 1001.5 - 1.0)
+            .collect()
+    }
+
+    /// The two-halves weight-gradient product against one product over all rows (to float
+    /// rounding), with an odd row count above the split; and the same bits on one thread as on
+    /// three, since the halves do not depend on the threads.
+    #[test]
+    fn row_sums_in_halves_match_one_product_on_any_thread_count() {
+        let (m, n, k) = (37usize, 21usize, SPLIT_ROWS + 301);
+        let (a, b) = (sample(k * m, 1), sample(k * n, 2));
+        let whole = product(Operand::t(&a), Operand::plain(&b), m, n, k);
+        let on = |threads: usize| {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .expect("a pool");
+            pool.install(|| row_sum_product(&a, &b, (m, n, k)))
+        };
+        let (one, three) = (on(1), on(3));
+        assert_eq!(
+            one.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+            three.iter().map(|v| v.to_bits()).collect::<Vec<_>>()
+        );
+        // Against the sums in f64, the halves are as close as the single product.
+        let exact: Vec<f64> = (0..m * n)
+            .map(|o| {
+                let (i, j) = (o / n, o % n);
+                (0..k)
+                    .map(|r| a[r * m + i] as f64 * b[r * n + j] as f64)
+                    .sum()
+            })
+            .collect();
+        let err = |v: &[f32]| {
+            v.iter()
+                .zip(&exact)
+                .map(|(x, e)| (*x as f64 - e).abs())
+                .fold(0f64, f64::max)
+        };
+        let (halves, single) = (err(&one), err(&whole));
+        assert!(
+            halves < 1e-4 && halves < 4.0 * single + 1e-6,
+            "{halves} against {single}"
+        );
+        // Short sums take the single product.
+        let short = row_sum_product(&a[..100 * m], &b[..100 * n], (m, n, 100));
+        assert_eq!(
+            short,
+            product(
+                Operand::t(&a[..100 * m]),
+                Operand::plain(&b[..100 * n]),
+                m,
+                n,
+                100
+            )
+        );
     }
 }
