@@ -518,7 +518,6 @@ pub fn attention_with_dropout(
 /// `(dq, dk, dv)` in the packed layouts of `q`, `k`, `v`. Per head, with `P` recomputed, `D`
 /// the dropout mask: `dV = (P D)^T G`, `dP = (G V^T) D`, `dS = P (dP - rowsum(dP P)) keep *
 /// scale`, `dQ = dS K`, `dK = dS^T Q`.
-#[allow(clippy::too_many_arguments)]
 pub fn attention_backward(
     qkv: (&Tensor, &Tensor, &Tensor),
     g: &Tensor,
@@ -527,13 +526,12 @@ pub fn attention_backward(
     masks: (Option<&Tensor>, Option<&Tensor>),
     drop: Option<DropMask<'_>>,
 ) -> Option<Result<[Tensor; 3]>> {
-    gradients(qkv, g, heads, scale, masks, drop, GradLayout::Separate)
+    backward(qkv, g, heads, scale, masks, drop, GradLayout::Separate)
 }
 
 /// [`attention_backward`] for a self-attention (`q`, `k`, `v` with as many rows), its three
 /// gradients written side by side into one `(b, n, 3 c)` tensor: the gradient of a packed
 /// q|k|v projection, without concatenating three.
-#[allow(clippy::too_many_arguments)]
 pub fn attention_backward_packed(
     qkv: (&Tensor, &Tensor, &Tensor),
     g: &Tensor,
@@ -545,13 +543,12 @@ pub fn attention_backward_packed(
     if qkv.0.dims().get(1) != qkv.1.dims().get(1) {
         return None;
     }
-    gradients(qkv, g, heads, scale, masks, drop, GradLayout::Qkv).map(|r| r.map(|[t]| t))
+    backward(qkv, g, heads, scale, masks, drop, GradLayout::Qkv).map(|r| r.map(|[t]| t))
 }
 
 /// [`attention_backward`] for a cross-attention whose keys and values are the two halves of one
 /// packed `(b, nk, 2 c)` projection: `dq` and that projection's gradient, written side by side
 /// into one tensor instead of concatenated from two.
-#[allow(clippy::too_many_arguments)]
 pub fn attention_backward_kv(
     qkv: (&Tensor, &Tensor, &Tensor),
     g: &Tensor,
@@ -560,32 +557,11 @@ pub fn attention_backward_kv(
     masks: (Option<&Tensor>, Option<&Tensor>),
     drop: Option<DropMask<'_>>,
 ) -> Option<Result<[Tensor; 2]>> {
-    gradients(qkv, g, heads, scale, masks, drop, GradLayout::Kv)
-}
-
-/// [`backward`]'s `N` gradients of `layout` as an array.
-#[allow(clippy::too_many_arguments)]
-fn gradients<const N: usize>(
-    qkv: (&Tensor, &Tensor, &Tensor),
-    g: &Tensor,
-    heads: usize,
-    scale: f64,
-    masks: (Option<&Tensor>, Option<&Tensor>),
-    drop: Option<DropMask<'_>>,
-    layout: GradLayout,
-) -> Option<Result<[Tensor; N]>> {
-    backward(qkv, g, heads, scale, masks, drop, layout).map(|r| {
-        r?.try_into().map_err(|t: Vec<Tensor>| {
-            candle_core::Error::Msg(format!(
-                "attention backward: {N} gradients expected, got {}",
-                t.len()
-            ))
-        })
-    })
+    backward(qkv, g, heads, scale, masks, drop, GradLayout::Kv)
 }
 
 /// How the backward pass lays out its gradients.
-#[derive(Clone, Copy, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
 enum GradLayout {
     /// `dq`, `dk`, `dv`, each `(b, n, c)`.
     Separate,
@@ -595,9 +571,8 @@ enum GradLayout {
     Kv,
 }
 
-/// The backward pass, its gradients laid out as `layout` says.
-#[allow(clippy::too_many_arguments)]
-fn backward(
+/// The backward pass, its `N` gradients laid out as `layout` says (3, 1 or 2 of them).
+fn backward<const N: usize>(
     (q, k, v): (&Tensor, &Tensor, &Tensor),
     g: &Tensor,
     heads: usize,
@@ -605,7 +580,7 @@ fn backward(
     (keep, bias): (Option<&Tensor>, Option<&Tensor>),
     drop: Option<DropMask<'_>>,
     layout: GradLayout,
-) -> Option<Result<Vec<Tensor>>> {
+) -> Option<Result<[Tensor; N]>> {
     let dev = q.device().clone();
     let g = match g.contiguous() {
         Ok(g) => g,
@@ -740,13 +715,20 @@ fn backward(
             GradLayout::Qkv => vec![(b, nq, 3 * c)],
             GradLayout::Kv => vec![(b, nq, c), (b, nk, 2 * c)],
         };
-        bufs.into_iter()
+        let grads = bufs
+            .into_iter()
             .zip(shapes)
             // SAFETY: the tasks (batch element, head) cover every row and column of each.
             .map(|(buf, shape)| {
                 Tensor::from_vec(unsafe { super::assume_written(buf) }, shape, &dev)
             })
-            .collect()
+            .collect::<Result<Vec<_>>>()?;
+        grads.try_into().map_err(|t: Vec<Tensor>| {
+            candle_core::Error::Msg(format!(
+                "attention backward: {N} gradients expected for {layout:?}, got {}",
+                t.len()
+            ))
+        })
     })
 }
 
