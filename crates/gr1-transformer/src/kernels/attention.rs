@@ -14,6 +14,7 @@ use std::cell::RefCell;
 use candle_core::{CpuStorage, Layout, Result, Storage, Tensor};
 use rayon::prelude::*;
 
+use super::causal_tiles::{self as ct, CausalTiles, TILE};
 use super::head_products::{self as hp, Rows, Scalars};
 
 /// A read-only f32 view of a 3-D tensor `(b, n, c)` whose last dimension is contiguous.
@@ -129,6 +130,8 @@ struct Parsed<'a> {
     keep: Option<&'a [f32]>,
     /// The bias and whether it has one `(nq, nk)` block per batch element.
     bias: Option<(&'a [f32], bool)>,
+    /// Where `keep` ends in each tile of query rows (packed-head path only).
+    tiles: Option<CausalTiles>,
 }
 
 /// Per-thread buffers of the packed-head path: packed operands and `(nq, nk)` score rows.
@@ -143,10 +146,21 @@ struct Scratch {
     s: Vec<f32>,
     p: Vec<f32>,
     pd: Vec<f32>,
+    /// The widths the probabilities were computed to, per tile of query rows.
+    w: Vec<usize>,
 }
 
 thread_local! {
     static SCRATCH: RefCell<Scratch> = RefCell::new(Scratch::default());
+}
+
+/// Whether the causal tiles are switched off (in tests, to compare against the full products).
+fn no_tiles() -> bool {
+    #[cfg(test)]
+    if tests::NO_TILES.with(|c| c.get()) {
+        return true;
+    }
+    false
 }
 
 /// Row and vector blocks of the products whose output is one head, `d` wide.
@@ -168,36 +182,90 @@ impl Parsed<'_> {
     }
 
     /// The probabilities of one head as [`Self::probabilities`] computes them, into `p` (rows
-    /// of stride `nkp`), with `k^T` packed in `kt` (rows of `nkp`) and `s` as scratch.
+    /// of stride `nkp`), with `k^T` packed in `kt` (rows of `nkp`) and `s` as scratch. Each
+    /// tile of query rows is computed up to its width in `widths` (see [`CausalTiles`]); past
+    /// it the probabilities are 0, stored as 0 as far as an earlier tile reaches.
     fn packed_probabilities(
         &self,
         bi: usize,
         qh: Head,
         (kt, nkp): (&[f32], usize),
-        s: &mut Vec<f32>,
-        p: &mut Vec<f32>,
+        (s, p): (&mut Vec<f32>, &mut Vec<f32>),
+        widths: &mut Vec<usize>,
     ) {
-        let (_, nq, nk, _) = self.dims();
+        let nq = self.dims().1;
         s.resize(nq * nkp, 0.0);
         p.resize(nq * nkp, 0.0);
-        // SAFETY: qh is a head of its view (nq rows of d), kt holds d rows of nkp >= nk
-        // values, s nq rows of nkp.
+        widths.clear();
+        for i in 0..nq.div_ceil(TILE) {
+            let rows = i * TILE..((i + 1) * TILE).min(nq);
+            let mut w = self.tiles.as_ref().map_or(nkp, |t| t.width(i));
+            while !self.tile_probabilities(
+                bi,
+                qh,
+                (kt, nkp),
+                (&mut s[..], &mut p[..]),
+                rows.clone(),
+                w,
+            ) {
+                // Something past the tile's width is not masked: compute its whole rows.
+                w = nkp;
+            }
+            #[cfg(test)]
+            if w < nkp {
+                tests::NARROW_TILES.with(|c| c.set(c.get() + 1));
+            }
+            widths.push(w);
+        }
+        ct::zero_to_reach(p, nkp, widths);
+    }
+
+    /// [`Self::packed_probabilities`] of the query rows `rows` up to lane `w`; false when a row
+    /// skips a score whose probability is not exactly 0 (never for `w == nkp`).
+    fn tile_probabilities(
+        &self,
+        bi: usize,
+        qh: Head,
+        (kt, nkp): (&[f32], usize),
+        (s, p): (&mut [f32], &mut [f32]),
+        rows: std::ops::Range<usize>,
+        w: usize,
+    ) -> bool {
+        let nk = self.dims().2;
+        let valid = w.min(nk);
+        // SAFETY: qh is a head of its view (nq rows of d, rows < nq), kt holds d rows of
+        // nkp >= w values, s nq rows of nkp.
         unsafe {
             hp::product(
-                (nq, nk, self.d),
-                Scalars::rows(qh.ptr, qh.rs),
+                (rows.len(), w, self.d),
+                Scalars::rows(qh.ptr.add(rows.start * qh.rs), qh.rs),
                 Rows {
                     ptr: kt.as_ptr(),
                     rs: nkp,
                 },
-                s.as_mut_ptr(),
+                s.as_mut_ptr().add(rows.start * nkp),
                 nkp,
                 self.scale,
                 hp::WIDE,
             );
         }
-        self.mask_scores(bi, s, nkp);
-        hp::softmax_padded_rows(s, p, nk, nkp);
+        let (s, p) = (
+            &mut s[rows.start * nkp..rows.end * nkp],
+            &mut p[rows.start * nkp..rows.end * nkp],
+        );
+        self.mask_rows(bi, s, nkp, rows.start, valid);
+        let mut exact = true;
+        for ((sr, pr), r) in s
+            .chunks_exact_mut(nkp)
+            .zip(p.chunks_exact_mut(nkp))
+            .zip(rows)
+        {
+            let max = hp::softmax_row(&mut sr[..w], &mut pr[..w], valid);
+            if let (Some(t), true) = (&self.tiles, w < nkp) {
+                exact &= t.skips_only_zeros(bi, r, max);
+            }
+        }
+        exact
     }
 
     /// `(b, nq, nk, c)`.
@@ -249,17 +317,23 @@ impl Parsed<'_> {
     /// `S * keep + bias` on the scores of batch element `bi`, rows of `stride` values of which
     /// the first `nk` are scores.
     fn mask_scores(&self, bi: usize, scores: &mut [f32], stride: usize) {
+        self.mask_rows(bi, scores, stride, 0, self.dims().2);
+    }
+
+    /// [`Self::mask_scores`] on the first `width` scores of rows `r0..` (`scores` starts at row
+    /// `r0`).
+    fn mask_rows(&self, bi: usize, scores: &mut [f32], stride: usize, r0: usize, width: usize) {
         let (_, nq, nk, _) = self.dims();
-        for (r, row) in scores.chunks_exact_mut(stride).enumerate() {
-            let row = &mut row[..nk];
+        for (r, row) in (r0..).zip(scores.chunks_exact_mut(stride)) {
+            let row = &mut row[..width];
             if let Some(keep) = self.keep {
-                for (x, &kp) in row.iter_mut().zip(&keep[r * nk..(r + 1) * nk]) {
+                for (x, &kp) in row.iter_mut().zip(&keep[r * nk..r * nk + width]) {
                     *x *= kp;
                 }
             }
             if let Some((bias, per_batch)) = self.bias {
                 let base = if per_batch { bi * nq * nk } else { 0 } + r * nk;
-                for (x, &bv) in row.iter_mut().zip(&bias[base..base + nk]) {
+                for (x, &bv) in row.iter_mut().zip(&bias[base..base + width]) {
                     *x += bv;
                 }
             }
@@ -267,19 +341,21 @@ impl Parsed<'_> {
     }
 
     /// The softmax's backward pass in place of `dp` (rows of `stride` values, the first `nk`
-    /// used), with `p` the probabilities: `dS = P (dP - rowsum(dP P)) keep * scale`.
-    fn softmax_backward(&self, dp: &mut [f32], p: &[f32], stride: usize) {
+    /// used, or each row's width in `widths`, see [`ct::row_width`]), with `p` the
+    /// probabilities: `dS = P (dP - rowsum(dP P)) keep * scale`.
+    fn softmax_backward(&self, dp: &mut [f32], p: &[f32], stride: usize, widths: &[usize]) {
         let nk = self.dims().2;
         for (r, (dpr, pr)) in dp
             .chunks_exact_mut(stride)
             .zip(p.chunks_exact(stride))
             .enumerate()
         {
-            let (dpr, pr) = (&mut dpr[..nk], &pr[..nk]);
+            let w = ct::row_width(widths, r, nk);
+            let (dpr, pr) = (&mut dpr[..w], &pr[..w]);
             let row: f32 = dpr.iter().zip(pr).map(|(a, b)| a * b).sum();
             match self.keep {
                 Some(keep) => {
-                    for ((x, &pv), &kp) in dpr.iter_mut().zip(pr).zip(&keep[r * nk..(r + 1) * nk]) {
+                    for ((x, &pv), &kp) in dpr.iter_mut().zip(pr).zip(&keep[r * nk..r * nk + w]) {
                         *x = pv * (*x - row) * kp * self.scale;
                     }
                 }
@@ -357,7 +433,7 @@ fn with_inputs<R>(
         Some(_) => return None,
         None => None,
     };
-    let parsed = Parsed {
+    let mut parsed = Parsed {
         q: qv,
         k: kv,
         v: vv,
@@ -366,7 +442,11 @@ fn with_inputs<R>(
         scale: scale as f32,
         keep: keep_data,
         bias: bias_data,
+        tiles: None,
     };
+    if parsed.packed_heads() && !no_tiles() {
+        parsed.tiles = keep_data.and_then(|keep| CausalTiles::new(keep, bias_data, (b, nq, nk)));
+    }
     Some(f(&parsed))
 }
 
@@ -391,17 +471,24 @@ pub fn u8_slice<'a>(s: &'a candle_core::StorageRef<'_>, start: usize, end: usize
     }
 }
 
-/// [`apply_drop`] on rows of stride `nkp` holding `nk` values each.
+/// [`apply_drop`] on rows of stride `nkp` holding `nk` values each, of which each row's width
+/// in `widths` is used (see [`ct::row_width`]).
 fn apply_drop_rows(
     p: &mut [f32],
     drop: Option<DropMask<'_>>,
     task: usize,
     (nq, nk, nkp): (usize, usize, usize),
+    widths: &[usize],
 ) {
     if let Some((mask, factor)) = drop {
         let block = &mask[task * nq * nk..(task + 1) * nq * nk];
-        for (row, m) in p.chunks_exact_mut(nkp).zip(block.chunks_exact(nk)) {
-            for (v, &m) in row.iter_mut().zip(m) {
+        for (r, (row, m)) in p
+            .chunks_exact_mut(nkp)
+            .zip(block.chunks_exact(nk))
+            .enumerate()
+        {
+            let w = ct::row_width(widths, r, nk);
+            for (v, &m) in row[..w].iter_mut().zip(m) {
                 *v *= m as f32 * factor;
             }
         }
@@ -474,20 +561,25 @@ pub fn attention_with_dropout(
                     unsafe {
                         let nkp = hp::pack_transposed(kh.ptr, kh.rs, (nk, d), &mut sc.kt);
                         let dp = hp::pack_rows(vh.ptr, vh.rs, (nk, d), &mut sc.vp);
-                        p.packed_probabilities(bi, qh, (&sc.kt, nkp), &mut sc.s, &mut sc.p);
-                        apply_drop_rows(&mut sc.p, drop, task, (nq, nk, nkp));
-                        hp::product(
-                            (nq, d, nk),
-                            Scalars::rows(sc.p.as_ptr(), nkp),
-                            Rows {
-                                ptr: sc.vp.as_ptr(),
-                                rs: dp,
-                            },
-                            out_ptr.get().add(bi * nq * c + h * d),
-                            c,
-                            1.0,
-                            head_block(d),
-                        );
+                        let (s, pr, w) = (&mut sc.s, &mut sc.p, &mut sc.w);
+                        p.packed_probabilities(bi, qh, (&sc.kt, nkp), (s, pr), w);
+                        apply_drop_rows(&mut sc.p, drop, task, (nq, nk, nkp), &sc.w);
+                        // Each tile of rows sums over the keys it reaches.
+                        for (i, &w) in sc.w.iter().enumerate() {
+                            let r0 = i * TILE;
+                            hp::product(
+                                ((nq - r0).min(TILE), d, w.min(nk)),
+                                Scalars::rows(sc.p.as_ptr().add(r0 * nkp), nkp),
+                                Rows {
+                                    ptr: sc.vp.as_ptr(),
+                                    rs: dp,
+                                },
+                                out_ptr.get().add((bi * nq + r0) * c + h * d),
+                                c,
+                                1.0,
+                                head_block(d),
+                            );
+                        }
                     }
                 });
                 return;
@@ -683,7 +775,7 @@ fn backward<const N: usize>(
                 );
             }
             apply_drop(&mut dp, drop, task);
-            p.softmax_backward(&mut dp, &probs, nk);
+            p.softmax_backward(&mut dp, &probs, nk, &[]);
             // SAFETY: as above.
             unsafe {
                 // dQ (nq x d) = dS (nq x nk) K (nk x d)
@@ -755,69 +847,81 @@ unsafe fn packed_head_backward(
         let dp = hp::pack_rows(kh.ptr, kh.rs, (nk, d), &mut sc.kp);
         hp::pack_rows(qh.ptr, qh.rs, (nq, d), &mut sc.qp);
         hp::pack_rows(gh.ptr, gh.rs, (nq, d), &mut sc.gp);
-        p.packed_probabilities(bi, qh, (&sc.kt, nkp), &mut sc.s, &mut sc.p);
+        let (s, pr, w) = (&mut sc.s, &mut sc.p, &mut sc.w);
+        p.packed_probabilities(bi, qh, (&sc.kt, nkp), (s, pr), w);
+        let widths = &sc.w;
         let dropped = if drop.is_some() {
             sc.pd.clear();
             sc.pd.extend_from_slice(&sc.p);
-            apply_drop_rows(&mut sc.pd, drop, task, (nq, nk, nkp));
+            apply_drop_rows(&mut sc.pd, drop, task, (nq, nk, nkp), widths);
             &sc.pd
         } else {
             &sc.p
         };
+        // The products over the query rows (dV, dK) per tile of keys, from the first row that
+        // reaches it; those over the keys (dP, dQ) per tile of rows, up to its width.
+        // out (nk x d) = a^T y for a (nq x nk) in rows of nkp and y (nq x d) in rows of dp, the
+        // gradient of k or v: per tile of keys, from the first query row that reaches it.
+        let over_queries = |a: &[f32], y: &[f32], out: *mut f32| {
+            for j in 0..nk.div_ceil(TILE) {
+                let (k0, lo) = (j * TILE, ct::first_row_reaching(widths, j, nq));
+                hp::product(
+                    ((nk - k0).min(TILE), d, nq - lo),
+                    Scalars::transposed(a.as_ptr().add(lo * nkp + k0), nkp),
+                    Rows {
+                        ptr: y.as_ptr().add(lo * dp),
+                        rs: dp,
+                    },
+                    out.add((bi * nk + k0) * rs.1 + h * d),
+                    rs.1,
+                    1.0,
+                    block,
+                );
+            }
+        };
+        let row_tiles = || {
+            widths
+                .iter()
+                .enumerate()
+                .map(|(i, &w)| (i * TILE, (nq - i * TILE).min(TILE), w))
+        };
         // dV (nk x d) = (P D)^T G
-        hp::product(
-            (nk, d, nq),
-            Scalars::transposed(dropped.as_ptr(), nkp),
-            Rows {
-                ptr: sc.gp.as_ptr(),
-                rs: dp,
-            },
-            ptrs.2.get().add(bi * nk * rs.1 + h * d),
-            rs.1,
-            1.0,
-            block,
-        );
+        over_queries(dropped, &sc.gp, ptrs.2.get());
         // dP (nq x nk) = G V^T, into s.
-        hp::product(
-            (nq, nk, d),
-            Scalars::rows(gh.ptr, gh.rs),
-            Rows {
-                ptr: sc.vt.as_ptr(),
-                rs: nkp,
-            },
-            sc.s.as_mut_ptr(),
-            nkp,
-            1.0,
-            hp::WIDE,
-        );
-        apply_drop_rows(&mut sc.s, drop, task, (nq, nk, nkp));
-        p.softmax_backward(&mut sc.s, &sc.p, nkp);
+        for (r0, rows, w) in row_tiles() {
+            hp::product(
+                (rows, w, d),
+                Scalars::rows(gh.ptr.add(r0 * gh.rs), gh.rs),
+                Rows {
+                    ptr: sc.vt.as_ptr(),
+                    rs: nkp,
+                },
+                sc.s.as_mut_ptr().add(r0 * nkp),
+                nkp,
+                1.0,
+                hp::WIDE,
+            );
+        }
+        apply_drop_rows(&mut sc.s, drop, task, (nq, nk, nkp), widths);
+        p.softmax_backward(&mut sc.s, &sc.p, nkp, widths);
+        ct::zero_to_reach(&mut sc.s, nkp, widths);
         // dQ (nq x d) = dS K
-        hp::product(
-            (nq, d, nk),
-            Scalars::rows(sc.s.as_ptr(), nkp),
-            Rows {
-                ptr: sc.kp.as_ptr(),
-                rs: dp,
-            },
-            ptrs.0.get().add(bi * nq * rs.0 + h * d),
-            rs.0,
-            1.0,
-            block,
-        );
+        for (r0, rows, w) in row_tiles() {
+            hp::product(
+                (rows, d, w.min(nk)),
+                Scalars::rows(sc.s.as_ptr().add(r0 * nkp), nkp),
+                Rows {
+                    ptr: sc.kp.as_ptr(),
+                    rs: dp,
+                },
+                ptrs.0.get().add((bi * nq + r0) * rs.0 + h * d),
+                rs.0,
+                1.0,
+                block,
+            );
+        }
         // dK (nk x d) = dS^T Q
-        hp::product(
-            (nk, d, nq),
-            Scalars::transposed(sc.s.as_ptr(), nkp),
-            Rows {
-                ptr: sc.qp.as_ptr(),
-                rs: dp,
-            },
-            ptrs.1.get().add(bi * nk * rs.1 + h * d),
-            rs.1,
-            1.0,
-            block,
-        );
+        over_queries(&sc.s, &sc.qp, ptrs.1.get());
     }
 }
 
@@ -837,6 +941,10 @@ mod tests {
     thread_local! {
         /// Set: every head takes the `gemm` crate's products (the path of CPUs without AVX-512).
         pub(super) static GEMM_HEADS: Cell<bool> = const { Cell::new(false) };
+        /// Set: the packed-head path computes every row to the last key (no causal tiles).
+        pub(super) static NO_TILES: Cell<bool> = const { Cell::new(false) };
+        /// Tiles of query rows computed short of the last key, on this thread.
+        pub(super) static NARROW_TILES: Cell<usize> = const { Cell::new(0) };
     }
 
     fn values(t: &Tensor) -> Vec<f32> {
@@ -943,6 +1051,78 @@ mod tests {
                     .map(|(x, y)| (x - y).abs())
                     .fold(0f32, f32::max);
                 assert!(diff < 1e-5, "{b} {n} {heads} {d} {name}: {diff}");
+                assert!(a.iter().any(|x| *x != 0.0), "{name} is all zero");
+            }
+        }
+    }
+
+    /// GR-1's trunk mask (causal keep, the bias -1e4 past the diagonal and on the query tokens'
+    /// keys) with dropout: the causal tiles give the full computation's output and gradients
+    /// bit for bit, and do skip tiles; with one score past the diagonal left unmasked, its tile
+    /// falls back to the whole row and the results are again the full computation's.
+    #[test]
+    fn causal_tiles_give_the_full_products_bit_for_bit() {
+        if !super::hp::available() {
+            eprintln!("no AVX-512: causal tiles not tested");
+            return;
+        }
+        let dev = Device::Cpu;
+        for &(b, n, heads, d, leak) in &[
+            (2usize, 43usize, 2usize, 32usize, false),
+            (1, 70, 3, 24, false),
+            (2, 43, 2, 32, true),
+        ] {
+            let c = heads * d;
+            let qkv = Tensor::from_vec(sample(b * n * 3 * c, 8), (b, n, 3 * c), &dev).unwrap();
+            let (q, k, v) = (
+                qkv.narrow(2, 0, c).unwrap(),
+                qkv.narrow(2, c, c).unwrap(),
+                qkv.narrow(2, 2 * c, c).unwrap(),
+            );
+            let g = Tensor::from_vec(sample(b * n * c, 9), (b, n, c), &dev).unwrap();
+            let keep: Vec<f32> = (0..n * n).map(|i| (i % n <= i / n) as u8 as f32).collect();
+            let mut bias = Vec::with_capacity(b * n * n);
+            for bi in 0..b {
+                for (i, &kp) in keep.iter().enumerate() {
+                    let key_masked = (i % n) % 5 == 4 + bi % 2;
+                    bias.push((1.0 - kp) * -1e4 + if key_masked { -1e4 } else { 0.0 });
+                }
+            }
+            if leak {
+                bias[3 * n + 30] = -0.5;
+            }
+            let keep = Tensor::from_vec(keep, (n, n), &dev).unwrap();
+            let bias = Tensor::from_vec(bias, (b, 1, n, n), &dev).unwrap();
+            let mask: Vec<u8> = (0..b * heads * n * n).map(|i| (i % 9 != 2) as u8).collect();
+            let drop = Some((&mask[..], 1.0 / 0.9));
+            let scale = 1.0 / (d as f64).sqrt();
+            let run = |full: bool| {
+                NO_TILES.with(|c| c.set(full));
+                NARROW_TILES.with(|c| c.set(0));
+                let masks = (Some(&keep), Some(&bias));
+                let out = super::attention_with_dropout(&q, &k, &v, heads, scale, masks, drop);
+                let no_drop = super::attention(&q, &k, &v, heads, scale, Some(&keep), Some(&bias));
+                let grads = super::attention_backward((&q, &k, &v), &g, heads, scale, masks, drop);
+                NO_TILES.with(|c| c.set(false));
+                let [dq, dk, dv] = grads.unwrap().unwrap();
+                let narrow = rayon::broadcast(|_| NARROW_TILES.with(|c| c.replace(0)))
+                    .iter()
+                    .sum::<usize>()
+                    + NARROW_TILES.with(|c| c.replace(0));
+                let t = [out.unwrap().unwrap(), no_drop.unwrap().unwrap(), dq, dk, dv];
+                (t.map(|t| values(&t)), narrow)
+            };
+            let ((tiled, narrow), (full, none)) = (run(false), run(true));
+            assert_eq!(none, 0);
+            assert!(
+                narrow > 0,
+                "{n}: no tile was computed short of the last key"
+            );
+            for (name, (a, e)) in ["output", "output without dropout", "dq", "dk", "dv"]
+                .iter()
+                .zip(tiled.iter().zip(&full))
+            {
+                assert_eq!(a, e, "{b} {n} {heads} {d} leak {leak}: {name}");
                 assert!(a.iter().any(|x| *x != 0.0), "{name} is all zero");
             }
         }

@@ -13,6 +13,10 @@
 //! broadcasts one `a` value per row. The sum runs over `t` in order, one fused multiply-add at a
 //! time, so the result does not depend on the threads.
 
+/// [`softmax_row`]'s exponential is exactly 0 for arguments below this (and only for
+/// them): a score this far under its row's maximum has probability 0.
+pub(crate) const EXP_ZERO_BELOW: f32 = -87.336_54;
+
 /// The row and vector blocks [`product`] uses when the caller has no reason to choose.
 pub(crate) const WIDE: (usize, usize) = (4, 4);
 
@@ -145,7 +149,7 @@ mod avx512 {
     #[target_feature(enable = "avx512f")]
     #[inline]
     unsafe fn exp(x: __m512) -> __m512 {
-        const LOW: f32 = -87.336_54;
+        const LOW: f32 = super::EXP_ZERO_BELOW;
         let keep = _mm512_cmp_ps_mask(x, _mm512_set1_ps(LOW), _CMP_NLT_UQ);
         let xc = _mm512_min_ps(
             _mm512_max_ps(x, _mm512_set1_ps(LOW)),
@@ -168,9 +172,10 @@ mod avx512 {
         _mm512_maskz_mul_ps(keep, p, _mm512_castsi512_ps(bits))
     }
 
-    /// Softmax of one row of whole vectors (see [`super::softmax_padded_rows`]).
+    /// Softmax of one row of whole vectors (see [`super::softmax_row`]); returns the
+    /// row's maximum.
     #[target_feature(enable = "avx512f")]
-    pub(super) unsafe fn softmax_row(x: &[f32], out: &mut [f32]) {
+    pub(super) unsafe fn softmax_row(x: &[f32], out: &mut [f32]) -> f32 {
         let n = x.len() / 16;
         let (xp, op) = (x.as_ptr(), out.as_mut_ptr());
         // SAFETY: both rows hold n vectors.
@@ -183,6 +188,7 @@ mod avx512 {
                 _mm512_max_ps(m[0], m[1]),
                 _mm512_max_ps(m[2], m[3]),
             ));
+            let row_max = max;
             let max = _mm512_set1_ps(max);
             let mut s = [_mm512_setzero_ps(); 4];
             for i in 0..n {
@@ -201,6 +207,7 @@ mod avx512 {
                     _mm512_mul_ps(_mm512_loadu_ps(op.add(16 * i)), inv),
                 );
             }
+            row_max
         }
     }
 
@@ -257,36 +264,25 @@ mod avx512 {
     }
 }
 
-/// Softmax of the first `valid` values of each row of `x` (rows of `stride` values, a multiple
-/// of 16) into `out`'s rows, whole vectors at a time: `x`'s padding is first set to minus
-/// infinity, so `out`'s padding comes out 0. The exponential is [`super::math`]'s polynomial
-/// (the same clamp, the same coefficients, the same exact 0 below -87.34) evaluated with fused
-/// multiply-adds; the row maximum and sum take four accumulators each.
+/// Softmax of the first `valid` values of the row `x` (whole 16-lane vectors) into `out`, whole
+/// vectors at a time: `x`'s padding is first set to minus infinity, so `out`'s padding comes
+/// out 0. The exponential is [`super::math`]'s polynomial (the same clamp, the same
+/// coefficients, the same exact 0 below [`EXP_ZERO_BELOW`]) evaluated with fused multiply-adds;
+/// the row maximum and sum take four accumulators each. Returns the maximum of the scores.
 ///
 /// # Panics
-/// When the rows do not fit `stride`, or `stride` is not a multiple of 16.
-pub(crate) fn softmax_padded_rows(x: &mut [f32], out: &mut [f32], valid: usize, stride: usize) {
-    assert!(
-        stride.is_multiple_of(16)
-            && valid <= stride
-            && x.len() == out.len()
-            && x.len().is_multiple_of(stride.max(1))
-    );
-    assert!(
-        available(),
-        "head_products::softmax_padded_rows needs AVX-512"
-    );
-    if stride == 0 {
-        return;
+/// When `x.len()` is not a multiple of 16 or differs from `out`'s, or `valid` exceeds it.
+pub(crate) fn softmax_row(x: &mut [f32], out: &mut [f32], valid: usize) -> f32 {
+    assert!(x.len().is_multiple_of(16) && valid <= x.len() && x.len() == out.len());
+    assert!(available(), "head_products::softmax_row needs AVX-512");
+    x[valid..].fill(f32::NEG_INFINITY);
+    #[cfg(target_arch = "x86_64")]
+    // SAFETY: AVX-512F is available (asserted); both rows hold whole vectors.
+    unsafe {
+        avx512::softmax_row(x, out)
     }
-    for (row, o) in x.chunks_exact_mut(stride).zip(out.chunks_exact_mut(stride)) {
-        row[valid..].fill(f32::NEG_INFINITY);
-        #[cfg(target_arch = "x86_64")]
-        // SAFETY: AVX-512F is available (asserted); both rows hold `stride` values.
-        unsafe {
-            avx512::softmax_row(row, o)
-        };
-    }
+    #[cfg(not(target_arch = "x86_64"))]
+    unreachable!("head_products::available is false off x86-64")
 }
 
 /// Copies an `(n, d)` matrix at `src` (row stride `rs`) into `dst` as `n` rows of `dp` values
@@ -432,7 +428,13 @@ mod tests {
             }
             let orig = x.clone();
             let mut out = vec![f32::NAN; x.len()];
-            softmax_padded_rows(&mut x, &mut out, valid, stride);
+            for (row, o) in x.chunks_exact_mut(stride).zip(out.chunks_exact_mut(stride)) {
+                let max = softmax_row(row, o, valid);
+                let want = row[..valid]
+                    .iter()
+                    .fold(f32::NEG_INFINITY, |m, &v| m.max(v));
+                assert_eq!(max, want, "the row maximum");
+            }
             for r in 0..rows {
                 let row = &orig[r * stride..r * stride + valid];
                 let max = row.iter().fold(f64::NEG_INFINITY, |m, &v| m.max(v as f64));

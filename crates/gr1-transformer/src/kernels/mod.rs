@@ -496,6 +496,7 @@ pub fn layer_norm(x: &Tensor, weight: &Tensor, bias: &Tensor, eps: f64) -> Optio
 }
 pub mod attention;
 pub mod bf16;
+mod causal_tiles;
 pub mod gemm;
 mod head_products;
 
