@@ -30,12 +30,59 @@ fn next_seed() -> u64 {
 /// The golden-ratio increment of splitmix64.
 const GOLDEN: u64 = 0x9e37_79b9_7f4a_7c15;
 
+/// The sequential stream: what [`fill`] computes from the index (the tests' reference).
+#[cfg(test)]
 fn splitmix(x: &mut u64) -> u64 {
     *x = x.wrapping_add(GOLDEN);
-    let mut z = *x;
+    mix(*x)
+}
+
+/// splitmix64's output function.
+#[inline(always)]
+fn mix(mut z: u64) -> u64 {
     z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
     z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
     z ^ (z >> 31)
+}
+
+/// Draws `start + 1 ..` of the stream into `out`: `dropped` where the draw is below
+/// `threshold`, else `kept`. Each draw is a function of its index alone (no carried state), so
+/// the loop vectorises.
+#[inline(always)]
+fn fill<T: Copy>(
+    out: &mut [T],
+    (seed, start): (u64, u64),
+    threshold: u64,
+    (dropped, kept): (T, T),
+) {
+    for (j, o) in (start + 1..).zip(out.iter_mut()) {
+        let z = mix(seed.wrapping_add(j.wrapping_mul(GOLDEN)));
+        *o = if z < threshold { dropped } else { kept };
+    }
+}
+
+/// [`fill`] compiled for AVX-512 (64-bit lane multiplies), eight draws at a time.
+///
+/// # Safety
+/// The CPU must have AVX-512F and AVX-512DQ.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512dq,avx512bw,avx512vl")]
+unsafe fn fill_avx512<T: Copy>(out: &mut [T], at: (u64, u64), threshold: u64, values: (T, T)) {
+    fill(out, at, threshold, values)
+}
+
+/// [`fill`] on the widest vectors this CPU has.
+fn fill_fast<T: Copy>(out: &mut [T], at: (u64, u64), threshold: u64, values: (T, T)) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx512f")
+        && std::arch::is_x86_feature_detected!("avx512dq")
+        && std::arch::is_x86_feature_detected!("avx512bw")
+        && std::arch::is_x86_feature_detected!("avx512vl")
+    {
+        // SAFETY: the features are detected above.
+        return unsafe { fill_avx512(out, at, threshold, values) };
+    }
+    fill(out, at, threshold, values)
 }
 
 /// Inverted dropout: zeroes each element with probability `p` and scales the rest by
@@ -92,12 +139,12 @@ fn draw<T: Copy + Send + Sync>(n: usize, p: f32, dropped: T, kept: T) -> Vec<T> 
     out.par_chunks_mut(BLOCK)
         .enumerate()
         .for_each(|(i, block)| {
-            let mut state = seed.wrapping_add(((i * BLOCK) as u64).wrapping_mul(GOLDEN));
-            for o in block {
-                if splitmix(&mut state) < threshold {
-                    *o = dropped;
-                }
-            }
+            fill_fast(
+                block,
+                (seed, (i * BLOCK) as u64),
+                threshold,
+                (dropped, kept),
+            );
         });
     out
 }
