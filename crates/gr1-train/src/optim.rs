@@ -128,14 +128,27 @@ impl AdamW {
     /// place, one pass each ([`crate::optim_kernels`]); elsewhere as tensor ops. Both give the
     /// same numbers.
     pub fn step(&mut self, grads: &BTreeMap<String, Tensor>, lr: f64) -> Result<()> {
-        self.step_with(grads, lr, true)
+        self.step_with(grads, lr, None, true)
     }
 
-    /// [`Self::step`], with the in-place kernels or (`fused == false`) the tensor ops.
+    /// [`Self::step`] with every gradient multiplied by `grad_scale` first (gradient clipping's
+    /// rescale, folded into the update on the CPU: the same values as rescaling the gradients
+    /// with [`Accumulated::scale`] and then stepping).
+    pub fn step_scaled(
+        &mut self,
+        grads: &BTreeMap<String, Tensor>,
+        lr: f64,
+        grad_scale: Option<f64>,
+    ) -> Result<()> {
+        self.step_with(grads, lr, grad_scale, true)
+    }
+
+    /// [`Self::step_scaled`], with the in-place kernels or (`fused == false`) the tensor ops.
     pub fn step_with(
         &mut self,
         grads: &BTreeMap<String, Tensor>,
         lr: f64,
+        grad_scale: Option<f64>,
         fused: bool,
     ) -> Result<()> {
         self.t += 1;
@@ -163,9 +176,18 @@ impl AdamW {
                     self.eps,
                     lr,
                     keep,
+                    grad_scale,
                 )?;
                 continue;
             }
+            let scaled;
+            let g = match grad_scale {
+                Some(s) => {
+                    scaled = (g * s)?;
+                    &scaled
+                }
+                None => g,
+            };
             let m = (m.affine(b1, 0.0)? + g.affine(1.0 - b1, 0.0)?)?;
             let v = (v.affine(b2, 0.0)? + g.sqr()?.affine(1.0 - b2, 0.0)?)?;
             let mut p = var.as_tensor().detach();
@@ -326,7 +348,10 @@ mod tests {
             let mut before = None;
             for (i, grads) in steps.iter().enumerate() {
                 let id = opt.m["a.weight"].id();
-                opt.step_with(grads, 1e-3 * (i + 1) as f64, fused).unwrap();
+                // Every other step rescales the gradients, as clipping does.
+                let scale = (i % 2 == 1).then_some(0.37);
+                opt.step_with(grads, 1e-3 * (i + 1) as f64, scale, fused)
+                    .unwrap();
                 // The kernels update the moment tensors in place; the tensor ops replace them.
                 assert_eq!(opt.m["a.weight"].id() == id, fused);
                 if i == 0 {

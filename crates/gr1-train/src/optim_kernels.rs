@@ -3,14 +3,14 @@
 //! Written as candle tensor ops, one AdamW update allocates about a dozen temporaries the size
 //! of the parameter (the moments' affine maps, the square, the bias corrections, the
 //! denominator...); over GR-1's 46M trainable parameters that is a second of allocation and
-//! memory traffic per step. Here the first moment, the second moment and the parameter are each
-//! updated in place in one parallel pass, with the same f32 operations in the same order as the
-//! composition, so the result is bit for bit the same (a test says so). Other devices and
-//! dtypes take the composition.
+//! memory traffic per step. Here the first moment, the second moment and the parameter are
+//! updated in place together in one parallel pass (clipping's rescale of the gradient folded
+//! in), with the same f32 operations in the same order as the composition, so the result is bit
+//! for bit the same (a test says so). Other devices and dtypes take the composition.
 
-use candle_core::{
-    CpuStorage, DType, Device, InplaceOp1, InplaceOp2, InplaceOp3, Layout, Result, Tensor,
-};
+use std::cell::RefCell;
+
+use candle_core::{CpuStorage, DType, Device, InplaceOp1, Layout, Result, Tensor};
 use rayon::prelude::*;
 
 /// Elements per parallel task: large enough that a task outweighs its scheduling.
@@ -35,50 +35,49 @@ fn f32_slice_mut<'a>(s: &'a mut CpuStorage, l: &Layout, what: &str) -> Result<&'
     }
 }
 
-/// `moment = beta * moment + (1 - beta) * g` (or `g * g` for the second moment), in place.
-struct MomentUpdate {
-    beta: f32,
-    one_minus_beta: f32,
-    square: bool,
+/// A closure over a tensor's values.
+type ValuesFn<'a> = dyn FnMut(&mut [f32]) -> Result<()> + 'a;
+
+/// Runs a closure on the values of a contiguous f32 CPU tensor, in place: an in-place op whose
+/// work is the closure, so that the update of several tensors can nest (each holds its own
+/// tensor's write lock while the next one is taken).
+struct WithValues<'a> {
+    f: RefCell<&'a mut ValuesFn<'a>>,
+    what: &'static str,
 }
 
-impl InplaceOp2 for MomentUpdate {
+impl InplaceOp1 for WithValues<'_> {
     fn name(&self) -> &'static str {
-        "adamw-moment"
+        "adamw-update"
     }
 
-    fn cpu_fwd(
-        &self,
-        s1: &mut CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-    ) -> Result<()> {
-        let m = f32_slice_mut(s1, l1, "AdamW moment")?;
-        let g = f32_slice(s2, l2, "AdamW gradient")?;
-        if m.len() != g.len() {
-            candle_core::bail!(
-                "AdamW: moment of {} elements, gradient of {}",
-                m.len(),
-                g.len()
-            )
-        }
-        let (b, ob, square) = (self.beta, self.one_minus_beta, self.square);
-        m.par_chunks_mut(CHUNK)
-            .zip(g.par_chunks(CHUNK))
-            .for_each(|(m, g)| {
-                for (m, &g) in m.iter_mut().zip(g) {
-                    // The composition's order: affine(beta) + affine(sq(g), 1 - beta).
-                    let g = if square { g * g } else { g };
-                    *m = *m * b + g * ob;
-                }
-            });
-        Ok(())
+    fn cpu_fwd(&self, s: &mut CpuStorage, l: &Layout) -> Result<()> {
+        let x = f32_slice_mut(s, l, self.what)?;
+        (self.f.borrow_mut())(x)
     }
 }
 
-/// `p = p * keep - lr * (m / c1) / (sqrt(v / c2) + eps)`, in place.
-struct ParamUpdate {
+fn with_values_mut(
+    t: &Tensor,
+    what: &'static str,
+    mut f: impl FnMut(&mut [f32]) -> Result<()>,
+) -> Result<()> {
+    t.inplace_op1(&WithValues {
+        f: RefCell::new(&mut f),
+        what,
+    })
+}
+
+/// The constants of one AdamW update, in f32 as the kernels use them.
+#[derive(Clone, Copy)]
+struct Update {
+    /// Clipping's factor of the gradient, if it is rescaled.
+    scale: Option<f32>,
+    b1: f32,
+    ob1: f32,
+    b2: f32,
+    ob2: f32,
+    /// The decoupled decay factor, where the parameter decays.
     keep: Option<f32>,
     inv_c1: f32,
     inv_c2: f32,
@@ -86,57 +85,31 @@ struct ParamUpdate {
     lr: f32,
 }
 
-impl InplaceOp3 for ParamUpdate {
-    fn name(&self) -> &'static str {
-        "adamw-param"
-    }
-
-    fn cpu_fwd(
-        &self,
-        s1: &mut CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-        s3: &CpuStorage,
-        l3: &Layout,
-    ) -> Result<()> {
-        let p = f32_slice_mut(s1, l1, "AdamW parameter")?;
-        let m = f32_slice(s2, l2, "AdamW first moment")?;
-        let v = f32_slice(s3, l3, "AdamW second moment")?;
-        if p.len() != m.len() || p.len() != v.len() {
-            candle_core::bail!(
-                "AdamW: parameter of {} elements, moments of {} and {}",
-                p.len(),
-                m.len(),
-                v.len()
-            )
-        }
-        let ParamUpdate {
-            keep,
-            inv_c1,
-            inv_c2,
-            eps,
-            lr,
-        } = *self;
-        p.par_chunks_mut(CHUNK)
-            .zip(m.par_chunks(CHUNK).zip(v.par_chunks(CHUNK)))
-            .for_each(|(p, (m, v))| {
-                for ((p, &m), &v) in p.iter_mut().zip(m).zip(v) {
-                    let decayed = match keep {
-                        Some(k) => *p * k,
-                        None => *p,
-                    };
-                    let denom = (v * inv_c2).sqrt() + eps;
-                    *p = decayed - (m * inv_c1) / denom * lr;
-                }
-            });
-        Ok(())
+impl Update {
+    /// One element, in the composition's f32 operations and order: the rescaled gradient
+    /// (`g * s + 0`, candle's affine), `m * b1 + g * (1 - b1)`, `v * b2 + g² * (1 - b2)`, then
+    /// `p * keep - (m / c1) / (sqrt(v / c2) + eps) * lr`.
+    #[inline(always)]
+    fn apply(&self, p: &mut f32, m: &mut f32, v: &mut f32, g: f32) {
+        let g = match self.scale {
+            Some(s) => g * s + 0.0,
+            None => g,
+        };
+        *m = *m * self.b1 + g * self.ob1;
+        *v = *v * self.b2 + (g * g) * self.ob2;
+        let decayed = match self.keep {
+            Some(k) => *p * k,
+            None => *p,
+        };
+        let denom = (*v * self.inv_c2).sqrt() + self.eps;
+        *p = decayed - (*m * self.inv_c1) / denom * self.lr;
     }
 }
 
-/// One AdamW update of `p` with gradient `g`, moments `m` and `v` updated in place. `keep` is
-/// the decoupled decay factor `1 - lr * weight_decay` where the parameter decays; `c1`, `c2`
-/// are the bias corrections `1 - beta^t`. All four tensors must be f32 CPU tensors of one size
+/// One AdamW update of `p` with gradient `g` (times `grad_scale` where clipping rescales it),
+/// its moments `m` and `v` updated in place, all in one parallel pass. `keep` is the decoupled
+/// decay factor `1 - lr * weight_decay` where the parameter decays; `c1`, `c2` are the bias
+/// corrections `1 - beta^t`. All four tensors must be f32 CPU tensors of one size
 /// ([`applies`]); `g` may be a view, the others must be contiguous.
 #[allow(clippy::too_many_arguments)]
 pub fn adamw_update(
@@ -149,35 +122,50 @@ pub fn adamw_update(
     eps: f64,
     lr: f64,
     keep: Option<f64>,
+    grad_scale: Option<f64>,
 ) -> Result<()> {
+    let update = Update {
+        scale: grad_scale.map(|s| s as f32),
+        b1: b1 as f32,
+        ob1: (1.0 - b1) as f32,
+        b2: b2 as f32,
+        ob2: (1.0 - b2) as f32,
+        keep: keep.map(|k| k as f32),
+        inv_c1: (1.0 / c1) as f32,
+        inv_c2: (1.0 / c2) as f32,
+        eps: eps as f32,
+        lr: lr as f32,
+    };
     let g = g.contiguous()?;
-    m.inplace_op2(
-        &g,
-        &MomentUpdate {
-            beta: b1 as f32,
-            one_minus_beta: (1.0 - b1) as f32,
-            square: false,
-        },
-    )?;
-    v.inplace_op2(
-        &g,
-        &MomentUpdate {
-            beta: b2 as f32,
-            one_minus_beta: (1.0 - b2) as f32,
-            square: true,
-        },
-    )?;
-    p.inplace_op3(
-        m,
-        v,
-        &ParamUpdate {
-            keep: keep.map(|k| k as f32),
-            inv_c1: (1.0 / c1) as f32,
-            inv_c2: (1.0 / c2) as f32,
-            eps: eps as f32,
-            lr: lr as f32,
-        },
-    )
+    let (gs, gl) = g.storage_and_layout();
+    let candle_core::Storage::Cpu(gc) = &*gs else {
+        candle_core::bail!("AdamW: expected a CPU gradient")
+    };
+    let g = f32_slice(gc, gl, "AdamW gradient")?;
+    with_values_mut(m, "AdamW first moment", |m| {
+        with_values_mut(v, "AdamW second moment", |v| {
+            with_values_mut(p, "AdamW parameter", |p| {
+                if [m.len(), v.len(), g.len()].iter().any(|&n| n != p.len()) {
+                    candle_core::bail!(
+                        "AdamW: parameter of {} elements, moments of {} and {}, gradient of {}",
+                        p.len(),
+                        m.len(),
+                        v.len(),
+                        g.len()
+                    )
+                }
+                p.par_chunks_mut(CHUNK)
+                    .zip(m.par_chunks_mut(CHUNK))
+                    .zip(v.par_chunks_mut(CHUNK).zip(g.par_chunks(CHUNK)))
+                    .for_each(|((p, m), (v, g))| {
+                        for (((p, m), v), &g) in p.iter_mut().zip(m).zip(v).zip(g) {
+                            update.apply(p, m, v, g);
+                        }
+                    });
+                Ok(())
+            })
+        })
+    })
 }
 
 /// `g = g * s`, in place.

@@ -335,7 +335,7 @@ impl Trainer {
     /// Clips and applies accumulated gradients with the scheduled learning rate.
     pub fn apply(
         &mut self,
-        mut acc: Accumulated,
+        acc: Accumulated,
         loss: LossParts,
         samples: usize,
     ) -> Result<StepReport> {
@@ -347,15 +347,16 @@ impl Trainer {
                 origins: "the gradient norm".into(),
             });
         }
-        if let Some(max) = self.cfg.clip_grad_norm {
-            if grad_norm > max {
-                acc.scale(max / (grad_norm + 1e-6))?;
-            }
-        }
+        // Clipping's rescale of the gradients, folded into the update.
+        let grad_scale = self
+            .cfg
+            .clip_grad_norm
+            .filter(|&max| grad_norm > max)
+            .map(|max| max / (grad_norm + 1e-6));
         let total = self.total_steps();
         let warmup = (self.cfg.warmup_epochs * self.state.steps_per_epoch as f64).round() as u64;
         let lr = lr_at(self.state.step, total, warmup, self.cfg.lr, self.cfg.min_lr);
-        self.opt.step(acc.grads(), lr)?;
+        self.opt.step_scaled(acc.grads(), lr, grad_scale)?;
         self.state.step += 1;
         self.state.step_in_epoch += 1;
         self.state.samples += samples as u64;
