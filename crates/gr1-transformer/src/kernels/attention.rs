@@ -7,7 +7,9 @@
 //! and `S v` written straight into the head's columns of the output. On AVX-512 CPUs, heads of up
 //! to 64 channels take the register-blocked products of [`super::head_products`] instead, on
 //! operands packed once per head (`k^T` and `v^T` as rows of keys, `k`, `q`, `v` and the
-//! gradient as rows padded to 16 lanes).
+//! gradient as rows padded to 16 lanes); there a causal keep mask stops each tile of 16 query
+//! rows at the keys its rows can see, skipping only probabilities that are exactly 0
+//! (`kernels::causal_tiles`).
 
 use std::cell::RefCell;
 
