@@ -312,18 +312,12 @@ impl Parsed<'_> {
                 self.scale,
             );
         }
-        self.mask_scores(bi, &mut scores, nk);
+        self.mask_rows(bi, &mut scores, nk, 0, nk);
         super::filled(nq * nk, |p| super::math::softmax_rows(&scores, p, nk))
     }
 
-    /// `S * keep + bias` on the scores of batch element `bi`, rows of `stride` values of which
-    /// the first `nk` are scores.
-    fn mask_scores(&self, bi: usize, scores: &mut [f32], stride: usize) {
-        self.mask_rows(bi, scores, stride, 0, self.dims().2);
-    }
-
-    /// [`Self::mask_scores`] on the first `width` scores of rows `r0..` (`scores` starts at row
-    /// `r0`).
+    /// `S * keep + bias` on the first `width` scores of rows `r0..` of batch element `bi`
+    /// (`scores` starts at row `r0`, rows of `stride` values).
     fn mask_rows(&self, bi: usize, scores: &mut [f32], stride: usize, r0: usize, width: usize) {
         let (_, nq, nk, _) = self.dims();
         for (r, row) in (r0..).zip(scores.chunks_exact_mut(stride)) {

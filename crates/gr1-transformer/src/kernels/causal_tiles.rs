@@ -57,7 +57,7 @@ impl CausalTiles {
         let per_batch = matches!(bias, Some((_, true)));
         let blocks = if per_batch { b } else { 1 };
         let mut beyond = vec![f32::NEG_INFINITY; blocks * nq];
-        for (bi, row_beyond) in beyond.chunks_exact_mut(nq.max(1)).enumerate() {
+        for (bi, row_beyond) in beyond.chunks_exact_mut(nq).enumerate() {
             for (r, out) in row_beyond.iter_mut().enumerate() {
                 let w = widths[r / TILE].min(nk);
                 if w == nk {
