@@ -12,8 +12,7 @@
 
 use candle_core::{Module, Result, Tensor};
 use candle_nn::{Init, VarBuilder};
-use gr1_transformer::attention::{multi_head_attention_kv, ScoreMask};
-use gr1_transformer::media_kv::media_latent_kv;
+use gr1_transformer::media_attention::media_latent_attention;
 use gr1_transformer::{Activation, LayerNorm, Linear};
 use serde::{Deserialize, Serialize};
 
@@ -96,9 +95,9 @@ impl PerceiverAttention {
     }
 
     /// [`Self::forward`] on `features + pos` (`pos` one `dim` vector for every row), the media
-    /// embedding added here: in training, the normalisation and key/value projection of the
-    /// media are then one node that never forms the media rows' gradients
-    /// ([`gr1_transformer::media_kv`]).
+    /// embedding added here: in training, the normalisation, key/value projection and
+    /// attention are then one node that projects the queries and the attended rows instead of
+    /// every key row ([`gr1_transformer::media_attention`]).
     pub fn forward_shifted(
         &self,
         features: &Tensor,
@@ -107,9 +106,16 @@ impl PerceiverAttention {
     ) -> Result<Tensor> {
         let latents = self.norm_latents.forward(latents)?;
         let q = self.to_q.forward(&latents)?;
-        let kv = media_latent_kv(features, pos, &self.norm_media, &latents, &self.to_kv)?;
-        let out =
-            multi_head_attention_kv(&q, &kv, self.heads, self.scale, ScoreMask::default(), None)?;
+        let out = media_latent_attention(
+            features,
+            pos,
+            &self.norm_media,
+            &latents,
+            &q,
+            &self.to_kv,
+            self.heads,
+            self.scale,
+        )?;
         self.to_out.forward(&out)
     }
 }

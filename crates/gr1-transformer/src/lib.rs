@@ -3,8 +3,9 @@
 //! The causal GPT-2 trunk of GR-1 (Wu et al., ICLR 2024) with the official parameter names and
 //! numerics, GR-1's per-timestep token layout and key mask, and the transformer building blocks
 //! the other GR-1 crates share: a timm ViT block, `Conv1D`/`Linear` layers in the checkpoint
-//! orientations, scaled dot-product attention, the perceiver resampler's media key/value
-//! projection as one training node (`media_kv`), and a LayerNorm/softmax that keep gradients
+//! orientations, scaled dot-product attention, the perceiver resampler's cross-attention with
+//! its key/value projection absorbed, as one training node (`media_attention`), and a
+//! LayerNorm/softmax that keep gradients
 //! when training needs them (candle's fused kernels do not record a backward pass).
 //!
 //! Use it on its own to put GR-1's trunk into another model:
@@ -39,7 +40,7 @@ pub mod gpt2;
 pub mod kernels;
 pub mod layout;
 pub mod linear;
-pub mod media_kv;
+pub mod media_attention;
 pub mod norm;
 pub mod vit_block;
 
@@ -57,5 +58,39 @@ mod test_util {
         (a - b)
             .and_then(|d| d.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>())
             .unwrap()
+    }
+
+    /// `n` values spread over `[-scale, scale]` in a pattern fixed by `seed`.
+    pub fn ramp(n: usize, seed: usize, scale: f32) -> Vec<f32> {
+        (0..n)
+            .map(|i| (((i * 7919 + seed * 104_729) % 2003) as f32 / 1001.5 - 1.0) * scale)
+            .collect()
+    }
+
+    /// Each named variable's gradient in `got` agrees with the one in `expected` to
+    /// `tol` times the larger of 1 and the expected gradient's largest magnitude, which must
+    /// not be 0.
+    pub fn assert_grads_agree(
+        got: &candle_core::backprop::GradStore,
+        expected: &candle_core::backprop::GradStore,
+        vars: &[(&str, &candle_core::Var)],
+        tol: f32,
+    ) {
+        for (name, v) in vars {
+            let (a, e) = (
+                got.get(v.as_tensor()).unwrap(),
+                expected.get(v.as_tensor()).unwrap(),
+            );
+            assert_eq!(a.dims(), e.dims(), "{name}");
+            let scale = e
+                .abs()
+                .and_then(|t| t.flatten_all()?.max(0)?.to_scalar::<f32>())
+                .unwrap();
+            let diff = max_abs_diff(a, e);
+            assert!(
+                scale > 0.0 && diff <= tol * scale.max(1.0),
+                "{name}: {diff} of {scale}"
+            );
+        }
     }
 }

@@ -149,7 +149,7 @@ pub(crate) fn product(a: Operand<'_>, b: Operand<'_>, m: usize, n: usize, k: usi
 }
 
 /// [`product`] on up to `threads` threads.
-fn product_on(
+pub(crate) fn product_on(
     a: Operand<'_>,
     b: Operand<'_>,
     (m, n, k): (usize, usize, usize),

@@ -1,0 +1,763 @@
+//! The perceiver resampler's cross-attention, from `m` latents to `n` media rows and the
+//! latents themselves, as one autograd node for training on the CPU in f32, with the
+//! key/value projection absorbed into the queries and the outputs.
+//!
+//! Built from its layers, each layer projects every key row to keys and values,
+//! `[LN(f + p); l] W^T` with `W = [W_k; W_v]` `(2 inner, d)`: for GR-1, 205 rows a frame times
+//! 768 x 1024, against 9 queries. With the rows `y_t`, the queries `q_h` of head `h` and its
+//! slices `W_k,h`, `W_v,h` `(dh, d)` of the projection, the attention is
+//!
+//! ```text
+//! s_h(i, t) = scale q_h(i) · (W_k,h y_t) = q'_h(i) · y_t,   q'_h = scale q_h W_k,h  (m, d)
+//! out_h(i)  = Σ_t p_h(i, t) W_v,h y_t = W_v,h z_h(i),        z_h  = p_h Y           (m, d)
+//! ```
+//!
+//! so the `(heads m) x d` matrices `Q'` and `Z` stand in for the `(n + m) x 2 inner` keys and
+//! values: for GR-1 (4 heads of 128, 9 latents, 196 patches of 768), 18 M multiply-adds a
+//! frame instead of 161 M forward, and 37 M instead of the weight gradient's 161 M over all
+//! rows backward. The backward pass, with `G_h` the output's gradient of head `h`:
+//!
+//! ```text
+//! dZ_h = G_h W_v,h,   dW_v,h = Σ_frames G_h^T Z_h,   dP = dZ Y^T,   dS = P ⊙ (dP - rowsum(P ⊙ dP)),
+//! dQ' = dS Y,   dY = P^T dZ + dS^T Q',   dq_h = scale dQ'_h W_k,h^T,   dW_k,h = scale Σ_frames q_h^T dQ'_h,
+//! ```
+//!
+//! and `dY` of the media rows goes through LayerNorm's backward pass, summed over the rows,
+//! into `dγ = Σ_r dy_r ⊙ x̂_r`, `dβ = Σ_r dy_r` and the one vector `p`:
+//! `dp = Σ_r rstd_r (γ ⊙ dy_r - mean(γ ⊙ dy_r) - x̂_r mean(γ ⊙ dy_r ⊙ x̂_r))` (`dY` of the
+//! latent rows is the latents' gradient). The rows `Y` are the ones the layers project, from
+//! the same kernel; the products run in another order, so the output and gradients agree with
+//! the layers' to float rounding (tests below). Inference keeps the layers.
+
+use std::sync::Arc;
+
+use candle_core::{CpuStorage, CustomOp3, Layout, Module, Result, Shape, Tensor};
+use rayon::prelude::*;
+
+use crate::attention::{multi_head_attention_kv, ScoreMask};
+use crate::kernels::gemm::{f32_data, product, product_on, slice, Operand};
+use crate::kernels::{filled, math, Pending};
+use crate::{LayerNorm, Linear};
+
+/// `attention(q, to_kv([norm_media(features + pos); latents]))` before `to_out`,
+/// `(b, m, inner)`: `features` `(b, n, d)`, `pos` one `d` vector added to every media row (or
+/// None when `features` already holds it), `latents` `(b, m, d)` already normalised, `q`
+/// `(b, m, inner)` the unscaled queries (`to_q` of `latents`), `heads` heads, `to_kv`
+/// `(2 inner, d)` without bias, scores scaled by `scale`. In training on the CPU in f32, with
+/// frozen features and one `pos` vector, one node with the backward pass above; otherwise the
+/// layers.
+#[allow(clippy::too_many_arguments)]
+pub fn media_latent_attention(
+    features: &Tensor,
+    pos: Option<&Tensor>,
+    norm_media: &LayerNorm,
+    latents: &Tensor,
+    q: &Tensor,
+    to_kv: &Linear,
+    heads: usize,
+    scale: f64,
+) -> Result<Tensor> {
+    if let Some(pos) = pos.filter(|p| node_fits(features, p, norm_media, latents, q, to_kv, heads))
+    {
+        return apply_node(
+            features,
+            pos,
+            norm_media,
+            latents,
+            q,
+            to_kv,
+            heads,
+            scale as f32,
+        );
+    }
+    layers(features, pos, norm_media, latents, q, to_kv, heads, scale)
+}
+
+/// The layers: the media rows normalised, concatenated with the latents, projected to keys
+/// and values, then attention.
+#[allow(clippy::too_many_arguments)]
+fn layers(
+    features: &Tensor,
+    pos: Option<&Tensor>,
+    norm_media: &LayerNorm,
+    latents: &Tensor,
+    q: &Tensor,
+    to_kv: &Linear,
+    heads: usize,
+    scale: f64,
+) -> Result<Tensor> {
+    let media = match pos {
+        Some(p) => features.broadcast_add(p)?,
+        None => features.clone(),
+    };
+    let media = norm_media.forward(&media)?;
+    let kv = to_kv.forward(&Tensor::cat(&[&media, latents], 1)?)?;
+    multi_head_attention_kv(q, &kv, heads, scale, ScoreMask::default(), None)
+}
+
+fn node_fits(
+    features: &Tensor,
+    pos: &Tensor,
+    norm: &LayerNorm,
+    latents: &Tensor,
+    q: &Tensor,
+    to_kv: &Linear,
+    heads: usize,
+) -> bool {
+    let (Ok((b, m, _)), Ok((o, _))) = (latents.dims3(), to_kv.weight().dims2()) else {
+        return false;
+    };
+    node_applies(features, pos, norm, latents, to_kv)
+        && crate::kernels::fast_f32_cpu(&[q])
+        && q.dims() == [b, m, o / 2]
+        && o % 2 == 0
+        && heads > 0
+        && (o / 2) % heads == 0
+}
+
+fn node_applies(
+    features: &Tensor,
+    pos: &Tensor,
+    norm: &LayerNorm,
+    latents: &Tensor,
+    to_kv: &Linear,
+) -> bool {
+    let w = to_kv.weight();
+    let params = [pos, norm.weight(), norm.bias(), w, latents];
+    let (Ok((b, _, d)), Ok((lb, _, ld)), Ok((_, wd))) =
+        (features.dims3(), latents.dims3(), w.dims2())
+    else {
+        return false;
+    };
+    crate::kernels::fast_f32_cpu(&[features, pos, norm.weight(), norm.bias(), w, latents])
+        && !features.track_op()
+        && params.iter().any(|t| t.track_op())
+        && to_kv.bias().is_none()
+        && lb == b
+        && features.dim(1).is_ok_and(|n| n > 0)
+        && ld == d
+        && wd == d
+        && pos.elem_count() == d
+        && norm.weight().dims() == [d]
+        && norm.bias().dims() == [d]
+}
+
+/// The key rows `y = [LN(f + p); l]` per batch element, `(b, n + m, d)`, with the normalised
+/// media rows `x̂` (zero rows where the latents sit) and their reciprocal deviations `(b, n)`:
+/// `features` `fd` `(b, n, d)`, `latents` `ld` `(b, m, d)`.
+fn normalise_media(
+    fd: &[f32],
+    ld: &[f32],
+    pos_v: &[f32],
+    (gamma, beta): (&[f32], &[f32]),
+    eps: f32,
+    (b, n, m, d): (usize, usize, usize, usize),
+) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+    let rows = n + m;
+    let mut rstd = vec![0f32; b * n];
+    let mut xhat = vec![0f32; b * rows * d];
+    let y = filled(b * rows * d, |y| {
+        y.par_chunks_mut(rows * d)
+            .zip(xhat.par_chunks_mut(rows * d))
+            .zip(rstd.par_chunks_mut(n.max(1)))
+            .enumerate()
+            .for_each(|(bi, ((yb, xb), rb))| {
+                let (ym, yl) = yb.split_at_mut(n * d);
+                let xm = &mut xb[..n * d];
+                // SAFETY: f32 and MaybeUninit<f32> share a layout; the kernel writes all.
+                let (xm, rb) = unsafe {
+                    (
+                        &mut *(xm as *mut [f32] as *mut [std::mem::MaybeUninit<f32>]),
+                        &mut *(rb as *mut [f32] as *mut [std::mem::MaybeUninit<f32>]),
+                    )
+                };
+                math::layer_norm_rows_shifted(
+                    &fd[bi * n * d..(bi + 1) * n * d],
+                    pos_v,
+                    (gamma, beta),
+                    ym,
+                    xm,
+                    rb,
+                    eps,
+                );
+                for (o, &v) in yl.iter_mut().zip(&ld[bi * m * d..(bi + 1) * m * d]) {
+                    o.write(v);
+                }
+            });
+    });
+    (y, xhat, rstd)
+}
+
+/// The contiguous f32 values of a small tensor.
+fn values(t: &Tensor) -> Result<Vec<f32>> {
+    t.detach().flatten_all()?.to_vec1::<f32>()
+}
+
+fn msg(what: &str) -> candle_core::Error {
+    candle_core::Error::Msg(format!(
+        "media attention: {what} is not a contiguous f32 CPU tensor"
+    ))
+}
+
+/// The sizes of one node: `b` frames, `n` media rows, `m` latents, width `d`, `heads` of
+/// `dh` channels.
+#[derive(Clone, Copy)]
+struct Dims {
+    b: usize,
+    n: usize,
+    m: usize,
+    d: usize,
+    heads: usize,
+    dh: usize,
+}
+
+impl Dims {
+    /// Key rows a frame.
+    fn rows(&self) -> usize {
+        self.n + self.m
+    }
+
+    /// Head-queries a frame, `heads * m`.
+    fn hq(&self) -> usize {
+        self.heads * self.m
+    }
+
+    fn inner(&self) -> usize {
+        self.heads * self.dh
+    }
+}
+
+/// Columns `h dh .. (h + 1) dh` of a `(rows x inner)` matrix, as a contiguous `(rows x dh)`.
+fn head_columns(x: &[f32], dims: &Dims, h: usize) -> Vec<f32> {
+    let (inner, dh) = (dims.inner(), dims.dh);
+    x.chunks_exact(inner)
+        .flat_map(|row| &row[h * dh..(h + 1) * dh])
+        .copied()
+        .collect()
+}
+
+/// Writes a `(rows x dh)` head's values into columns `h dh ..` of a `(rows x inner)` matrix.
+fn set_head_columns(x: &mut [f32], dims: &Dims, h: usize, head: &[f32]) {
+    let (inner, dh) = (dims.inner(), dims.dh);
+    x.chunks_exact_mut(inner)
+        .zip(head.chunks_exact(dh))
+        .for_each(|(row, v)| row[h * dh..(h + 1) * dh].copy_from_slice(v));
+}
+
+/// Per head, `(b m x d)` rows of a per-frame `(b, heads, m, d)` layout, and back.
+fn head_rows(x: &[f32], dims: &Dims, h: usize) -> Vec<f32> {
+    let (m, d) = (dims.m, dims.d);
+    (0..dims.b)
+        .flat_map(|bi| {
+            let at = (bi * dims.heads + h) * m * d;
+            &x[at..at + m * d]
+        })
+        .copied()
+        .collect()
+}
+
+fn set_head_rows(x: &mut [f32], dims: &Dims, h: usize, rows: &[f32]) {
+    let md = dims.m * dims.d;
+    for bi in 0..dims.b {
+        let at = (bi * dims.heads + h) * md;
+        x[at..at + md].copy_from_slice(&rows[bi * md..(bi + 1) * md]);
+    }
+}
+
+/// Row-wise softmax of a `(rows x cols)` matrix in place.
+fn softmax_rows(s: &mut [f32], cols: usize) {
+    for row in s.chunks_exact_mut(cols) {
+        let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+        let mut sum = 0f32;
+        for v in row.iter_mut() {
+            *v = (*v - max).exp();
+            sum += *v;
+        }
+        let inv = 1.0 / sum;
+        row.iter_mut().for_each(|v| *v *= inv);
+    }
+}
+
+#[allow(clippy::too_many_arguments)]
+fn apply_node(
+    features: &Tensor,
+    pos: &Tensor,
+    norm: &LayerNorm,
+    latents: &Tensor,
+    q: &Tensor,
+    to_kv: &Linear,
+    heads: usize,
+    scale: f32,
+) -> Result<Tensor> {
+    let features = features.detach().contiguous()?;
+    let latents_in = latents.contiguous()?;
+    let q_in = q.contiguous()?;
+    let (b, n, d) = features.dims3()?;
+    let m = latents_in.dims3()?.1;
+    let o = to_kv.weight().dims2()?.0;
+    let dims = Dims {
+        b,
+        n,
+        m,
+        d,
+        heads,
+        dh: o / 2 / heads,
+    };
+    let (gamma, beta) = (values(norm.weight())?, values(norm.bias())?);
+    let (pos_v, w) = (values(pos)?, values(to_kv.weight())?);
+    let (fs, fa, fb) = f32_data(&features).ok_or_else(|| msg("features"))?;
+    let lat = latents_in.detach();
+    let (ls, la, lb) = f32_data(&lat).ok_or_else(|| msg("latents"))?;
+    let qd = q_in.detach();
+    let (qs, qa, qb) = f32_data(&qd).ok_or_else(|| msg("queries"))?;
+    let (fd, ld, qv) = (slice(&fs, fa, fb), slice(&ls, la, lb), slice(&qs, qa, qb));
+    let (y, xhat, rstd) = normalise_media(
+        fd,
+        ld,
+        &pos_v,
+        (&gamma, &beta),
+        norm.eps() as f32,
+        (b, n, m, d),
+    );
+    let forward = Forward::new(&dims, &y, qv, &w, scale);
+    let out = forward.output(&dims, &w);
+    let packed = Tensor::cat(
+        &[
+            pos.flatten_all()?,
+            norm.weight().flatten_all()?,
+            norm.bias().flatten_all()?,
+            to_kv.weight().flatten_all()?,
+        ],
+        0,
+    )?;
+    let node = MediaAttentionNode {
+        dims,
+        scale,
+        y,
+        xhat,
+        rstd,
+        forward,
+        out: Pending::values(out, (b, m, dims.inner())),
+    };
+    packed.apply_op3_arc(&latents_in, &q_in, Arc::new(Box::new(node)))
+}
+
+/// What the forward pass keeps: `Q'`, `P` and `Z`, each per frame and head.
+struct Forward {
+    /// `(b, heads, m, d)`.
+    q_abs: Vec<f32>,
+    /// `(b, heads, m, n + m)`.
+    p: Vec<f32>,
+    /// `(b, heads, m, d)`.
+    z: Vec<f32>,
+}
+
+impl Forward {
+    fn new(dims: &Dims, y: &[f32], q: &[f32], w: &[f32], scale: f32) -> Self {
+        let Dims { b, m, d, dh, .. } = *dims;
+        let (rows, hq) = (dims.rows(), dims.hq());
+        // Q'_h = scale q_h W_k,h over all frames at once: (b m x dh) (dh x d).
+        let mut q_abs = vec![0f32; b * hq * d];
+        for h in 0..dims.heads {
+            let qh = head_columns(q, dims, h);
+            let wk = &w[h * dh * d..(h + 1) * dh * d];
+            let mut qa = product(Operand::plain(&qh), Operand::plain(wk), b * m, d, dh);
+            qa.iter_mut().for_each(|v| *v *= scale);
+            set_head_rows(&mut q_abs, dims, h, &qa);
+        }
+        // Per frame: S = Q' Y^T, P = softmax(S), Z = P Y.
+        let mut p = vec![0f32; b * hq * rows];
+        let mut z = vec![0f32; b * hq * d];
+        p.par_chunks_mut(hq * rows)
+            .zip(z.par_chunks_mut(hq * d))
+            .enumerate()
+            .for_each(|(bi, (pb, zb))| {
+                let yb = &y[bi * rows * d..(bi + 1) * rows * d];
+                let qb = &q_abs[bi * hq * d..(bi + 1) * hq * d];
+                let s = product_on(Operand::plain(qb), Operand::t(yb), (hq, rows, d), 1);
+                pb.copy_from_slice(&s);
+                softmax_rows(pb, rows);
+                let zv = product_on(Operand::plain(pb), Operand::plain(yb), (hq, d, rows), 1);
+                zb.copy_from_slice(&zv);
+            });
+        Self { q_abs, p, z }
+    }
+
+    /// `out_h = Z_h W_v,h^T`, `(b, m, inner)`.
+    fn output(&self, dims: &Dims, w: &[f32]) -> Vec<f32> {
+        let Dims { b, m, d, dh, .. } = *dims;
+        let inner = dims.inner();
+        let mut out = vec![0f32; b * m * inner];
+        for h in 0..dims.heads {
+            let zh = head_rows(&self.z, dims, h);
+            let wv = &w[(inner + h * dh) * d..(inner + (h + 1) * dh) * d];
+            let oh = product(Operand::plain(&zh), Operand::t(wv), b * m, dh, d);
+            set_head_columns(&mut out, dims, h, &oh);
+        }
+        out
+    }
+}
+
+/// The node over the packed `[p, γ, β, W]`, the normalised latents and the queries.
+struct MediaAttentionNode {
+    dims: Dims,
+    scale: f32,
+    /// `(b, n + m, d)`: the key rows.
+    y: Vec<f32>,
+    /// `(b, n + m, d)`: the normalised media rows, zero rows for the latents.
+    xhat: Vec<f32>,
+    /// `(b, n)`.
+    rstd: Vec<f32>,
+    forward: Forward,
+    out: Pending,
+}
+
+/// One frame's share of the LayerNorm sums: `Σ_r dy_r ⊙ x̂_r`, `Σ_r dy_r`, and `p`'s
+/// gradient `Σ_r rstd_r (γ ⊙ dy_r - a_r - c_r x̂_r)`.
+struct NormSums {
+    dgamma: Vec<f32>,
+    dbeta: Vec<f32>,
+    dpos: Vec<f32>,
+}
+
+impl NormSums {
+    fn zeros(d: usize) -> Self {
+        Self {
+            dgamma: vec![0f32; d],
+            dbeta: vec![0f32; d],
+            dpos: vec![0f32; d],
+        }
+    }
+
+    fn add(&mut self, other: &Self) {
+        for (a, b) in [
+            (&mut self.dgamma, &other.dgamma),
+            (&mut self.dbeta, &other.dbeta),
+            (&mut self.dpos, &other.dpos),
+        ] {
+            a.iter_mut().zip(b).for_each(|(a, b)| *a += b);
+        }
+    }
+}
+
+impl MediaAttentionNode {
+    /// `(d[p, γ, β, W], dlatents, dq)` for the output's gradient `grad` `(b, m, inner)`.
+    fn grads(
+        &self,
+        packed: &Tensor,
+        q: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Vec<f32>, Vec<f32>, Vec<f32>)> {
+        let dims = self.dims;
+        let Dims { b, n, m, d, dh, .. } = dims;
+        let (rows, hq, inner) = (dims.rows(), dims.hq(), dims.inner());
+        let pk = values(packed)?;
+        let (gamma, w) = (&pk[d..2 * d], &pk[3 * d..]);
+        let g = grad.detach().contiguous()?;
+        let qd = q.detach().contiguous()?;
+        let (gs, ga, gb) = f32_data(&g).ok_or_else(|| msg("gradient"))?;
+        let (qs, qa, qb) = f32_data(&qd).ok_or_else(|| msg("queries"))?;
+        let (gd, qv) = (slice(&gs, ga, gb), slice(&qs, qa, qb));
+        if gd.len() != b * m * inner || w.len() != 2 * inner * d {
+            candle_core::bail!("media attention backward: gradient {:?}", g.dims())
+        }
+        let fwd = &self.forward;
+        let mut dw = vec![0f32; 2 * inner * d];
+        // dZ_h = G_h W_v,h and dW_v,h = G_h^T Z_h over all frames.
+        let mut dz = vec![0f32; b * hq * d];
+        for h in 0..dims.heads {
+            let gh = head_columns(gd, &dims, h);
+            let wv = &w[(inner + h * dh) * d..(inner + (h + 1) * dh) * d];
+            let dzh = product(Operand::plain(&gh), Operand::plain(wv), b * m, d, dh);
+            set_head_rows(&mut dz, &dims, h, &dzh);
+            let zh = head_rows(&fwd.z, &dims, h);
+            let dwv = product(Operand::t(&gh), Operand::plain(&zh), dh, d, b * m);
+            dw[(inner + h * dh) * d..(inner + (h + 1) * dh) * d].copy_from_slice(&dwv);
+        }
+        // Per frame: dP, dS, dQ', dY and LayerNorm's sums; the latents' rows of dY.
+        let mut dq_abs = vec![0f32; b * hq * d];
+        let mut dlat = vec![0f32; b * m * d];
+        let inv_d = 1.0 / d as f32;
+        let sums: Vec<NormSums> = dq_abs
+            .par_chunks_mut(hq * d)
+            .zip(dlat.par_chunks_mut(m * d))
+            .enumerate()
+            .map(|(bi, (dqb, dlb))| {
+                let yb = &self.y[bi * rows * d..(bi + 1) * rows * d];
+                let pb = &fwd.p[bi * hq * rows..(bi + 1) * hq * rows];
+                let dzb = &dz[bi * hq * d..(bi + 1) * hq * d];
+                let qab = &fwd.q_abs[bi * hq * d..(bi + 1) * hq * d];
+                let mut ds = product_on(Operand::plain(dzb), Operand::t(yb), (hq, rows, d), 1);
+                for (dsr, pr) in ds.chunks_exact_mut(rows).zip(pb.chunks_exact(rows)) {
+                    let dot: f32 = dsr.iter().zip(pr).map(|(a, b)| a * b).sum();
+                    dsr.iter_mut()
+                        .zip(pr)
+                        .for_each(|(v, &p)| *v = p * (*v - dot));
+                }
+                let dqa = product_on(Operand::plain(&ds), Operand::plain(yb), (hq, d, rows), 1);
+                dqb.copy_from_slice(&dqa);
+                // dY = [P; dS]^T [dZ; Q'] in one product over 2 heads m.
+                let mut lhs = Vec::with_capacity(2 * hq * rows);
+                lhs.extend_from_slice(pb);
+                lhs.extend_from_slice(&ds);
+                let mut rhs = Vec::with_capacity(2 * hq * d);
+                rhs.extend_from_slice(dzb);
+                rhs.extend_from_slice(qab);
+                let dy = product_on(Operand::t(&lhs), Operand::plain(&rhs), (rows, d, 2 * hq), 1);
+                dlb.copy_from_slice(&dy[n * d..]);
+                let mut s = NormSums::zeros(d);
+                for r in 0..n {
+                    let dyr = &dy[r * d..(r + 1) * d];
+                    let xr = &self.xhat[(bi * rows + r) * d..(bi * rows + r + 1) * d];
+                    let rs = self.rstd[bi * n + r];
+                    let (mut a, mut c) = (0f32, 0f32);
+                    for i in 0..d {
+                        let gdy = gamma[i] * dyr[i];
+                        a += gdy;
+                        c += gdy * xr[i];
+                        s.dgamma[i] += dyr[i] * xr[i];
+                        s.dbeta[i] += dyr[i];
+                    }
+                    let (a, c) = (a * inv_d, c * inv_d);
+                    for i in 0..d {
+                        s.dpos[i] += rs * (gamma[i] * dyr[i] - a - c * xr[i]);
+                    }
+                }
+                s
+            })
+            .collect();
+        let mut total = NormSums::zeros(d);
+        sums.iter().for_each(|s| total.add(s));
+        // dq_h = scale dQ'_h W_k,h^T and dW_k,h = scale q_h^T dQ'_h over all frames.
+        let mut dq = vec![0f32; b * m * inner];
+        for h in 0..dims.heads {
+            let wk = &w[h * dh * d..(h + 1) * dh * d];
+            let dqh_abs = head_rows(&dq_abs, &dims, h);
+            let mut dqh = product(Operand::plain(&dqh_abs), Operand::t(wk), b * m, dh, d);
+            dqh.iter_mut().for_each(|v| *v *= self.scale);
+            set_head_columns(&mut dq, &dims, h, &dqh);
+            let qh = head_columns(qv, &dims, h);
+            let mut dwk = product(Operand::t(&qh), Operand::plain(&dqh_abs), dh, d, b * m);
+            dwk.iter_mut().for_each(|v| *v *= self.scale);
+            dw[h * dh * d..(h + 1) * dh * d].copy_from_slice(&dwk);
+        }
+        let mut dpacked = total.dpos;
+        dpacked.extend_from_slice(&total.dgamma);
+        dpacked.extend_from_slice(&total.dbeta);
+        dpacked.extend_from_slice(&dw);
+        Ok((dpacked, dlat, dq))
+    }
+}
+
+impl CustomOp3 for MediaAttentionNode {
+    fn name(&self) -> &'static str {
+        "gr1-media-attention"
+    }
+
+    fn cpu_fwd(
+        &self,
+        _: &CpuStorage,
+        _: &Layout,
+        _: &CpuStorage,
+        _: &Layout,
+        _: &CpuStorage,
+        _: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        self.out.take("media attention")
+    }
+
+    fn bwd(
+        &self,
+        packed: &Tensor,
+        latents: &Tensor,
+        q: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let (dpacked, dlat, dq) = self.grads(packed, q, grad)?;
+        let dev = grad.device();
+        Ok((
+            packed
+                .track_op()
+                .then(|| Tensor::from_vec(dpacked, packed.dims(), dev))
+                .transpose()?,
+            latents
+                .track_op()
+                .then(|| Tensor::from_vec(dlat, latents.dims(), dev))
+                .transpose()?,
+            q.track_op()
+                .then(|| Tensor::from_vec(dq, q.dims(), dev))
+                .transpose()?,
+        ))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use candle_core::{Device, Tensor, Var};
+
+    use super::*;
+    use crate::kernels::{set_kernel_set, KernelSet};
+    use crate::test_util::{assert_grads_agree, ramp as data};
+
+    /// Frozen features, trainable `pos`, LayerNorm, `to_kv` `(o, d)` and latents with values
+    /// spread out, for `(b, n, m, d, o)`.
+    struct MediaCase {
+        features: Tensor,
+        pos: Var,
+        gamma: Var,
+        beta: Var,
+        w: Var,
+        lat: Var,
+        norm: LayerNorm,
+        to_kv: Linear,
+    }
+
+    impl MediaCase {
+        fn new((b, n, m, d, o): (usize, usize, usize, usize, usize)) -> Result<Self> {
+            let dev = Device::Cpu;
+            let gamma = data(d, 3, 0.4).iter().map(|v| v + 1.0).collect();
+            let gamma = Var::from_vec(gamma, d, &dev)?;
+            let beta = Var::from_vec(data(d, 4, 0.3), d, &dev)?;
+            let w = Var::from_vec(data(o * d, 5, 0.3), (o, d), &dev)?;
+            Ok(Self {
+                features: Tensor::from_vec(data(b * n * d, 1, 2.0), (b, n, d), &dev)?,
+                pos: Var::from_vec(data(d, 2, 0.5), (1, 1, d), &dev)?,
+                norm: LayerNorm::from_tensors(
+                    gamma.as_tensor().clone(),
+                    beta.as_tensor().clone(),
+                    1e-5,
+                ),
+                to_kv: Linear::from_tensors(w.as_tensor().clone(), None),
+                lat: Var::from_vec(data(b * m * d, 6, 1.0), (b, m, d), &dev)?,
+                gamma,
+                beta,
+                w,
+            })
+        }
+    }
+
+    /// The node's output and its gradients of `pos`, the LayerNorm, `W`, the latents and the
+    /// queries agree with the layers' (the media key/value node, then attention) to float
+    /// rounding, on sizes that are not multiples of the vector width; inference, where no
+    /// gradient is recorded, gets None and runs the layers.
+    #[test]
+    fn node_matches_the_layers() -> Result<()> {
+        set_kernel_set(KernelSet::Fast);
+        let dev = Device::Cpu;
+        let (b, n, m, d, heads, dh) = (3usize, 23usize, 5usize, 37usize, 3usize, 7usize);
+        let (inner, scale) = (heads * dh, (dh as f64).powf(-0.5));
+        let MediaCase {
+            features,
+            pos,
+            gamma,
+            beta,
+            w,
+            lat,
+            norm,
+            to_kv,
+        } = MediaCase::new((b, n, m, d, 2 * inner))?;
+        let q = Var::from_vec(data(b * m * inner, 8, 1.5), (b, m, inner), &dev)?;
+        // A weighting of the output, so that every element's gradient differs.
+        let r = Tensor::from_vec(data(b * m * inner, 7, 1.0), (b, m, inner), &dev)?;
+
+        let (pos_t, lat_t, q_t) = (pos.as_tensor(), lat.as_tensor(), q.as_tensor());
+        assert!(node_fits(
+            &features, pos_t, &norm, lat_t, q_t, &to_kv, heads
+        ));
+        let fused = media_latent_attention(
+            &features,
+            Some(pos_t),
+            &norm,
+            lat_t,
+            q_t,
+            &to_kv,
+            heads,
+            scale,
+        )?;
+        let layers = layers(
+            &features,
+            Some(pos_t),
+            &norm,
+            lat_t,
+            q_t,
+            &to_kv,
+            heads,
+            scale,
+        )?;
+        assert_eq!(fused.dims(), layers.dims());
+        let out_diff = crate::test_util::max_abs_diff(&fused, &layers);
+        assert!(out_diff <= 2e-6, "output: {out_diff}");
+
+        let gf = fused.mul(&r)?.sum_all()?.backward()?;
+        let gl = layers.mul(&r)?.sum_all()?.backward()?;
+        assert_grads_agree(
+            &gf,
+            &gl,
+            &[
+                ("pos", &pos),
+                ("gamma", &gamma),
+                ("beta", &beta),
+                ("W", &w),
+                ("latents", &lat),
+                ("q", &q),
+            ],
+            2e-5,
+        );
+        Ok(())
+    }
+
+    /// Without a gradient to record, or with features that track one, the layers run.
+    #[test]
+    fn the_layers_run_where_the_node_does_not_fit() -> Result<()> {
+        set_kernel_set(KernelSet::Fast);
+        let (b, n, m, d, heads, dh) = (2usize, 4usize, 3usize, 8usize, 2usize, 3usize);
+        let inner = heads * dh;
+        let case = MediaCase::new((b, n, m, d, 2 * inner))?;
+        let q = Tensor::from_vec(data(b * m * inner, 8, 1.5), (b, m, inner), &Device::Cpu)?;
+        let frozen = |t: &Var| t.as_tensor().detach();
+        let (pos, lat) = (frozen(&case.pos), frozen(&case.lat));
+        let norm = LayerNorm::from_tensors(frozen(&case.gamma), frozen(&case.beta), 1e-5);
+        let to_kv = Linear::from_tensors(frozen(&case.w), None);
+        assert!(
+            !node_fits(&case.features, &pos, &norm, &lat, &q, &to_kv, heads),
+            "inference"
+        );
+        let out = media_latent_attention(
+            &case.features,
+            Some(&pos),
+            &norm,
+            &lat,
+            &q,
+            &to_kv,
+            heads,
+            0.5,
+        )?;
+        let expected = layers(
+            &case.features,
+            Some(&pos),
+            &norm,
+            &lat,
+            &q,
+            &to_kv,
+            heads,
+            0.5,
+        )?;
+        assert_eq!(out.dims(), &[b, m, inner]);
+        assert_eq!(crate::test_util::max_abs_diff(&out, &expected), 0.0);
+        let tracked = Var::from_tensor(&case.features)?;
+        assert!(
+            !node_fits(
+                tracked.as_tensor(),
+                case.pos.as_tensor(),
+                &case.norm,
+                case.lat.as_tensor(),
+                &q,
+                &case.to_kv,
+                heads
+            ),
+            "trainable features"
+        );
+        Ok(())
+    }
+}
