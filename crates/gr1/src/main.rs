@@ -27,6 +27,20 @@ fn keep_freed_memory() {
     }
 }
 
+/// candle's pool for its element-wise ops (one worker per core but one, beside rayon's pool)
+/// spins for 25,000 rounds after each op before it parks. In training those ops are mostly
+/// the gradient additions at the autograd nodes' boundaries, and the spinning worker took a
+/// core from rayon's workers: 3.3% of a training step's CPU samples, against 1.0% when it parks
+/// after 64 rounds (perf, the cache step at batch 4). `CANDLE_BARRIER_POOL_SPIN_LIMIT` set by
+/// the user wins.
+fn park_candle_workers_soon() {
+    if std::env::var_os("CANDLE_BARRIER_POOL_SPIN_LIMIT").is_none() {
+        // SAFETY (of the environment): no other thread exists yet; candle reads the variable
+        // when its pool starts.
+        std::env::set_var("CANDLE_BARRIER_POOL_SPIN_LIMIT", "64");
+    }
+}
+
 /// GR-1 (Wu et al., ICLR 2024) in Rust: convert official weights, run, benchmark, export.
 #[derive(Debug, Parser)]
 #[command(name = "gr1", version, about)]
@@ -70,6 +84,7 @@ enum Command {
 
 fn main() -> ExitCode {
     keep_freed_memory();
+    park_candle_workers_soon();
     // Intel OpenMP threads spin for 200 ms after each MKL call by default, stealing the cores
     // from gr1's own (rayon) kernels that run in between; make them sleep at once instead.
     #[cfg(feature = "mkl")]
