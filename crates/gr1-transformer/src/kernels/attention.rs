@@ -134,6 +134,11 @@ struct Parsed<'a> {
     bias: Option<(&'a [f32], bool)>,
     /// Where `keep` ends in each tile of query rows (packed-head path only).
     tiles: Option<CausalTiles>,
+    /// Whether the tiles computed short of the last key are counted (in the test that
+    /// switched it on for its calls, so that tests beside it on the pool's threads do not
+    /// count).
+    #[cfg(test)]
+    count_narrow: bool,
 }
 
 /// Per-thread buffers of the packed-head path: packed operands and `(nq, nk)` score rows.
@@ -214,8 +219,8 @@ impl Parsed<'_> {
                 w = nkp;
             }
             #[cfg(test)]
-            if w < nkp {
-                tests::NARROW_TILES.with(|c| c.set(c.get() + 1));
+            if w < nkp && self.count_narrow {
+                tests::NARROW_TILES.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
             }
             widths.push(w);
         }
@@ -439,6 +444,8 @@ fn with_inputs<R>(
         keep: keep_data,
         bias: bias_data,
         tiles: None,
+        #[cfg(test)]
+        count_narrow: tests::COUNT_NARROW.with(|c| c.get()),
     };
     if parsed.packed_heads() && !no_tiles() {
         parsed.tiles = keep_data.and_then(|keep| CausalTiles::new(keep, bias_data, (b, nq, nk)));
@@ -931,6 +938,7 @@ fn as_f32_checked(s: &Storage) -> Option<&[f32]> {
 #[cfg(test)]
 mod tests {
     use std::cell::Cell;
+    use std::sync::atomic::{AtomicUsize, Ordering};
 
     use candle_core::{Device, Tensor};
 
@@ -939,9 +947,12 @@ mod tests {
         pub(super) static GEMM_HEADS: Cell<bool> = const { Cell::new(false) };
         /// Set: the packed-head path computes every row to the last key (no causal tiles).
         pub(super) static NO_TILES: Cell<bool> = const { Cell::new(false) };
-        /// Tiles of query rows computed short of the last key, on this thread.
-        pub(super) static NARROW_TILES: Cell<usize> = const { Cell::new(0) };
+        /// Set: this thread's attention calls count their narrow tiles in [`NARROW_TILES`].
+        pub(super) static COUNT_NARROW: Cell<bool> = const { Cell::new(false) };
     }
+
+    /// Tiles of query rows computed short of the last key by the calls that count them.
+    pub(super) static NARROW_TILES: AtomicUsize = AtomicUsize::new(0);
 
     fn values(t: &Tensor) -> Vec<f32> {
         t.flatten_all().unwrap().to_vec1().unwrap()
@@ -1094,17 +1105,16 @@ mod tests {
             let scale = 1.0 / (d as f64).sqrt();
             let run = |full: bool| {
                 NO_TILES.with(|c| c.set(full));
-                NARROW_TILES.with(|c| c.set(0));
+                COUNT_NARROW.with(|c| c.set(true));
+                NARROW_TILES.store(0, Ordering::Relaxed);
                 let masks = (Some(&keep), Some(&bias));
                 let out = super::attention_with_dropout(&q, &k, &v, heads, scale, masks, drop);
                 let no_drop = super::attention(&q, &k, &v, heads, scale, Some(&keep), Some(&bias));
                 let grads = super::attention_backward((&q, &k, &v), &g, heads, scale, masks, drop);
                 NO_TILES.with(|c| c.set(false));
+                COUNT_NARROW.with(|c| c.set(false));
                 let [dq, dk, dv] = grads.unwrap().unwrap();
-                let narrow = rayon::broadcast(|_| NARROW_TILES.with(|c| c.replace(0)))
-                    .iter()
-                    .sum::<usize>()
-                    + NARROW_TILES.with(|c| c.replace(0));
+                let narrow = NARROW_TILES.swap(0, Ordering::Relaxed);
                 let t = [out.unwrap().unwrap(), no_drop.unwrap().unwrap(), dq, dk, dv];
                 (t.map(|t| values(&t)), narrow)
             };
