@@ -39,6 +39,8 @@ use crate::kernels::gemm::{f32_data, product, product_on, slice, Operand};
 use crate::kernels::{filled, math, Pending};
 use crate::{LayerNorm, Linear};
 
+mod frames;
+
 /// `attention(q, to_kv([norm_media(features + pos); latents]))` before `to_out`,
 /// `(b, m, inner)`: `features` `(b, n, d)`, `pos` one `d` vector added to every media row (or
 /// None when `features` already holds it), `latents` `(b, m, d)` already normalised, `q`
@@ -70,13 +72,14 @@ pub fn media_latent_attention(
             scale as f32,
         );
     }
-    layers(features, pos, norm_media, latents, q, to_kv, heads, scale)
+    media_latent_attention_layers(features, pos, norm_media, latents, q, to_kv, heads, scale)
 }
 
-/// The layers: the media rows normalised, concatenated with the latents, projected to keys
-/// and values, then attention.
+/// [`media_latent_attention`] from its layers, what inference runs: the media rows
+/// normalised, concatenated with the latents, projected to keys and values, then attention
+/// (public for comparisons, such as `gr1 bench kernels`).
 #[allow(clippy::too_many_arguments)]
-fn layers(
+pub fn media_latent_attention_layers(
     features: &Tensor,
     pos: Option<&Tensor>,
     norm_media: &LayerNorm,
@@ -143,7 +146,7 @@ fn node_applies(
 }
 
 /// The key rows `y = [LN(f + p); l]` per batch element, `(b, n + m, d)`, with the normalised
-/// media rows `x̂` (zero rows where the latents sit) and their reciprocal deviations `(b, n)`:
+/// media rows `x̂` `(b, n, d)` and their reciprocal deviations `(b, n)`:
 /// `features` `fd` `(b, n, d)`, `latents` `ld` `(b, m, d)`.
 fn normalise_media(
     fd: &[f32],
@@ -154,23 +157,15 @@ fn normalise_media(
     (b, n, m, d): (usize, usize, usize, usize),
 ) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
     let rows = n + m;
-    let mut rstd = vec![0f32; b * n];
-    let mut xhat = vec![0f32; b * rows * d];
+    let mut rstd = crate::kernels::unwritten(b * n);
+    let mut xhat = crate::kernels::unwritten(b * n * d);
     let y = filled(b * rows * d, |y| {
         y.par_chunks_mut(rows * d)
-            .zip(xhat.par_chunks_mut(rows * d))
+            .zip(xhat.par_chunks_mut((n * d).max(1)))
             .zip(rstd.par_chunks_mut(n.max(1)))
             .enumerate()
-            .for_each(|(bi, ((yb, xb), rb))| {
+            .for_each(|(bi, ((yb, xm), rb))| {
                 let (ym, yl) = yb.split_at_mut(n * d);
-                let xm = &mut xb[..n * d];
-                // SAFETY: f32 and MaybeUninit<f32> share a layout; the kernel writes all.
-                let (xm, rb) = unsafe {
-                    (
-                        &mut *(xm as *mut [f32] as *mut [std::mem::MaybeUninit<f32>]),
-                        &mut *(rb as *mut [f32] as *mut [std::mem::MaybeUninit<f32>]),
-                    )
-                };
                 math::layer_norm_rows_shifted(
                     &fd[bi * n * d..(bi + 1) * n * d],
                     pos_v,
@@ -185,7 +180,14 @@ fn normalise_media(
                 }
             });
     });
-    (y, xhat, rstd)
+    // SAFETY: the kernel wrote every media row's x̂ and rstd.
+    unsafe {
+        (
+            y,
+            crate::kernels::assume_written(xhat),
+            crate::kernels::assume_written(rstd),
+        )
+    }
 }
 
 /// The contiguous f32 values of a small tensor.
@@ -244,28 +246,27 @@ fn set_head_columns(x: &mut [f32], dims: &Dims, h: usize, head: &[f32]) {
         .for_each(|(row, v)| row[h * dh..(h + 1) * dh].copy_from_slice(v));
 }
 
-/// Per head, `(b m x d)` rows of a per-frame `(b, heads, m, d)` layout, and back.
+/// Per head, the `(b m x d)` rows of a `(b, m, heads, d)` layout (row `j = i heads + h` of a
+/// frame is head `h` of latent `i`), and back.
 fn head_rows(x: &[f32], dims: &Dims, h: usize) -> Vec<f32> {
-    let (m, d) = (dims.m, dims.d);
-    (0..dims.b)
-        .flat_map(|bi| {
-            let at = (bi * dims.heads + h) * m * d;
-            &x[at..at + m * d]
-        })
+    x.chunks_exact(dims.d)
+        .skip(h)
+        .step_by(dims.heads)
+        .flatten()
         .copied()
         .collect()
 }
 
 fn set_head_rows(x: &mut [f32], dims: &Dims, h: usize, rows: &[f32]) {
-    let md = dims.m * dims.d;
-    for bi in 0..dims.b {
-        let at = (bi * dims.heads + h) * md;
-        x[at..at + md].copy_from_slice(&rows[bi * md..(bi + 1) * md]);
-    }
+    x.chunks_exact_mut(dims.d)
+        .skip(h)
+        .step_by(dims.heads)
+        .zip(rows.chunks_exact(dims.d))
+        .for_each(|(o, r)| o.copy_from_slice(r));
 }
 
 /// Row-wise softmax of a `(rows x cols)` matrix in place.
-fn softmax_rows(s: &mut [f32], cols: usize) {
+pub(crate) fn softmax_rows(s: &mut [f32], cols: usize) {
     for row in s.chunks_exact_mut(cols) {
         let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
         let mut sum = 0f32;
@@ -319,8 +320,14 @@ fn apply_node(
         norm.eps() as f32,
         (b, n, m, d),
     );
-    let forward = Forward::new(&dims, &y, qv, &w, scale);
-    let out = forward.output(&dims, &w);
+    let fast = frames::applies(d);
+    let (forward, out) = if fast {
+        frames::forward(&dims, &y, qv, &w, scale)
+    } else {
+        let forward = Forward::new(&dims, &y, qv, &w, scale);
+        let out = forward.output(&dims, &w);
+        (forward, out)
+    };
     let packed = Tensor::cat(
         &[
             pos.flatten_all()?,
@@ -333,6 +340,7 @@ fn apply_node(
     let node = MediaAttentionNode {
         dims,
         scale,
+        fast,
         y,
         xhat,
         rstd,
@@ -342,14 +350,14 @@ fn apply_node(
     packed.apply_op3_arc(&latents_in, &q_in, Arc::new(Box::new(node)))
 }
 
-/// What the forward pass keeps: `Q'`, `P` and `Z`, each per frame and head.
-struct Forward {
-    /// `(b, heads, m, d)`.
-    q_abs: Vec<f32>,
-    /// `(b, heads, m, n + m)`.
-    p: Vec<f32>,
-    /// `(b, heads, m, d)`.
-    z: Vec<f32>,
+/// What the forward pass keeps: `Q'`, `P` and `Z`, per frame, latent and head.
+pub(crate) struct Forward {
+    /// `(b, m, heads, d)`.
+    pub(crate) q_abs: Vec<f32>,
+    /// `(b, m, heads, n + m)`.
+    pub(crate) p: Vec<f32>,
+    /// `(b, m, heads, d)`.
+    pub(crate) z: Vec<f32>,
 }
 
 impl Forward {
@@ -404,11 +412,13 @@ struct MediaAttentionNode {
     scale: f32,
     /// `(b, n + m, d)`: the key rows.
     y: Vec<f32>,
-    /// `(b, n + m, d)`: the normalised media rows, zero rows for the latents.
+    /// `(b, n, d)`: the normalised media rows.
     xhat: Vec<f32>,
     /// `(b, n)`.
     rstd: Vec<f32>,
     forward: Forward,
+    /// Whether the products run per frame as head products ([`frames`]).
+    fast: bool,
     out: Pending,
 }
 
@@ -426,6 +436,42 @@ impl NormSums {
             dgamma: vec![0f32; d],
             dbeta: vec![0f32; d],
             dpos: vec![0f32; d],
+        }
+    }
+
+    /// Adds media row `r`: its gradient `dy_r`, `x̂_r` and `rstd_r`. The row's two means are
+    /// summed in 16 lanes, then across them (so that the loop vectorises).
+    fn add_row(&mut self, dyr: &[f32], xr: &[f32], gamma: &[f32], rstd: f32) {
+        const L: usize = 16;
+        let (mut a, mut c) = ([0f32; L], [0f32; L]);
+        let lanes = gamma
+            .chunks_exact(L)
+            .zip(dyr.chunks_exact(L))
+            .zip(xr.chunks_exact(L));
+        for ((g, y), x) in lanes {
+            for l in 0..L {
+                let gdy = g[l] * y[l];
+                a[l] += gdy;
+                c[l] += gdy * x[l];
+            }
+        }
+        let (mut a, mut c): (f32, f32) = (a.iter().sum(), c.iter().sum());
+        let tail = dyr.len() / L * L;
+        for ((g, y), x) in gamma[tail..].iter().zip(&dyr[tail..]).zip(&xr[tail..]) {
+            a += g * y;
+            c += g * y * x;
+        }
+        let inv_d = 1.0 / dyr.len() as f32;
+        let (a, c) = (a * inv_d, c * inv_d);
+        let sums = self
+            .dgamma
+            .iter_mut()
+            .zip(self.dbeta.iter_mut())
+            .zip(self.dpos.iter_mut());
+        for ((((dg, db), dp), (&y, &x)), &g) in sums.zip(dyr.iter().zip(xr)).zip(gamma) {
+            *dg += y * x;
+            *db += y;
+            *dp += rstd * (g * y - a - c * x);
         }
     }
 
@@ -449,8 +495,8 @@ impl MediaAttentionNode {
         grad: &Tensor,
     ) -> Result<(Vec<f32>, Vec<f32>, Vec<f32>)> {
         let dims = self.dims;
-        let Dims { b, n, m, d, dh, .. } = dims;
-        let (rows, hq, inner) = (dims.rows(), dims.hq(), dims.inner());
+        let Dims { b, m, d, .. } = dims;
+        let inner = dims.inner();
         let pk = values(packed)?;
         let (gamma, w) = (&pk[d..2 * d], &pk[3 * d..]);
         let g = grad.detach().contiguous()?;
@@ -461,6 +507,26 @@ impl MediaAttentionNode {
         if gd.len() != b * m * inner || w.len() != 2 * inner * d {
             candle_core::bail!("media attention backward: gradient {:?}", g.dims())
         }
+        let grads = if self.fast {
+            let kept = (&self.y[..], &self.xhat[..], &self.rstd[..]);
+            frames::backward(&dims, kept, &self.forward, (gd, qv), (w, gamma), self.scale)
+        } else {
+            self.gemm_backward((gd, qv), w, gamma)
+        };
+        let frames::Grads { dw, dlat, dq, sums } = grads;
+        let mut dpacked = sums.dpos;
+        dpacked.extend_from_slice(&sums.dgamma);
+        dpacked.extend_from_slice(&sums.dbeta);
+        dpacked.extend_from_slice(&dw);
+        Ok((dpacked, dlat, dq))
+    }
+
+    /// The backward pass with the `gemm` crate's products over all frames per head, and per
+    /// frame.
+    fn gemm_backward(&self, (gd, qv): (&[f32], &[f32]), w: &[f32], gamma: &[f32]) -> frames::Grads {
+        let dims = self.dims;
+        let Dims { b, n, m, d, dh, .. } = dims;
+        let (rows, hq, inner) = (dims.rows(), dims.hq(), dims.inner());
         let fwd = &self.forward;
         let mut dw = vec![0f32; 2 * inner * d];
         // dZ_h = G_h W_v,h and dW_v,h = G_h^T Z_h over all frames.
@@ -477,7 +543,6 @@ impl MediaAttentionNode {
         // Per frame: dP, dS, dQ', dY and LayerNorm's sums; the latents' rows of dY.
         let mut dq_abs = vec![0f32; b * hq * d];
         let mut dlat = vec![0f32; b * m * d];
-        let inv_d = 1.0 / d as f32;
         let sums: Vec<NormSums> = dq_abs
             .par_chunks_mut(hq * d)
             .zip(dlat.par_chunks_mut(m * d))
@@ -507,21 +572,9 @@ impl MediaAttentionNode {
                 dlb.copy_from_slice(&dy[n * d..]);
                 let mut s = NormSums::zeros(d);
                 for r in 0..n {
-                    let dyr = &dy[r * d..(r + 1) * d];
-                    let xr = &self.xhat[(bi * rows + r) * d..(bi * rows + r + 1) * d];
+                    let xr = &self.xhat[(bi * n + r) * d..(bi * n + r + 1) * d];
                     let rs = self.rstd[bi * n + r];
-                    let (mut a, mut c) = (0f32, 0f32);
-                    for i in 0..d {
-                        let gdy = gamma[i] * dyr[i];
-                        a += gdy;
-                        c += gdy * xr[i];
-                        s.dgamma[i] += dyr[i] * xr[i];
-                        s.dbeta[i] += dyr[i];
-                    }
-                    let (a, c) = (a * inv_d, c * inv_d);
-                    for i in 0..d {
-                        s.dpos[i] += rs * (gamma[i] * dyr[i] - a - c * xr[i]);
-                    }
+                    s.add_row(&dy[r * d..(r + 1) * d], xr, gamma, rs);
                 }
                 s
             })
@@ -541,11 +594,12 @@ impl MediaAttentionNode {
             dwk.iter_mut().for_each(|v| *v *= self.scale);
             dw[h * dh * d..(h + 1) * dh * d].copy_from_slice(&dwk);
         }
-        let mut dpacked = total.dpos;
-        dpacked.extend_from_slice(&total.dgamma);
-        dpacked.extend_from_slice(&total.dbeta);
-        dpacked.extend_from_slice(&dw);
-        Ok((dpacked, dlat, dq))
+        frames::Grads {
+            dw,
+            dlat,
+            dq,
+            sums: total,
+        }
     }
 }
 
@@ -638,14 +692,32 @@ mod tests {
     }
 
     /// The node's output and its gradients of `pos`, the LayerNorm, `W`, the latents and the
-    /// queries agree with the layers' (the media key/value node, then attention) to float
-    /// rounding, on sizes that are not multiples of the vector width; inference, where no
-    /// gradient is recorded, gets None and runs the layers.
+    /// queries agree with the layers' (LayerNorm, concatenation, key/value projection,
+    /// attention) to float rounding: with the `gemm` crate's products (a width that is not a
+    /// multiple of 16) and, on AVX-512 CPUs, with the per-frame head products (widths of whole
+    /// vectors, heads of 7 and of 16 channels).
     #[test]
     fn node_matches_the_layers() -> Result<()> {
+        assert!(!frames::applies(37));
+        assert_eq!(
+            frames::applies(48),
+            crate::kernels::head_products::available()
+        );
+        for sizes in [
+            (3, 23, 5, 37, 3, 7),
+            (3, 23, 5, 48, 3, 7),
+            (2, 30, 9, 64, 4, 16),
+        ] {
+            node_matches_the_layers_at(sizes)?;
+        }
+        Ok(())
+    }
+
+    fn node_matches_the_layers_at(
+        (b, n, m, d, heads, dh): (usize, usize, usize, usize, usize, usize),
+    ) -> Result<()> {
         set_kernel_set(KernelSet::Fast);
         let dev = Device::Cpu;
-        let (b, n, m, d, heads, dh) = (3usize, 23usize, 5usize, 37usize, 3usize, 7usize);
         let (inner, scale) = (heads * dh, (dh as f64).powf(-0.5));
         let MediaCase {
             features,
@@ -675,7 +747,7 @@ mod tests {
             heads,
             scale,
         )?;
-        let layers = layers(
+        let layers = media_latent_attention_layers(
             &features,
             Some(pos_t),
             &norm,
@@ -687,7 +759,11 @@ mod tests {
         )?;
         assert_eq!(fused.dims(), layers.dims());
         let out_diff = crate::test_util::max_abs_diff(&fused, &layers);
-        assert!(out_diff <= 2e-6, "output: {out_diff}");
+        let out_scale = layers.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()?;
+        assert!(
+            out_diff <= 1e-6 * out_scale.max(1.0),
+            "output at d = {d}: {out_diff} of {out_scale}"
+        );
 
         let gf = fused.mul(&r)?.sum_all()?.backward()?;
         let gl = layers.mul(&r)?.sum_all()?.backward()?;
@@ -733,7 +809,7 @@ mod tests {
             heads,
             0.5,
         )?;
-        let expected = layers(
+        let expected = media_latent_attention_layers(
             &case.features,
             Some(&pos),
             &norm,

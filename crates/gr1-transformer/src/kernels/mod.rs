@@ -498,7 +498,7 @@ pub mod attention;
 pub mod bf16;
 mod causal_tiles;
 pub mod gemm;
-mod head_products;
+pub(crate) mod head_products;
 
 #[cfg(test)]
 mod tests {
