@@ -30,9 +30,9 @@ fn keep_freed_memory() {
 /// candle's pool for its element-wise ops (one worker per core but one, beside rayon's pool)
 /// spins for 25,000 rounds after each op before it parks. In training those ops are mostly
 /// the gradient additions at the autograd nodes' boundaries, and the spinning worker took a
-/// core from rayon's workers: 3.3% of a training step's CPU samples, against 1.0% when it parks
-/// after 64 rounds (perf, the cache step at batch 4). `CANDLE_BARRIER_POOL_SPIN_LIMIT` set by
-/// the user wins.
+/// core from rayon's workers: 3.3% of a training step's CPU samples, against 1.7% (its share
+/// of the additions themselves) when it parks after 64 rounds (perf, the cache step at batch
+/// 4). `CANDLE_BARRIER_POOL_SPIN_LIMIT` set by the user wins.
 fn park_candle_workers_soon() {
     if std::env::var_os("CANDLE_BARRIER_POOL_SPIN_LIMIT").is_none() {
         // SAFETY (of the environment): no other thread exists yet; candle reads the variable
