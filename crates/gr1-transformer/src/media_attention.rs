@@ -77,7 +77,7 @@ pub fn media_latent_attention(
 
 /// [`media_latent_attention`] from its layers, what inference runs: the media rows
 /// normalised, concatenated with the latents, projected to keys and values, then attention
-/// (public for comparisons, such as `gr1 bench kernels`).
+/// (public for comparisons: benchmarks, or a model that keeps the layers).
 #[allow(clippy::too_many_arguments)]
 pub fn media_latent_attention_layers(
     features: &Tensor,
