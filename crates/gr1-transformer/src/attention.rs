@@ -6,6 +6,7 @@ use std::sync::Arc;
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor, D};
 
 use crate::kernels::Pending;
+use crate::live_keys::LiveKeys;
 use crate::norm::softmax_last_dim;
 
 /// What is applied to the attention scores before the softmax.
@@ -84,6 +85,9 @@ pub(crate) struct RecomputedAttention {
     chunk_scores: usize,
     /// Whether the fused kernels may run (the composition over chunks otherwise; tests).
     fused: bool,
+    /// The keys no query sees, dropped ([`LiveKeys`]): then `keep` and `bias` are restricted
+    /// to the live keys, and so is the dropout mask.
+    live: Option<LiveKeys>,
 }
 
 /// `t` restricted to batch elements `[start, start + len)` when it has a batch dimension of
@@ -133,6 +137,7 @@ impl RecomputedAttention {
             out: Pending::none(),
             chunk_scores: CHUNK_SCORES,
             fused: true,
+            live: None,
         }
     }
 
@@ -167,16 +172,51 @@ impl RecomputedAttention {
         dropout: Option<f32>,
     ) -> Result<(Self, Tensor)> {
         let mut op = Self::new(heads, scale, mask);
-        let (q, k, v) = thirds(&qkv.detach())?;
-        op.prepare(&q, &k, &v, dropout.filter(|p| *p > 0.0))?;
+        op.prepare_self(qkv, dropout.filter(|p| *p > 0.0))?;
         let out = op.out.take_tensor("attention", qkv.device())?;
         Ok((op, out))
+    }
+
+    /// [`Self::prepare`] for a self-attention on the packed `qkv`, on its live keys only where
+    /// some keys are masked for every query ([`LiveKeys`]).
+    fn prepare_self(&mut self, qkv: &Tensor, dropout: Option<f32>) -> Result<()> {
+        let (q, k, v) = thirds(&qkv.detach())?;
+        let live = if self.drops_keys(&q) {
+            let masks = (self.keep.as_ref(), self.bias.as_ref());
+            LiveKeys::find(&q, &k, self.heads, self.scale, masks)?
+        } else {
+            None
+        };
+        match live {
+            Some(live) => {
+                let (k, v) = (live.select(&k)?, live.select(&v)?);
+                (self.keep, self.bias) = (live.keep.clone(), live.bias.clone());
+                self.live = Some(live);
+                self.prepare(&q, &k, &v, dropout)
+            }
+            None => self.prepare(&q, &k, &v, dropout),
+        }
+    }
+
+    /// Whether keys no query sees are dropped: with gr1's kernels on f32 CPU tensors (the
+    /// fused kernels' domain; not in the tests that compare against the full keys).
+    fn drops_keys(&self, q: &Tensor) -> bool {
+        #[cfg(test)]
+        if tests::KEEP_ALL_KEYS.with(|c| c.get()) {
+            return false;
+        }
+        self.fused && crate::kernels::fast_f32_cpu(&[q])
     }
 
     /// The gradient of the packed projection `qkv` for the output's gradient `grad`.
     pub(crate) fn packed_grads(&self, qkv: &Tensor, grad: &Tensor) -> Result<Tensor> {
         let (q, k, v) = thirds(&qkv.detach())?;
         let g = grad.detach();
+        if let Some(live) = &self.live {
+            // The dropped keys' probabilities are exactly 0, and so are their gradients.
+            let [dq, dk, dv] = self.grads(&q, &live.select(&k)?, &live.select(&v)?, &g)?;
+            return Tensor::cat(&[dq, live.scatter(&dk)?, live.scatter(&dv)?], 2);
+        }
         let fused = self.fused_backward(
             crate::kernels::attention::attention_backward_packed,
             (&q, &k, &v),
@@ -191,8 +231,7 @@ impl RecomputedAttention {
 
     /// The node over a packed `(b, n, 3 c)` self-attention projection.
     fn apply1(mut self, qkv: &Tensor, dropout: Option<f32>) -> Result<Tensor> {
-        let (q, k, v) = thirds(&qkv.detach())?;
-        self.prepare(&q, &k, &v, dropout)?;
+        self.prepare_self(qkv, dropout)?;
         qkv.apply_op1_arc(Arc::new(Box::new(self)))
     }
 
@@ -272,6 +311,7 @@ impl RecomputedAttention {
                 out: Pending::none(),
                 chunk_scores: self.chunk_scores,
                 fused: false,
+                live: None,
             };
             let gs = g.map(|g| split(g, s, len)).transpose()?;
             let out = f(
@@ -585,10 +625,15 @@ fn composed(
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use crate::kernels::{set_kernel_set, KernelSet};
     use candle_core::Device;
+
+    thread_local! {
+        /// Set: self-attention keeps every key (to compare against dropping the dead ones).
+        pub(crate) static KEEP_ALL_KEYS: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+    }
 
     fn rand(shape: &[usize], seed: usize) -> Tensor {
         let n: usize = shape.iter().product();

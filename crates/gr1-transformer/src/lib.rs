@@ -40,6 +40,7 @@ pub mod gpt2;
 pub mod kernels;
 pub mod layout;
 pub mod linear;
+mod live_keys;
 pub mod media_attention;
 pub mod norm;
 pub mod vit_block;
