@@ -98,6 +98,9 @@ pub fn media_latent_attention_layers(
     multi_head_attention_kv(q, &kv, heads, scale, ScoreMask::default(), None)
 }
 
+/// Whether the node applies: gr1's kernels on f32 CPU tensors, frozen features, something
+/// that tracks a gradient, one `pos` vector, `to_kv` `(2 inner, d)` without bias, `q`
+/// `(b, m, inner)` and whole heads.
 fn node_fits(
     features: &Tensor,
     pos: &Tensor,
@@ -107,42 +110,28 @@ fn node_fits(
     to_kv: &Linear,
     heads: usize,
 ) -> bool {
-    let (Ok((b, m, _)), Ok((o, _))) = (latents.dims3(), to_kv.weight().dims2()) else {
-        return false;
-    };
-    node_applies(features, pos, norm, latents, to_kv)
-        && crate::kernels::fast_f32_cpu(&[q])
-        && q.dims() == [b, m, o / 2]
-        && o % 2 == 0
-        && heads > 0
-        && (o / 2) % heads == 0
-}
-
-fn node_applies(
-    features: &Tensor,
-    pos: &Tensor,
-    norm: &LayerNorm,
-    latents: &Tensor,
-    to_kv: &Linear,
-) -> bool {
     let w = to_kv.weight();
-    let params = [pos, norm.weight(), norm.bias(), w, latents];
-    let (Ok((b, _, d)), Ok((lb, _, ld)), Ok((_, wd))) =
+    let (Ok((b, n, d)), Ok((lb, m, ld)), Ok((o, wd))) =
         (features.dims3(), latents.dims3(), w.dims2())
     else {
         return false;
     };
-    crate::kernels::fast_f32_cpu(&[features, pos, norm.weight(), norm.bias(), w, latents])
+    let params = [pos, norm.weight(), norm.bias(), w, latents];
+    crate::kernels::fast_f32_cpu(&[features, pos, norm.weight(), norm.bias(), w, latents, q])
         && !features.track_op()
         && params.iter().any(|t| t.track_op())
         && to_kv.bias().is_none()
         && lb == b
-        && features.dim(1).is_ok_and(|n| n > 0)
+        && n > 0
         && ld == d
         && wd == d
         && pos.elem_count() == d
         && norm.weight().dims() == [d]
         && norm.bias().dims() == [d]
+        && q.dims() == [b, m, o / 2]
+        && o % 2 == 0
+        && heads > 0
+        && (o / 2) % heads == 0
 }
 
 /// The key rows `y = [LN(f + p); l]` per batch element, `(b, n + m, d)`, with the normalised
@@ -266,7 +255,7 @@ fn set_head_rows(x: &mut [f32], dims: &Dims, h: usize, rows: &[f32]) {
 }
 
 /// Row-wise softmax of a `(rows x cols)` matrix in place.
-pub(crate) fn softmax_rows(s: &mut [f32], cols: usize) {
+fn softmax_rows(s: &mut [f32], cols: usize) {
     for row in s.chunks_exact_mut(cols) {
         let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
         let mut sum = 0f32;

@@ -18,6 +18,7 @@ use rayon::prelude::*;
 
 use super::causal_tiles::{self as ct, CausalTiles, TILE};
 use super::head_products::{self as hp, Rows, Scalars};
+use super::SyncPtr;
 
 /// A read-only f32 view of a 3-D tensor `(b, n, c)` whose last dimension is contiguous.
 struct View<'a> {
@@ -57,19 +58,6 @@ fn as_f32(s: &Storage) -> &[f32] {
     match s {
         Storage::Cpu(CpuStorage::F32(v)) => v,
         _ => unreachable!("checked by cpu_f32"),
-    }
-}
-
-#[derive(Clone, Copy)]
-struct SyncPtr(*mut f32);
-// SAFETY: each task writes a disjoint set of (row, head) blocks of the output.
-unsafe impl Send for SyncPtr {}
-unsafe impl Sync for SyncPtr {}
-
-impl SyncPtr {
-    /// The pointer (a method, so closures capture the whole `Sync` wrapper).
-    fn get(self) -> *mut f32 {
-        self.0
     }
 }
 

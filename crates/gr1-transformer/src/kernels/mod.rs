@@ -206,6 +206,26 @@ pub(crate) fn residual(x: &Tensor, f: &Tensor, mask: Option<&Tensor>) -> Result<
     }))
 }
 
+/// An output pointer that parallel tasks share, each writing a disjoint part of the buffer
+/// behind it (the tasks' own contract).
+#[derive(Clone, Copy)]
+pub(crate) struct SyncPtr(pub(crate) *mut f32);
+// SAFETY: each task writes a disjoint part of the buffer (the users' contract).
+unsafe impl Send for SyncPtr {}
+unsafe impl Sync for SyncPtr {}
+
+impl SyncPtr {
+    /// The pointer (a method, so closures capture the whole `Sync` wrapper).
+    pub(crate) fn get(self) -> *mut f32 {
+        self.0
+    }
+
+    /// The pointer `offset` values on; the caller stays within the buffer.
+    pub(crate) fn at(self, offset: usize) -> *mut f32 {
+        self.0.wrapping_add(offset)
+    }
+}
+
 /// Runs `fill(out)` on a fresh vector of `n` f32 that `fill` must write entirely, without
 /// zeroing it first (the zero fill costs as much as a cheap element-wise kernel itself).
 pub(crate) fn filled(n: usize, fill: impl FnOnce(&mut [MaybeUninit<f32>])) -> Vec<f32> {

@@ -10,6 +10,7 @@ use rayon::prelude::*;
 
 use super::{softmax_rows, Dims, Forward, NormSums};
 use crate::kernels::head_products::{self as hp, Rows, Scalars};
+use crate::kernels::SyncPtr;
 
 /// Whether this path applies: AVX-512 and rows of whole vectors.
 pub(super) fn applies(d: usize) -> bool {
@@ -38,37 +39,22 @@ unsafe fn product(
     unsafe { hp::product((rows, width, k), a, y, out, out_rs, alpha, block(width)) }
 }
 
-/// `x (rows x cols)` transposed into `(cols x stride)`, lanes past `rows` zero.
-fn transposed(x: &[f32], (rows, cols): (usize, usize), stride: usize) -> Vec<f32> {
-    let mut t = vec![0f32; cols * stride];
-    for (r, row) in x.chunks_exact(cols).take(rows).enumerate() {
-        for (c, &v) in row.iter().enumerate() {
-            t[c * stride + r] = v;
-        }
-    }
-    t
+/// `x (rows x cols)` transposed into `(cols x stride)`, `rows` rounded up to 16 (the padding
+/// zero), plus one zero vector past the end, so that 16-lane reads that start inside the last
+/// row stay in the buffer: `(transpose, stride)`.
+fn transposed(x: &[f32], (rows, cols): (usize, usize)) -> (Vec<f32>, usize) {
+    let mut t = Vec::new();
+    // SAFETY: x holds rows rows of cols values.
+    let stride = unsafe { hp::pack_transposed(x.as_ptr(), cols, (rows, cols), &mut t) };
+    t.resize(t.len() + 16, 0.0);
+    (t, stride)
 }
 
-/// `W_k^T` (`values` false) or `W_v^T` (true), `(d x inner)`, rows padded by one vector so
-/// that a head's 16-lane reads stay inside: `(transpose, row stride)`.
+/// `W_k^T` (`values` false) or `W_v^T` (true), `(d x inner)`: `(transpose, row stride)`.
 fn weight_transposed(w: &[f32], dims: &Dims, values: bool) -> (Vec<f32>, usize) {
     let (inner, d) = (dims.inner(), dims.d);
-    let stride = inner + 16;
     let half = &w[values as usize * inner * d..(values as usize + 1) * inner * d];
-    (transposed(half, (inner, d), stride), stride)
-}
-
-#[derive(Clone, Copy)]
-struct Ptr(*mut f32);
-// SAFETY: each task writes a disjoint block of the buffer behind the pointer.
-unsafe impl Send for Ptr {}
-unsafe impl Sync for Ptr {}
-
-impl Ptr {
-    fn at(self, offset: usize) -> *mut f32 {
-        // SAFETY: callers stay within the buffer.
-        unsafe { self.0.add(offset) }
-    }
+    transposed(half, (inner, d))
 }
 
 /// The forward pass: what the node keeps, and the output `(b, m, inner)`.
@@ -89,7 +75,7 @@ pub(super) fn forward(
     let mut p = vec![0f32; b * hq * rows];
     let mut z = vec![0f32; b * hq * d];
     let mut out = vec![0f32; b * m * inner];
-    let out_ptr = Ptr(out.as_mut_ptr());
+    let out_ptr = SyncPtr(out.as_mut_ptr());
     q_abs
         .par_chunks_mut(hq * d)
         .zip(p.par_chunks_mut(hq * rows))
@@ -116,13 +102,13 @@ pub(super) fn forward(
                     );
                 }
                 // S^T (rows x hq) = Y Q'^T, then P = softmax(S) by rows of S.
-                let qt = transposed(qa, (hq, d), hqp);
+                let (qt, qts) = transposed(qa, (hq, d));
                 product(
                     (rows, hq, d),
                     Scalars::rows(yb.as_ptr(), d),
                     Rows {
                         ptr: qt.as_ptr(),
-                        rs: hqp,
+                        rs: qts,
                     },
                     (st.as_mut_ptr(), hqp),
                     1.0,
@@ -196,7 +182,7 @@ pub(super) fn backward(
     let mut dq_abs = vec![0f32; b * hq * d];
     let mut dlat = vec![0f32; b * m * d];
     let mut dq = vec![0f32; b * m * inner];
-    let dq_ptr = Ptr(dq.as_mut_ptr());
+    let dq_ptr = SyncPtr(dq.as_mut_ptr());
     let sums: Vec<NormSums> = dq_abs
         .par_chunks_mut(hq * d)
         .zip(dlat.par_chunks_mut(m * d))
@@ -228,13 +214,13 @@ pub(super) fn backward(
                     );
                 }
                 // dP^T (rows x hq) = Y dZ^T; dS = P (dP - rowsum(P dP)).
-                let dzt = transposed(&rhs[..hq * d], (hq, d), hqp);
+                let (dzt, dzts) = transposed(&rhs[..hq * d], (hq, d));
                 product(
                     (rows, hq, d),
                     Scalars::rows(yb.as_ptr(), d),
                     Rows {
                         ptr: dzt.as_ptr(),
-                        rs: hqp,
+                        rs: dzts,
                     },
                     (dpt.as_mut_ptr(), hqp),
                     1.0,
@@ -304,7 +290,7 @@ pub(super) fn backward(
     // dW_v,h = Σ G_h^T Z_h and dW_k,h = scale Σ q_h^T dQ'_h over all frames' latents, one
     // task each.
     let mut dw = vec![0f32; 2 * inner * d];
-    let dw_ptr = Ptr(dw.as_mut_ptr());
+    let dw_ptr = SyncPtr(dw.as_mut_ptr());
     let dq_abs = &dq_abs;
     (0..2 * heads).into_par_iter().for_each(|task| {
         let (h, values) = (task % heads, task >= heads);
