@@ -3,14 +3,16 @@
     python3 -m venv /tmp/tv && /tmp/tv/bin/pip install torch numpy
     /tmp/tv/bin/python scripts/bench_torch_kernels.py --threads 2 --repeats 7
 
-Medians of `repeats` runs after one warm-up, milliseconds. The ViT-B/16 encoder is a timm-style
-block stack with zero-initialised weights, like gr1's benchmark.
+Medians of `repeats` runs after one warm-up, milliseconds. The ViT-B/16 encoder is the timm-style
+block stack of bench_torch_train.py, with zero-initialised weights like gr1's benchmark.
 """
 import argparse
 import statistics
 import time
 
 import torch
+
+from bench_torch_train import VitBlock
 
 
 def timed(name, f, repeats):
@@ -21,22 +23,6 @@ def timed(name, f, repeats):
         f()
         s.append((time.perf_counter() - t) * 1e3)
     print(f"{name:55} {statistics.median(s):10.2f}", flush=True)
-
-
-class Block(torch.nn.Module):
-    def __init__(self, d=768, h=12):
-        super().__init__()
-        self.h = h
-        self.norm1, self.norm2 = torch.nn.LayerNorm(d, eps=1e-6), torch.nn.LayerNorm(d, eps=1e-6)
-        self.qkv, self.proj = torch.nn.Linear(d, 3 * d), torch.nn.Linear(d, d)
-        self.fc1, self.fc2 = torch.nn.Linear(d, 4 * d), torch.nn.Linear(4 * d, d)
-
-    def forward(self, x):
-        b, n, c = x.shape
-        qkv = self.qkv(self.norm1(x)).reshape(b, n, 3, self.h, c // self.h).permute(2, 0, 3, 1, 4)
-        a = ((qkv[0] @ qkv[1].transpose(-2, -1)) * (c // self.h) ** -0.5).softmax(-1) @ qkv[2]
-        x = x + self.proj(a.transpose(1, 2).reshape(b, n, c))
-        return x + self.fc2(torch.nn.functional.gelu(self.fc1(self.norm2(x))))
 
 
 def main():
@@ -67,7 +53,7 @@ def main():
         timed("GELU (erf), 1970 x 3072", lambda: torch.nn.functional.gelu(x3), r)
         mb = m.bfloat16()
         timed("bf16 matmul 2048^3", lambda: mb @ mb, r)
-        blocks = torch.nn.Sequential(*[Block() for _ in range(12)]).eval()
+        blocks = torch.nn.Sequential(*[VitBlock(768, 12, 1e-6) for _ in range(12)]).eval()
         for p in blocks.parameters():
             torch.nn.init.zeros_(p)
         img = torch.randn(10, 197, 768)

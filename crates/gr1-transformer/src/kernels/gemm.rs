@@ -621,6 +621,15 @@ mod tests {
             .collect()
     }
 
+    /// The bits of what `f` returns, run in a pool of `threads` threads.
+    fn bits_on(threads: usize, f: &(dyn Fn() -> Vec<f32> + Sync)) -> Vec<u32> {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .expect("a pool");
+        pool.install(f).iter().map(|v| v.to_bits()).collect()
+    }
+
     /// Products split by rows between the threads (on 2 and 3 threads, a row count that is no
     /// multiple of the blocks) give the bits of one thread's product, with either operand
     /// transposed and when accumulating into bias rows; and they are the product (f64 sums).
@@ -629,16 +638,6 @@ mod tests {
         let (m, n, k) = (3 * 256 + 37, 33usize, 70usize);
         let (a, b) = (sample(m * k, 3), sample(k * n, 4));
         let bias = sample(n, 5);
-        let on = |threads: usize, f: &(dyn Fn() -> Vec<f32> + Sync)| {
-            let pool = rayon::ThreadPoolBuilder::new()
-                .num_threads(threads)
-                .build()
-                .expect("a pool");
-            pool.install(f)
-                .iter()
-                .map(|v| v.to_bits())
-                .collect::<Vec<_>>()
-        };
         let at: Vec<f32> = (0..k * m).map(|o| a[(o % m) * k + o / m]).collect();
         let cases: [&(dyn Fn() -> Vec<f32> + Sync); 3] = [
             &|| product(Operand::plain(&a), Operand::plain(&b), m, n, k),
@@ -646,11 +645,11 @@ mod tests {
             &|| linear_f32(&a, &b, Some(&bias), m, k, n, false),
         ];
         for (i, case) in cases.iter().enumerate() {
-            let one = on(1, case);
-            assert_eq!(one, on(2, case), "case {i}, 2 threads");
-            assert_eq!(one, on(3, case), "case {i}, 3 threads");
+            let one = bits_on(1, case);
+            assert_eq!(one, bits_on(2, case), "case {i}, 2 threads");
+            assert_eq!(one, bits_on(3, case), "case {i}, 3 threads");
         }
-        let split = on(2, cases[2]);
+        let split = bits_on(2, cases[2]);
         let err = (0..m * n)
             .map(|o| {
                 let (i, j) = (o / n, o % n);
@@ -672,18 +671,10 @@ mod tests {
         let (m, n, k) = (37usize, 21usize, SPLIT_ROWS + 301);
         let (a, b) = (sample(k * m, 1), sample(k * n, 2));
         let whole = product(Operand::t(&a), Operand::plain(&b), m, n, k);
-        let on = |threads: usize| {
-            let pool = rayon::ThreadPoolBuilder::new()
-                .num_threads(threads)
-                .build()
-                .expect("a pool");
-            pool.install(|| row_sum_product(&a, &b, (m, n, k)))
-        };
+        let on = |threads: usize| bits_on(threads, &|| row_sum_product(&a, &b, (m, n, k)));
         let (one, three) = (on(1), on(3));
-        assert_eq!(
-            one.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
-            three.iter().map(|v| v.to_bits()).collect::<Vec<_>>()
-        );
+        assert_eq!(one, three);
+        let one: Vec<f32> = one.into_iter().map(f32::from_bits).collect();
         // Against the sums in f64, the halves are as close as the single product.
         let exact: Vec<f64> = (0..m * n)
             .map(|o| {
