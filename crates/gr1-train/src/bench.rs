@@ -43,6 +43,10 @@ pub struct TrainTiming {
     pub optimizer_ms: Vec<f64>,
     /// Peak resident memory of the process so far (VmHWM), bytes, where the OS reports it.
     pub peak_rss_bytes: Option<u64>,
+    /// Floating-point operations of the matrix products gr1's kernels ran in each timed
+    /// forward + backward pass ([`gr1_transformer::kernels::flops`]); empty where none were
+    /// counted (candle's own kernels).
+    pub product_flops: Vec<u64>,
 }
 
 impl TrainTiming {
@@ -60,6 +64,12 @@ impl TrainTiming {
     /// Samples per second at the median step time.
     pub fn samples_per_s(&self) -> f64 {
         self.batch_size as f64 / (self.step_ms() / 1e3)
+    }
+
+    /// The median of the timed passes' product counts, GFLOP, where any were counted.
+    pub fn product_gflop(&self) -> Option<f64> {
+        let v: Vec<f64> = self.product_flops.iter().map(|&f| f as f64 / 1e9).collect();
+        (!v.is_empty()).then(|| gr1_model::bench::median(&v))
     }
 }
 
@@ -141,17 +151,23 @@ pub fn time_training_with(
         forward_backward_ms: Vec::new(),
         optimizer_ms: Vec::new(),
         peak_rss_bytes: None,
+        product_flops: Vec::new(),
     };
     for i in 0..=repeats {
+        let flops = gr1_transformer::kernels::flops::product_flops();
         let t = Instant::now();
         let (acc, loss) = trainer.accumulate(&[(batch.clone(), "synthetic".into())])?;
         let fb = t.elapsed().as_secs_f64() * 1e3;
+        let flops = gr1_transformer::kernels::flops::product_flops() - flops;
         let t = Instant::now();
         trainer.apply(acc, loss, batch_size)?;
         let opt = t.elapsed().as_secs_f64() * 1e3;
         if i > 0 {
             timing.forward_backward_ms.push(fb);
             timing.optimizer_ms.push(opt);
+            if flops > 0 {
+                timing.product_flops.push(flops);
+            }
         }
     }
     timing.peak_rss_bytes = peak_rss_bytes();

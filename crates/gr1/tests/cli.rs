@@ -425,3 +425,37 @@ fn cache_features_then_finetune_from_the_cache() {
     let ((ok, text), _) = finetune(&["--no-augment", "--seed", "3"], "c");
     assert!(!ok && text.contains("other encoder weights"), "{text}");
 }
+
+#[test]
+fn bench_train_counts_the_products_of_each_pass() {
+    let (ok, text) = gr1(&[
+        "bench",
+        "train",
+        "--preset",
+        "tiny",
+        "--batch",
+        "1",
+        "--repeats",
+        "1",
+    ]);
+    assert!(ok, "{text}");
+    // GFLOP of products per pass, for each variant, then the encoders' share of the loop's.
+    let gflop = |what: &str| -> f64 {
+        let line = text
+            .lines()
+            .find(|l| l.contains(what) && l.contains("matrix products"))
+            .unwrap_or_else(|| panic!("no product line for {what}: {text}"));
+        let after = line.split("matrix products ").nth(1).unwrap();
+        after.split(' ').next().unwrap().parse().unwrap()
+    };
+    let (loop_, cache) = (gflop("encoders in the loop"), gflop("feature cache"));
+    assert!(cache > 0.0 && loop_ > cache, "{text}");
+    let encoders: f64 = text
+        .split("the frozen encoders add ")
+        .nth(1)
+        .and_then(|t| t.split(' ').next())
+        .and_then(|g| g.parse().ok())
+        .unwrap_or_else(|| panic!("no encoder line: {text}"));
+    // Each figure is rounded to 0.1 GFLOP.
+    assert!((encoders - (loop_ - cache)).abs() < 0.15, "{text}");
+}

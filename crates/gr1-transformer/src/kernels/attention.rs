@@ -76,6 +76,7 @@ unsafe fn product(
     (b_cs, b_rs): (usize, usize),
     s: f32,
 ) {
+    super::flops::count(m, n, k);
     // SAFETY: the caller's contract.
     unsafe {
         gemm::gemm(

@@ -97,6 +97,7 @@ pub fn gemm_bf16_acc(
         a.len() >= m * k && b.len() >= n * k && c.len() >= m * n,
         "gemm_bf16: buffer sizes"
     );
+    super::flops::count(m, n, k);
     const ROW_MAJOR: i32 = 101;
     const NO_TRANS: i32 = 111;
     const TRANS: i32 = 112;

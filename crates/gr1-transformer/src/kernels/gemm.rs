@@ -70,6 +70,7 @@ unsafe fn sgemm(
         a.data.len() >= m * k && b.data.len() >= n * k,
         "sgemm: buffer sizes"
     );
+    super::flops::count(m, n, k);
     #[cfg(feature = "mkl")]
     let _ = threads;
     #[cfg(feature = "mkl")]

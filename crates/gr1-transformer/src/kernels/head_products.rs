@@ -71,6 +71,7 @@ pub(crate) unsafe fn product(
     alpha: f32,
     block: (usize, usize),
 ) {
+    super::flops::count(rows, width, k);
     #[cfg(target_arch = "x86_64")]
     // SAFETY: the caller's contract.
     unsafe {

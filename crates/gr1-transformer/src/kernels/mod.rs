@@ -517,6 +517,7 @@ pub fn layer_norm(x: &Tensor, weight: &Tensor, bias: &Tensor, eps: f64) -> Optio
 pub mod attention;
 pub mod bf16;
 mod causal_tiles;
+pub mod flops;
 pub mod gemm;
 pub(crate) mod head_products;
 

@@ -116,6 +116,21 @@ pub fn run(args: Args) -> Result<ExitCode> {
                     t.samples_per_s(),
                     gib(t.peak_rss_bytes)
                 );
+                if let Some(g) = t.product_gflop() {
+                    println!(
+                        "batch {b:3}, {what:20}: matrix products {g:.1} GFLOP a forward+backward pass, {:.0} GFLOP/s over the pass",
+                        g / (median(&t.forward_backward_ms) / 1e3)
+                    );
+                }
+            }
+            if let (Some(all), Some(trainable)) = (t.product_gflop(), cached.product_gflop()) {
+                let ms = median(&t.forward_backward_ms) - median(&cached.forward_backward_ms);
+                println!(
+                    "batch {b:3}: the frozen encoders add {:.1} GFLOP of products and {:.0} ms to the pass, {:.0} GFLOP/s",
+                    all - trainable,
+                    ms,
+                    (all - trainable) / (ms / 1e3)
+                );
             }
             println!(
                 "batch {b:3}: the feature cache is {:.2}x the speed of encoders in the loop",
