@@ -18,6 +18,7 @@ use crate::activation::Activation;
 use crate::attention::{RecomputedAttention, ScoreMask};
 use crate::kernels::gemm::{linear_backward, linear_forward};
 use crate::kernels::Pending;
+use crate::shared_tail_attention::SharedTailAttention;
 
 /// One linear layer of a block: its weight (`(out, in)` when the block's `transposed`, as
 /// `torch.nn.Linear` stores it, else `(in, out)`, as GPT-2's `Conv1D`) and optional bias.
@@ -156,7 +157,10 @@ struct Saved {
     a: Tensor,
     /// With a shared tail ([`forward_shared_tail`]): `ln_1` of the tail's rows, once.
     tail_a: Option<Tensor>,
+    /// The q|k|v projection; with [`BlockAttention::SharedTail`], of the leading rows only,
+    /// and the tail's in `qkv_tail`.
     qkv: Tensor,
+    qkv_tail: Option<Tensor>,
     o: Tensor,
     /// After the first residual, `ln_2`'s output, the MLP's pre-activation and activation.
     x1: Tensor,
@@ -175,9 +179,18 @@ struct BlockNode {
     eps: f64,
     transposed: bool,
     activation: Activation,
-    attention: RecomputedAttention,
+    attention: BlockAttention,
     saved: Saved,
     out: Pending,
+}
+
+/// How a block's attention ran, for its backward pass.
+enum BlockAttention {
+    /// Over the rows as they are (with a shared tail: over the concatenation).
+    Rows(RecomputedAttention),
+    /// With a shared tail, no mask and no dropout, on AVX-512: the tail's rows among themselves
+    /// once ([`crate::shared_tail_attention`]).
+    SharedTail(SharedTailAttention),
 }
 
 fn residual_dropout(p: Option<f32>, t: &Tensor) -> Result<Option<Tensor>> {
@@ -242,28 +255,46 @@ fn node(spec: &BlockSpec<'_>, x: &Tensor, tail: Option<&Tensor>) -> Result<(Bloc
     let norm =
         |x: &Tensor, (w, b): (usize, usize)| layer_norm(x, (&params[w], &params[b]), spec.eps);
 
-    let (xd, a, qkv, tail_a) = match tail {
+    let shared_tail = crate::shared_tail_attention::available()
+        && spec.mask.keep.is_none()
+        && spec.mask.bias.is_none()
+        && spec.attn_dropout.is_none_or(|p| p <= 0.0);
+    let (xd, a, qkv, qkv_tail, tail_a) = match tail {
         None => {
             let xd = x.detach();
             let a = norm(&xd, slots.ln_1)?;
             let qkv = linear(&a, slots.qkv)?;
-            (xd, a, qkv, None)
+            (xd, a, qkv, None, None)
         }
         Some(tail) => {
             let (hd, td) = (x.detach(), tail.detach());
             let a = norm(&hd, slots.ln_1)?;
             let tail_a = norm(&td, slots.ln_1)?;
-            let qkv = with_tail(&linear(&a, slots.qkv)?, &linear(&tail_a, slots.qkv)?)?;
-            (with_tail(&hd, &td)?, a, qkv, Some(tail_a))
+            let (qkv, qkv_tail) = (linear(&a, slots.qkv)?, linear(&tail_a, slots.qkv)?);
+            let (qkv, qkv_tail) = if shared_tail {
+                (qkv, Some(qkv_tail))
+            } else {
+                (with_tail(&qkv, &qkv_tail)?, None)
+            };
+            (with_tail(&hd, &td)?, a, qkv, qkv_tail, Some(tail_a))
         }
     };
-    let (attention, o) = RecomputedAttention::prepared_self(
-        &qkv,
-        spec.heads,
-        spec.scale,
-        spec.mask,
-        spec.attn_dropout,
-    )?;
+    let (attention, o) = match &qkv_tail {
+        Some(qkv_tail) => {
+            let (att, o) = SharedTailAttention::forward(&qkv, qkv_tail, spec.heads, spec.scale)?;
+            (BlockAttention::SharedTail(att), o)
+        }
+        None => {
+            let (att, o) = RecomputedAttention::prepared_self(
+                &qkv,
+                spec.heads,
+                spec.scale,
+                spec.mask,
+                spec.attn_dropout,
+            )?;
+            (BlockAttention::Rows(att), o)
+        }
+    };
     let p = linear(&o, slots.proj)?;
     let drop_attn = residual_dropout(spec.resid_dropout, &p)?;
     let x1 = Tensor::from_vec(
@@ -298,6 +329,7 @@ fn node(spec: &BlockSpec<'_>, x: &Tensor, tail: Option<&Tensor>) -> Result<(Bloc
             a,
             tail_a,
             qkv,
+            qkv_tail,
             o,
             x1,
             c,
@@ -380,7 +412,16 @@ impl BlockNode {
         // Attention branch: x1 = x + drop(proj(attn(qkv(ln_1(x))))).
         let dp = times(dx1.clone(), &s.drop_attn)?;
         let d_o = linear(&s.o, proj, &dp)?;
-        let dqkv = self.attention.packed_grads(&s.qkv, &d_o)?;
+        // The q|k|v gradient, or with a shared tail its leading rows' and the tail's (summed
+        // over the batch).
+        let (dqkv, dqkv_split) = match (&self.attention, &s.qkv_tail) {
+            (BlockAttention::SharedTail(att), Some(qkv_tail)) => {
+                let split = att.grads(&s.qkv, qkv_tail, &s.o, &d_o.contiguous()?)?;
+                (None, Some(split))
+            }
+            (BlockAttention::Rows(att), _) => (Some(att.packed_grads(&s.qkv, &d_o)?), None),
+            _ => candle_core::bail!("fused block: shared-tail attention without its tail"),
+        };
         let ln_1_backward = |x: &Tensor, da: &Tensor| {
             crate::kernels::layer_norm_backward(x, &self.params[ln_1.0], self.eps, da)
         };
@@ -390,8 +431,14 @@ impl BlockNode {
                 let q = x.dim(1)?;
                 let n = tail.dim(0)?;
                 let (w, has_bias) = (&self.params[qkv.0], qkv.1.is_some());
-                let dqkv_head = dqkv.narrow(1, 0, q)?.contiguous()?;
-                let dqkv_tail = sum_over_batch(&dqkv.narrow(1, q, n)?)?;
+                let (dqkv_head, dqkv_tail) = match (dqkv_split, &dqkv) {
+                    (Some(split), _) => split,
+                    (None, Some(dqkv)) => (
+                        dqkv.narrow(1, 0, q)?.contiguous()?,
+                        sum_over_batch(&dqkv.narrow(1, q, n)?)?,
+                    ),
+                    (None, None) => candle_core::bail!("fused block: no q|k|v gradient"),
+                };
                 let (da, dw_h, db_h) =
                     linear_backward(&s.a, w, has_bias, self.transposed, &dqkv_head, need)?;
                 let (da_tail, dw_t, db_t) =
@@ -411,6 +458,9 @@ impl BlockNode {
                 (dx, Some(dtail), (dw_h + dw_t)?, (db_h + db_t)?)
             }
             _ => {
+                let dqkv = dqkv.ok_or_else(|| {
+                    candle_core::Error::Msg("fused block: no q|k|v gradient".into())
+                })?;
                 let da = linear(&s.a, qkv, &dqkv)?;
                 let (dx_ln, dw1, db1) = ln_1_backward(x, &da)?;
                 ((dx1 + dx_ln)?, None, dw1, db1)

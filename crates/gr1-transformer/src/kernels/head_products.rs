@@ -174,9 +174,9 @@ mod avx512 {
     }
 
     /// Softmax of one row of whole vectors (see [`super::softmax_row`]); returns the
-    /// row's maximum.
+    /// row's maximum and the sum of its exponentials.
     #[target_feature(enable = "avx512f")]
-    pub(super) unsafe fn softmax_row(x: &[f32], out: &mut [f32]) -> f32 {
+    pub(super) unsafe fn softmax_row(x: &[f32], out: &mut [f32]) -> (f32, f32) {
         let n = x.len() / 16;
         let (xp, op) = (x.as_ptr(), out.as_mut_ptr());
         // SAFETY: both rows hold n vectors.
@@ -208,7 +208,7 @@ mod avx512 {
                     _mm512_mul_ps(_mm512_loadu_ps(op.add(16 * i)), inv),
                 );
             }
-            row_max
+            (row_max, sum)
         }
     }
 
@@ -274,6 +274,11 @@ mod avx512 {
 /// # Panics
 /// When `x.len()` is not a multiple of 16 or differs from `out`'s, or `valid` exceeds it.
 pub(crate) fn softmax_row(x: &mut [f32], out: &mut [f32], valid: usize) -> f32 {
+    softmax_row_stats(x, out, valid).0
+}
+
+/// [`softmax_row`], returning the row's maximum and the sum of the exponentials it divided by.
+pub(crate) fn softmax_row_stats(x: &mut [f32], out: &mut [f32], valid: usize) -> (f32, f32) {
     assert!(x.len().is_multiple_of(16) && valid <= x.len() && x.len() == out.len());
     assert!(available(), "head_products::softmax_row needs AVX-512");
     x[valid..].fill(f32::NEG_INFINITY);
