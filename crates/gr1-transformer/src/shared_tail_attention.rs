@@ -581,6 +581,24 @@ mod tests {
         );
         // The gradients are not trivially small.
         assert!(d_tail.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()? > 0.1);
+
+        // One task per head, the frames in order: the same bits on 1 and 3 threads.
+        let bits_on = |threads: usize| -> Vec<u32> {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .expect("a pool");
+            pool.install(|| {
+                let (op, out) = SharedTailAttention::forward(&head, &tail, heads, scale).unwrap();
+                let (g_head, g_tail) = op.grads(&head, &tail, &out, &grad).unwrap();
+                [out, g_head, g_tail]
+                    .iter()
+                    .flat_map(|t| values(t).unwrap())
+                    .map(f32::to_bits)
+                    .collect()
+            })
+        };
+        assert_eq!(bits_on(1), bits_on(3));
         Ok(())
     }
 }
