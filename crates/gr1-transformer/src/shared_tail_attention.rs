@@ -39,7 +39,7 @@ struct HeadState {
     p_head: Vec<f32>,
 }
 
-/// The attention of [`forward`]: sizes and what its backward pass needs.
+/// The attention of [`SharedTailAttention::forward`]: sizes and what its backward pass needs.
 pub(crate) struct SharedTailAttention {
     b: usize,
     q: usize,
