@@ -1,6 +1,6 @@
 //! Self-attention over `[head_f; tail]` for frames `f`, where the `n` tail rows are the same in
 //! every frame: the video decoders' first block, whose 196 mask tokens (`mask_token` plus the
-//! fixed position table) meet the frame's 10 [OBS] rows only in the attention.
+//! fixed position table) meet the frame's 10 \[OBS\] rows only in the attention.
 //!
 //! The tail's queries and keys are the same in every frame, so their scores against each other
 //! are one `n x n` matrix per head for the whole batch. With `P` its softmax over the tail's
