@@ -157,10 +157,9 @@ struct Saved {
     a: Tensor,
     /// With a shared tail ([`forward_shared_tail`]): `ln_1` of the tail's rows, once.
     tail_a: Option<Tensor>,
-    /// The q|k|v projection; with [`BlockAttention::SharedTail`], of the leading rows only,
-    /// and the tail's in `qkv_tail`.
+    /// The q|k|v projection; with [`BlockAttention::SharedTail`], of the leading rows only
+    /// (the tail's is the variant's).
     qkv: Tensor,
-    qkv_tail: Option<Tensor>,
     o: Tensor,
     /// After the first residual, `ln_2`'s output, the MLP's pre-activation and activation.
     x1: Tensor,
@@ -189,8 +188,15 @@ enum BlockAttention {
     /// Over the rows as they are (with a shared tail: over the concatenation).
     Rows(RecomputedAttention),
     /// With a shared tail, no mask and no dropout, on AVX-512: the tail's rows among themselves
-    /// once ([`crate::shared_tail_attention`]).
-    SharedTail(SharedTailAttention),
+    /// once ([`crate::shared_tail_attention`]), with the tail's q|k|v projection.
+    SharedTail(SharedTailAttention, Tensor),
+}
+
+/// The q|k|v gradient: of all rows, or split into the leading rows' and the shared tail's
+/// (summed over the batch).
+enum QkvGrad {
+    Whole(Tensor),
+    Split(Tensor, Tensor),
 }
 
 fn residual_dropout(p: Option<f32>, t: &Tensor) -> Result<Option<Tensor>> {
@@ -279,10 +285,10 @@ fn node(spec: &BlockSpec<'_>, x: &Tensor, tail: Option<&Tensor>) -> Result<(Bloc
             (with_tail(&hd, &td)?, a, qkv, qkv_tail, Some(tail_a))
         }
     };
-    let (attention, o) = match &qkv_tail {
+    let (attention, o) = match qkv_tail {
         Some(qkv_tail) => {
-            let (att, o) = SharedTailAttention::forward(&qkv, qkv_tail, spec.heads, spec.scale)?;
-            (BlockAttention::SharedTail(att), o)
+            let (att, o) = SharedTailAttention::forward(&qkv, &qkv_tail, spec.heads, spec.scale)?;
+            (BlockAttention::SharedTail(att, qkv_tail), o)
         }
         None => {
             let (att, o) = RecomputedAttention::prepared_self(
@@ -329,7 +335,6 @@ fn node(spec: &BlockSpec<'_>, x: &Tensor, tail: Option<&Tensor>) -> Result<(Bloc
             a,
             tail_a,
             qkv,
-            qkv_tail,
             o,
             x1,
             c,
@@ -412,15 +417,12 @@ impl BlockNode {
         // Attention branch: x1 = x + drop(proj(attn(qkv(ln_1(x))))).
         let dp = times(dx1.clone(), &s.drop_attn)?;
         let d_o = linear(&s.o, proj, &dp)?;
-        // The q|k|v gradient, or with a shared tail its leading rows' and the tail's (summed
-        // over the batch).
-        let (dqkv, dqkv_split) = match (&self.attention, &s.qkv_tail) {
-            (BlockAttention::SharedTail(att), Some(qkv_tail)) => {
-                let split = att.grads(&s.qkv, qkv_tail, &s.o, &d_o.contiguous()?)?;
-                (None, Some(split))
+        let dqkv = match &self.attention {
+            BlockAttention::SharedTail(att, qkv_tail) => {
+                let (head, tail) = att.grads(&s.qkv, qkv_tail, &s.o, &d_o.contiguous()?)?;
+                QkvGrad::Split(head, tail)
             }
-            (BlockAttention::Rows(att), _) => (Some(att.packed_grads(&s.qkv, &d_o)?), None),
-            _ => candle_core::bail!("fused block: shared-tail attention without its tail"),
+            BlockAttention::Rows(att) => QkvGrad::Whole(att.packed_grads(&s.qkv, &d_o)?),
         };
         let ln_1_backward = |x: &Tensor, da: &Tensor| {
             crate::kernels::layer_norm_backward(x, &self.params[ln_1.0], self.eps, da)
@@ -431,13 +433,12 @@ impl BlockNode {
                 let q = x.dim(1)?;
                 let n = tail.dim(0)?;
                 let (w, has_bias) = (&self.params[qkv.0], qkv.1.is_some());
-                let (dqkv_head, dqkv_tail) = match (dqkv_split, &dqkv) {
-                    (Some(split), _) => split,
-                    (None, Some(dqkv)) => (
+                let (dqkv_head, dqkv_tail) = match dqkv {
+                    QkvGrad::Split(head, tail) => (head, tail),
+                    QkvGrad::Whole(dqkv) => (
                         dqkv.narrow(1, 0, q)?.contiguous()?,
                         sum_over_batch(&dqkv.narrow(1, q, n)?)?,
                     ),
-                    (None, None) => candle_core::bail!("fused block: no q|k|v gradient"),
                 };
                 let (da, dw_h, db_h) =
                     linear_backward(&s.a, w, has_bias, self.transposed, &dqkv_head, need)?;
@@ -458,9 +459,9 @@ impl BlockNode {
                 (dx, Some(dtail), (dw_h + dw_t)?, (db_h + db_t)?)
             }
             _ => {
-                let dqkv = dqkv.ok_or_else(|| {
-                    candle_core::Error::Msg("fused block: no q|k|v gradient".into())
-                })?;
+                let QkvGrad::Whole(dqkv) = dqkv else {
+                    candle_core::bail!("fused block: a split q|k|v gradient without a tail")
+                };
                 let da = linear(&s.a, qkv, &dqkv)?;
                 let (dx_ln, dw1, db1) = ln_1_backward(x, &da)?;
                 ((dx1 + dx_ln)?, None, dw1, db1)

@@ -91,6 +91,74 @@ fn add_rows(acc: &mut [f32], x: &[f32], rows: usize, stride: usize, len: usize) 
     }
 }
 
+/// `out` `(q, nap)` = `alpha a [y_head^T | y_tail^T]`: a frame's `q` head rows against the
+/// head's `q` keys, then the tail's `n`, with `y_head^T` `(d, qp)` and `y_tail^T` `(d, np)`
+/// packed transposed; the padding is zeroed.
+///
+/// # Safety
+/// `a` must be readable at `q` rows of `d` values, the packs as described; AVX-512 must be
+/// available.
+unsafe fn over_all_keys(
+    a: Scalars,
+    (q, n, nap, d): (usize, usize, usize, usize),
+    (y_head_t, y_tail_t): (&[f32], &[f32]),
+    out: &mut [f32],
+    alpha: f32,
+) {
+    let (qp, np) = (padded(q), padded(n));
+    assert!(out.len() >= q * nap && y_head_t.len() >= d * qp && y_tail_t.len() >= d * np);
+    out.fill(0.0);
+    let o = out.as_mut_ptr();
+    // SAFETY: out holds q rows of nap >= q + n values; the packs as checked.
+    unsafe {
+        product((q, q, d), a, y_head_t.as_ptr(), qp, o, nap, alpha);
+        product((q, n, d), a, y_tail_t.as_ptr(), np, o.add(q), nap, alpha);
+    }
+}
+
+/// `out` `(q, dp)` = `alpha (x[:, ..q] y_head + x[:, q..q + n] y_tail)` for `x` `(q, nap)` as
+/// [`over_all_keys`] lays it out and `y_head` `(q, dp)`, `y_tail` `(n, dp)` packed rows;
+/// `scratch` holds `q * dp` values.
+///
+/// # Safety
+/// The packs as described; AVX-512 must be available.
+unsafe fn from_all_keys(
+    x: &[f32],
+    (q, n, nap, d, dp): (usize, usize, usize, usize, usize),
+    (y_head, y_tail): (&[f32], &[f32]),
+    alpha: f32,
+    out: &mut [f32],
+    scratch: &mut [f32],
+) {
+    assert!(x.len() >= q * nap && y_head.len() >= q * dp && y_tail.len() >= n * dp);
+    let (xh, xt) = (
+        Scalars::rows(x.as_ptr(), nap),
+        Scalars::rows(x[q..].as_ptr(), nap),
+    );
+    // SAFETY: x holds q rows of nap >= q + n values; out and scratch q rows of dp.
+    unsafe {
+        product(
+            (q, d, q),
+            xh,
+            y_head.as_ptr(),
+            dp,
+            out.as_mut_ptr(),
+            dp,
+            alpha,
+        );
+        product(
+            (q, d, n),
+            xt,
+            y_tail.as_ptr(),
+            dp,
+            scratch.as_mut_ptr(),
+            dp,
+            alpha,
+        );
+    }
+    add_rows(out, scratch, q, dp, d);
+}
+
 /// For `x` `(q, nap)`, a frame's head rows over the head's `q` keys and then the tail's `n`:
 /// `head += alpha x[:, ..q]^T y` and `tail += alpha x[:, q..q + n]^T y`, with `y` the `q` rows
 /// `(q, dp)` of a packed operand; `scratch` holds `q * dp` and `n * dp` values.
@@ -277,10 +345,8 @@ impl SharedTailAttention {
                 }
                 // The head rows against every key: the head's first, then the tail's.
                 let qh = Scalars::rows(hb.add(qo), r3);
-                head_scores.fill(0.0);
-                let hs = head_scores.as_mut_ptr();
-                product((q, q, d), qh, k_head_t.as_ptr(), qp, hs, nap, s);
-                product((q, n, d), qh, k_tail_t.as_ptr(), np, hs.add(q), nap, s);
+                let keys = (&k_head_t[..], &k_tail_t[..]);
+                over_all_keys(qh, (q, n, nap, d), keys, &mut head_scores, s);
                 let ph = &mut p_head[f * q * nap..][..q * nap];
                 for i in 0..q {
                     hp::softmax_row(
@@ -289,23 +355,11 @@ impl SharedTailAttention {
                         q + n,
                     );
                 }
-                let pa = Scalars::rows(ph.as_ptr(), nap);
-                product((q, d, q), pa, v_head.as_ptr(), dp, t1.as_mut_ptr(), dp, 1.0);
-                let pt = Scalars::rows(ph.as_ptr().add(q), nap);
-                product(
-                    (q, d, n),
-                    pt,
-                    v_tail.as_ptr(),
-                    dp,
-                    tmp.as_mut_ptr(),
-                    dp,
-                    1.0,
-                );
+                let values = (&v_head[..], &v_tail[..]);
+                from_all_keys(ph, (q, n, nap, d, dp), values, 1.0, &mut t1, &mut tmp);
                 for i in 0..q {
                     let o = std::slice::from_raw_parts_mut(ob.add(i * dm), d);
-                    for (c, o) in o.iter_mut().enumerate() {
-                        *o = t1[i * dp + c] + tmp[i * dp + c];
-                    }
+                    o.copy_from_slice(&t1[i * dp..][..d]);
                 }
             }
             HeadState {
@@ -444,28 +498,15 @@ impl SharedTailAttention {
                 // Head rows, over every key.
                 let ph = &st.p_head[f * q * nap..][..q * nap];
                 let gh = Scalars::rows(gb.as_ptr(), dm);
-                ds_h.fill(0.0);
-                let dsp = ds_h.as_mut_ptr();
-                product((q, q, d), gh, v_head_t.as_ptr(), qp, dsp, nap, 1.0);
-                product((q, n, d), gh, v_tail_t.as_ptr(), np, dsp.add(q), nap, 1.0);
+                let values_t = (&v_head_t[..], &v_tail_t[..]);
+                over_all_keys(gh, (q, n, nap, d), values_t, &mut ds_h, 1.0);
                 let delta_h: Vec<f32> = (0..q)
                     .map(|i| dot(&gb[i * dm..][..d], &ob[i * dm..][..d]))
                     .collect();
                 softmax_grad_rows(&mut ds_h, ph, &delta_h, nap, q + n);
-                let dsr = Scalars::rows(ds_h.as_ptr(), nap);
-                product((q, d, q), dsr, k_head.as_ptr(), dp, dqh.as_mut_ptr(), dp, s);
-                let dsr_tail = Scalars::rows(ds_h.as_ptr().add(q), nap);
-                product(
-                    (q, d, n),
-                    dsr_tail,
-                    k_tail.as_ptr(),
-                    dp,
-                    t1.as_mut_ptr(),
-                    dp,
-                    s,
-                );
-                add_rows(&mut dqh, &t1, q, dp, d);
                 let sizes = (q, n, nap, d, dp);
+                let keys = (&k_head[..], &k_tail[..]);
+                from_all_keys(&ds_h, sizes, keys, s, &mut dqh, &mut t1);
                 let scratch = (&mut t1[..], &mut tn[..]);
                 split_transposed(
                     &ds_h,
