@@ -5,6 +5,7 @@
 use std::collections::BTreeMap;
 
 use candle_core::{backprop::GradStore, DType, Result, Tensor, Var};
+use gr1_transformer::param_grads::{self, ParamGrads};
 
 use crate::optim_kernels;
 
@@ -32,10 +33,16 @@ pub struct Accumulated {
 }
 
 impl Accumulated {
-    /// Adds the gradients of `store` for `vars`.
-    pub fn add(&mut self, vars: &BTreeMap<String, Var>, store: &GradStore) -> Result<()> {
+    /// Adds the gradients of `vars` from `store` and from those the fused blocks handed over
+    /// (`sunk`, empty where the backward pass ran outside [`param_grads::collect`]).
+    pub fn add(
+        &mut self,
+        vars: &BTreeMap<String, Var>,
+        store: &GradStore,
+        sunk: &ParamGrads,
+    ) -> Result<()> {
         for (name, var) in vars {
-            if let Some(g) = store.get(var) {
+            if let Some(g) = param_grads::gradient(var, store, sunk)? {
                 let g = g.detach();
                 let sum = match self.grads.remove(name) {
                     Some(prev) => (prev + g)?,

@@ -304,21 +304,24 @@ impl Trainer {
         let k = micro.len().max(1) as f64;
         let layout = self.layout();
         for (batch, origins) in micro {
-            let inputs = self.inputs(batch)?;
-            let encoded = self.encoded(batch, &inputs)?;
-            let out = self
-                .model
-                .forward_encoded(&inputs, &encoded, &layout, true, None)?;
-            let (loss, parts) = gr1_loss(&out, batch, &self.cfg.loss, self.model.config())?;
-            if !parts.total.is_finite() {
-                return Err(TrainError::NonFinite {
-                    step: self.state.step + 1,
-                    loss: parts.total,
-                    origins: origins.clone(),
-                });
-            }
-            let grads = (loss / k)?.backward()?;
-            acc.add(&self.opt.vars, &grads)?;
+            // The fused blocks hand their parameters' gradients over directly.
+            let ((grads, parts), sunk) = gr1_transformer::param_grads::collect(|| {
+                let inputs = self.inputs(batch)?;
+                let encoded = self.encoded(batch, &inputs)?;
+                let out = self
+                    .model
+                    .forward_encoded(&inputs, &encoded, &layout, true, None)?;
+                let (loss, parts) = gr1_loss(&out, batch, &self.cfg.loss, self.model.config())?;
+                if !parts.total.is_finite() {
+                    return Err(TrainError::NonFinite {
+                        step: self.state.step + 1,
+                        loss: parts.total,
+                        origins: origins.clone(),
+                    });
+                }
+                Ok(((loss / k)?.backward()?, parts))
+            })?;
+            acc.add(&self.opt.vars, &grads, &sunk)?;
             for (m, p) in [
                 (&mut mean.total, parts.total),
                 (&mut mean.arm, parts.arm),

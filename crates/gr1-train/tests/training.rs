@@ -210,6 +210,42 @@ fn frozen_encoders_are_untouched_and_every_trainable_tensor_moves() {
     assert_eq!(n, 369_511);
 }
 
+/// The whole model in training (dropout on, both cameras' video prediction): the transformer
+/// blocks' gradients handed over (`param_grads::collect`, what `Trainer::accumulate` runs) are
+/// the packed path's bit for bit, for every trainable parameter.
+#[test]
+fn handed_over_block_gradients_equal_the_packed_ones() {
+    use gr1_transformer::param_grads::{self, ParamGrads};
+    let src = source(2);
+    let b = batch(&src, 0..2);
+    let t = trainer(cfg());
+    let pass = || -> Result<_, gr1_train::TrainError> {
+        gr1_transformer::dropout::set_seed(7);
+        let out = t.model.forward(&t.inputs(&b)?, &t.layout(), true, None)?;
+        let (loss, _) = gr1_train::losses::gr1_loss(&out, &b, &t.cfg.loss, t.model.config())?;
+        Ok(loss.backward()?)
+    };
+    let mut packed = gr1_train::optim::Accumulated::default();
+    packed
+        .add(&t.opt.vars, &pass().unwrap(), &ParamGrads::default())
+        .unwrap();
+    let (store, sunk) = param_grads::collect(pass).unwrap();
+    // Trunk (2 layers) and the decoder both cameras share (2 blocks, applied twice, so their
+    // two gradients are summed where they are handed over): 12 parameters a block.
+    assert_eq!(sunk.len(), (2 + 2) * 12);
+    let mut handed = gr1_train::optim::Accumulated::default();
+    handed.add(&t.opt.vars, &store, &sunk).unwrap();
+    assert_eq!(packed.grads().len(), t.opt.vars.len() - 1, "all but wte");
+    assert_eq!(handed.grads().len(), packed.grads().len());
+    for (name, g) in packed.grads() {
+        let bits = |t: &Tensor| {
+            let v: Vec<f32> = t.flatten_all().unwrap().to_vec1().unwrap();
+            v.iter().map(|x| x.to_bits()).collect::<Vec<_>>()
+        };
+        assert_eq!(bits(&handed.grads()[name]), bits(g), "{name}");
+    }
+}
+
 #[test]
 fn autograd_matches_finite_differences() {
     let src = source(2);
@@ -229,7 +265,8 @@ fn autograd_matches_finite_differences() {
             gr1_train::losses::gr1_loss(&out, &b, &t.cfg.loss, t.model.config()).unwrap();
         let grads = loss.backward().unwrap();
         let mut acc = gr1_train::optim::Accumulated::default();
-        acc.add(&t.opt.vars, &grads).unwrap();
+        let none = gr1_transformer::param_grads::ParamGrads::default();
+        acc.add(&t.opt.vars, &grads, &none).unwrap();
         (acc, ())
     };
     for (name, index) in [

@@ -12,7 +12,7 @@
 
 use std::sync::Arc;
 
-use candle_core::{CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
+use candle_core::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
 
 use crate::activation::Activation;
 use crate::attention::{RecomputedAttention, ScoreMask};
@@ -174,6 +174,9 @@ struct Saved {
 struct BlockNode {
     /// Detached parameters, in packing order.
     params: Vec<Tensor>,
+    /// The parameters as given, where their gradients are handed over
+    /// ([`crate::param_grads`]) instead of going back through a packed input.
+    vars: Option<Vec<Tensor>>,
     slots: Slots,
     eps: f64,
     transposed: bool,
@@ -222,8 +225,10 @@ fn layer_norm(x: &Tensor, (w, b): (&Tensor, &Tensor), eps: f64) -> Result<Tensor
 /// are drawn in the per-layer path's order: attention probabilities, then the attention
 /// branch, then the MLP branch.
 pub(crate) fn forward(spec: &BlockSpec<'_>, x: &Tensor) -> Result<Tensor> {
-    let (node, packed) = node(spec, x, None)?;
-    x.apply_op2_arc(&packed, Arc::new(Box::new(node)))
+    match node(spec, x, None)? {
+        (node, Some(packed)) => x.apply_op2_arc(&packed, Arc::new(Box::new(node))),
+        (node, None) => x.apply_op1_arc(Arc::new(Box::new(Sunk(node)))),
+    }
 }
 
 /// The block applied to `[head; tail]` for `head` `(b, q, dim)` and one `tail` `(n, dim)`
@@ -237,8 +242,10 @@ pub(crate) fn forward_shared_tail(
     head: &Tensor,
     tail: &Tensor,
 ) -> Result<Tensor> {
-    let (node, packed) = node(spec, head, Some(tail))?;
-    head.apply_op3_arc(tail, &packed, Arc::new(Box::new(node)))
+    match node(spec, head, Some(tail))? {
+        (node, Some(packed)) => head.apply_op3_arc(tail, &packed, Arc::new(Box::new(node))),
+        (node, None) => head.apply_op2_arc(tail, Arc::new(Box::new(Sunk(node)))),
+    }
 }
 
 /// `tail` `(n, c)` repeated for each of `b` batch elements after `head` `(b, q, c)`.
@@ -248,8 +255,13 @@ fn with_tail(head: &Tensor, tail: &Tensor) -> Result<Tensor> {
     Tensor::cat(&[head, &tail.unsqueeze(0)?.broadcast_as((b, n, c))?], 1)
 }
 
-/// The forward pass on detached tensors: the node and the packed parameters it goes over.
-fn node(spec: &BlockSpec<'_>, x: &Tensor, tail: Option<&Tensor>) -> Result<(BlockNode, Tensor)> {
+/// The forward pass on detached tensors: the node and the packed parameters it goes over, or
+/// None where the node hands its parameters' gradients over ([`crate::param_grads`]).
+fn node(
+    spec: &BlockSpec<'_>,
+    x: &Tensor,
+    tail: Option<&Tensor>,
+) -> Result<(BlockNode, Option<Tensor>)> {
     #[cfg(test)]
     tests::CALLS.with(|c| c.set(c.get() + 1));
     let originals = spec.params();
@@ -319,12 +331,23 @@ fn node(spec: &BlockSpec<'_>, x: &Tensor, tail: Option<&Tensor>) -> Result<(Bloc
     let y = crate::kernels::residual(&x1, &f, drop_mlp.as_ref())?;
     let shape = x1.shape().clone();
 
-    let flat: Vec<Tensor> = originals
-        .iter()
-        .map(|t| t.flatten_all())
-        .collect::<Result<_>>()?;
-    let packed = Tensor::cat(&flat, 0)?;
+    // Handing over needs the node in the graph through its other inputs.
+    let sink = crate::param_grads::active()
+        && originals.iter().all(|t| t.is_variable() || !t.track_op())
+        && (x.track_op() || tail.is_some_and(|t| t.track_op()));
+    let packed = if sink {
+        None
+    } else {
+        let flat: Vec<Tensor> = originals
+            .iter()
+            .map(|t| t.flatten_all())
+            .collect::<Result<_>>()?;
+        Some(Tensor::cat(&flat, 0)?)
+    };
     let node = BlockNode {
+        vars: packed
+            .is_none()
+            .then(|| originals.iter().map(|&t| t.clone()).collect()),
         params,
         slots,
         eps: spec.eps,
@@ -491,6 +514,81 @@ impl BlockNode {
     }
 }
 
+impl BlockNode {
+    /// Hands the parameters' gradients over, each variable's own ([`Sunk`]).
+    fn hand_over(&self, dparams: Vec<Tensor>) -> Result<()> {
+        let vars = self.vars.as_deref().unwrap_or_default();
+        for (var, g) in vars.iter().zip(dparams) {
+            if var.is_variable() {
+                crate::param_grads::deposit(var, g)?;
+            }
+        }
+        Ok(())
+    }
+
+    /// Whether any parameter is a variable (whose gradient [`Sunk`] hands over).
+    fn has_variables(&self) -> bool {
+        self.vars
+            .as_deref()
+            .is_some_and(|v| v.iter().any(|t| t.is_variable()))
+    }
+}
+
+/// A block node that hands its parameters' gradients over ([`crate::param_grads`]): its only
+/// inputs are the block's input, or the leading rows and the shared tail.
+struct Sunk(BlockNode);
+
+impl CustomOp1 for Sunk {
+    fn name(&self) -> &'static str {
+        "gr1-fused-block"
+    }
+
+    fn cpu_fwd(&self, _: &CpuStorage, _: &Layout) -> Result<(CpuStorage, Shape)> {
+        self.0.out.take("fused block")
+    }
+
+    fn bwd(&self, x: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+        let input = x.detach().contiguous()?;
+        let need = self.0.has_variables();
+        let (dx, _, dparams) = self.0.grads(&input, None, &grad.detach(), need)?;
+        self.0.hand_over(dparams)?;
+        Ok(x.track_op().then_some(dx))
+    }
+}
+
+impl CustomOp2 for Sunk {
+    fn name(&self) -> &'static str {
+        "gr1-fused-block-shared-tail"
+    }
+
+    fn cpu_fwd(
+        &self,
+        _: &CpuStorage,
+        _: &Layout,
+        _: &CpuStorage,
+        _: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        self.0.out.take("fused block")
+    }
+
+    fn bwd(
+        &self,
+        head: &Tensor,
+        tail: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let (h, t) = (head.detach().contiguous()?, tail.detach().contiguous()?);
+        let need = self.0.has_variables();
+        let (dh, dt, dparams) = self.0.grads(&h, Some(&t), &grad.detach(), need)?;
+        self.0.hand_over(dparams)?;
+        Ok((
+            head.track_op().then_some(dh),
+            dt.filter(|_| tail.track_op()),
+        ))
+    }
+}
+
 impl CustomOp2 for BlockNode {
     fn name(&self) -> &'static str {
         "gr1-fused-block"
@@ -604,6 +702,24 @@ mod tests {
         out
     }
 
+    /// `count` ViT blocks (`blocks.{i}`) of fresh variables, their norms and biases moved off
+    /// the default 1 and 0 so that their gradients matter.
+    fn vit_blocks(cfg: &VitBlockConfig, count: usize) -> (VarMap, Vec<VitBlock>) {
+        let dev = Device::Cpu;
+        let varmap = VarMap::new();
+        let vb = VarBuilder::from_varmap(&varmap, DType::F32, &dev);
+        let blocks = (0..count)
+            .map(|i| VitBlock::new(cfg, vb.pp(format!("blocks.{i}"))).unwrap())
+            .collect();
+        for (name, var) in varmap.data().lock().unwrap().iter() {
+            if name.contains("norm") || name.ends_with("bias") {
+                let t = Tensor::randn(0f32, 0.5, var.dims(), &dev).unwrap();
+                var.set(&(var.as_tensor() + t).unwrap()).unwrap();
+            }
+        }
+        (varmap, blocks)
+    }
+
     /// The same values bit for bit, none of them all zero.
     fn assert_same(a: &[(String, Vec<f32>)], b: &[(String, Vec<f32>)]) {
         assert_eq!(a.len(), b.len());
@@ -626,18 +742,7 @@ mod tests {
             qkv_bias: true,
             layer_norm_eps: 1e-5,
         };
-        let varmap = VarMap::new();
-        let vb = VarBuilder::from_varmap(&varmap, DType::F32, &dev);
-        let blocks: Vec<VitBlock> = (0..2)
-            .map(|i| VitBlock::new(&cfg, vb.pp(format!("blocks.{i}"))).unwrap())
-            .collect();
-        // The default init leaves the norms at 1 and 0; move them so their gradients matter.
-        for (name, var) in varmap.data().lock().unwrap().iter() {
-            if name.contains("norm") || name.ends_with("bias") {
-                let t = Tensor::randn(0f32, 0.5, var.dims(), &dev).unwrap();
-                var.set(&(var.as_tensor() + t).unwrap()).unwrap();
-            }
-        }
+        let (varmap, blocks) = vit_blocks(&cfg, 2);
         let x = Var::from_tensor(&Tensor::randn(0f32, 1.0, (3, 13, 32), &dev).unwrap()).unwrap();
         let r = Tensor::randn(0f32, 1.0, (3, 13, 32), &dev).unwrap();
         let run = |fused: bool| {
@@ -674,15 +779,8 @@ mod tests {
             qkv_bias: true,
             layer_norm_eps: 1e-5,
         };
-        let varmap = VarMap::new();
-        let block =
-            VitBlock::new(&cfg, VarBuilder::from_varmap(&varmap, DType::F32, &dev)).unwrap();
-        for (name, var) in varmap.data().lock().unwrap().iter() {
-            if name.contains("norm") || name.ends_with("bias") {
-                let t = Tensor::randn(0f32, 0.5, var.dims(), &dev).unwrap();
-                var.set(&(var.as_tensor() + t).unwrap()).unwrap();
-            }
-        }
+        let (varmap, mut blocks) = vit_blocks(&cfg, 1);
+        let block = blocks.remove(0);
         let head = Var::from_tensor(&Tensor::randn(0f32, 1.0, (5, 3, 24), &dev).unwrap()).unwrap();
         let tail = Var::from_tensor(&Tensor::randn(0f32, 1.0, (17, 24), &dev).unwrap()).unwrap();
         let r = Tensor::randn(0f32, 1.0, (5, 20, 24), &dev).unwrap();
@@ -723,6 +821,67 @@ mod tests {
             assert!(diff <= 2e-6 * scale, "{name}: {diff} (scale {scale})");
             assert!(a.iter().any(|v| *v != 0.0), "{name} is all zero");
         }
+    }
+
+    /// Inside `param_grads::collect`, the blocks (plain and with a shared tail) hand their
+    /// parameters' gradients over: the same values bit for bit as through the packed input,
+    /// none of them left in candle's store; differentiated outside `collect`, a clear error.
+    #[test]
+    fn handed_over_gradients_equal_the_packed_ones_bit_for_bit() {
+        use crate::param_grads;
+        set_kernel_set(KernelSet::Fast);
+        let dev = Device::Cpu;
+        let cfg = VitBlockConfig {
+            dim: 24,
+            num_heads: 3,
+            mlp_ratio: 2.0,
+            qkv_bias: true,
+            layer_norm_eps: 1e-5,
+        };
+        let (varmap, blocks) = vit_blocks(&cfg, 2);
+        let head = Var::from_tensor(&Tensor::randn(0f32, 1.0, (5, 3, 24), &dev).unwrap()).unwrap();
+        let tail = Var::from_tensor(&Tensor::randn(0f32, 1.0, (17, 24), &dev).unwrap()).unwrap();
+        let r = Tensor::randn(0f32, 1.0, (5, 20, 24), &dev).unwrap();
+        let forward = || {
+            let y = blocks[0]
+                .forward_with_shared_tail(head.as_tensor(), tail.as_tensor())
+                .unwrap();
+            blocks[1].forward(&y).unwrap()
+        };
+        let named = |y: &Tensor, grad: &dyn Fn(&Tensor) -> Option<Tensor>| {
+            let mut out = vec![("output".to_string(), values(y))];
+            for (name, t) in [("head", head.as_tensor()), ("tail", tail.as_tensor())] {
+                out.push((name.into(), values(&grad(t).unwrap())));
+            }
+            for (name, var) in varmap.data().lock().unwrap().iter() {
+                let g = grad(var.as_tensor()).unwrap_or_else(|| panic!("{name}"));
+                out.push((name.clone(), values(&g)));
+            }
+            out
+        };
+        let before = calls();
+        let y = forward();
+        let store = y.mul(&r).unwrap().sum_all().unwrap().backward().unwrap();
+        let packed = named(&y, &|t| store.get(t).cloned());
+
+        let ((y, store), sunk) = param_grads::collect(|| {
+            let y = forward();
+            let store = y.mul(&r)?.sum_all()?.backward()?;
+            candle_core::Result::Ok((y, store))
+        })
+        .unwrap();
+        assert_eq!(calls(), before + 4, "all four blocks ran fused");
+        assert_eq!(sunk.len(), 2 * 12, "every parameter handed over");
+        for var in varmap.all_vars() {
+            assert!(store.get(var.as_tensor()).is_none(), "left in the store");
+        }
+        let handed = named(&y, &|t| param_grads::gradient(t, &store, &sunk).unwrap());
+        assert_eq!(handed.len(), 3 + 2 * 12);
+        assert_same(&handed, &packed);
+
+        let (y, _) = param_grads::collect(|| candle_core::Result::Ok(forward())).unwrap();
+        let err = y.sum_all().unwrap().backward().unwrap_err().to_string();
+        assert!(err.contains("differentiated outside it"), "{err}");
     }
 
     /// With frozen parameters only the input's gradient is made, and it is the same.

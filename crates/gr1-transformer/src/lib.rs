@@ -43,6 +43,7 @@ pub mod linear;
 mod live_keys;
 pub mod media_attention;
 pub mod norm;
+pub mod param_grads;
 mod shared_tail_attention;
 pub mod vit_block;
 
