@@ -22,7 +22,7 @@ impl Activation {
     /// Applies the activation.
     pub fn apply(self, xs: &Tensor) -> Result<Tensor> {
         match self {
-            Self::Relu => xs.relu(),
+            Self::Relu => crate::kernels::relu(xs),
             Self::Gelu => crate::kernels::gelu(xs),
             Self::GeluNew => xs.gelu(),
             Self::QuickGelu => crate::kernels::quick_gelu(xs),

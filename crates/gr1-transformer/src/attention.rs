@@ -215,7 +215,7 @@ impl RecomputedAttention {
         if let Some(live) = &self.live {
             // The dropped keys' probabilities are exactly 0, and so are their gradients.
             let [dq, dk, dv] = self.grads(&q, &live.select(&k)?, &live.select(&v)?, &g)?;
-            return Tensor::cat(&[dq, live.scatter(&dk)?, live.scatter(&dv)?], 2);
+            return live.packed_grad(&dq, &dk, &dv);
         }
         let fused = self.fused_backward(
             crate::kernels::attention::attention_backward_packed,

@@ -135,7 +135,9 @@ fn draw<T: Copy + Send + Sync>(n: usize, p: f32, dropped: T, kept: T) -> Vec<T> 
     const BLOCK: usize = 1 << 16;
     let seed = next_seed();
     let threshold = (p as f64 * u64::MAX as f64) as u64;
-    let mut out = vec![kept; n];
+    // Every element is written below; starting from `dropped` (0 in every use) lets the
+    // allocator hand over zeroed pages instead of a fill on this thread.
+    let mut out = vec![dropped; n];
     out.par_chunks_mut(BLOCK)
         .enumerate()
         .for_each(|(i, block)| {

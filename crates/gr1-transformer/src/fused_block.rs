@@ -209,6 +209,11 @@ fn residual_dropout(p: Option<f32>, t: &Tensor) -> Result<Option<Tensor>> {
     }
 }
 
+/// `a + b` in one parallel pass (candle's `add` bits), for the activation-sized gradients.
+fn sum(a: &Tensor, b: &Tensor) -> Result<Tensor> {
+    Tensor::from_vec(crate::kernels::residual(a, b, None)?, a.shape(), a.device())
+}
+
 fn times(t: Tensor, mask: &Option<Tensor>) -> Result<Tensor> {
     match mask {
         Some(m) => t.mul(m),
@@ -323,7 +328,7 @@ fn node(
     let c = norm(&x1, slots.ln_2)?;
     let h = linear(&c, slots.fc1)?;
     let g = match spec.activation {
-        Activation::Relu => h.relu()?,
+        Activation::Relu => crate::kernels::relu(&h)?,
         _ => crate::kernels::gelu(&h)?,
     };
     let f = linear(&g, slots.fc2)?;
@@ -436,7 +441,7 @@ impl BlockNode {
         let dc = linear(&s.c, fc1, &dh)?;
         let (dx1_ln, dw2, db2) =
             crate::kernels::layer_norm_backward(&s.x1, &self.params[ln_2.0], self.eps, &dc)?;
-        let dx1 = (dy + dx1_ln)?;
+        let dx1 = sum(dy, &dx1_ln)?;
         // Attention branch: x1 = x + drop(proj(attn(qkv(ln_1(x))))).
         let dp = times(dx1.clone(), &s.drop_attn)?;
         let d_o = linear(&s.o, proj, &dp)?;
@@ -477,7 +482,7 @@ impl BlockNode {
                 }
                 let (dx_ln, dw_h, db_h) = ln_1_backward(x, &da)?;
                 let (dt_ln, dw_t, db_t) = ln_1_backward(tail, &da_tail)?;
-                let dx = (dx1.narrow(1, 0, q)? + dx_ln)?;
+                let dx = sum(&dx1.narrow(1, 0, q)?, &dx_ln)?;
                 let dtail = (sum_over_batch(&dx1.narrow(1, q, n)?)? + dt_ln)?;
                 (dx, Some(dtail), (dw_h + dw_t)?, (db_h + db_t)?)
             }
@@ -487,7 +492,7 @@ impl BlockNode {
                 };
                 let da = linear(&s.a, qkv, &dqkv)?;
                 let (dx_ln, dw1, db1) = ln_1_backward(x, &da)?;
-                ((dx1 + dx_ln)?, None, dw1, db1)
+                (sum(&dx1, &dx_ln)?, None, dw1, db1)
             }
         };
         if !need_params {

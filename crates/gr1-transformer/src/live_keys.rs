@@ -10,6 +10,9 @@
 //! attention then runs on the live keys only, and the dropped keys' gradients are exactly 0.
 
 use candle_core::{Result, Tensor};
+use rayon::prelude::*;
+
+use crate::kernels::attention::{with_view, View};
 
 /// A bias at or below this masks a key (GR-1's masks are -1e4).
 pub(crate) const DEAD_BIAS: f32 = -1e3;
@@ -22,6 +25,8 @@ const MARGIN: f32 = -88.0;
 pub(crate) struct LiveKeys {
     /// Indices of the live columns (u32), for `index_select`.
     pub(crate) index: Tensor,
+    /// The same indices.
+    live: std::sync::Arc<[usize]>,
     /// How many keys there were.
     pub(crate) keys: usize,
     /// `keep` and `bias` restricted to the live columns.
@@ -47,6 +52,7 @@ struct DeadColumns {
     /// live) with their keep and bias.
     kept: Vec<Vec<(usize, f32, f32)>>,
     index: Tensor,
+    live: std::sync::Arc<[usize]>,
     keep: Option<Tensor>,
     bias: Tensor,
 }
@@ -102,50 +108,42 @@ impl DeadColumns {
             dead,
             dead_bias,
             kept,
+            live: live.iter().map(|&t| t as usize).collect(),
             keep: keep.map(select).transpose()?,
             bias: select(bias)?,
             index,
         }))
     }
 
-    /// Whether every row of `q` `(b, nq, h d)` against `k` provably gives the dead columns
-    /// probability 0.
-    fn proven(
-        &self,
-        qv: &[f32],
-        kk: &[f32],
-        (b, heads, d): (usize, usize, usize),
-        scale: f32,
-    ) -> bool {
-        let (nq, nk, c) = (self.nq, self.nk, heads * d);
+    /// Whether every row of `q` `(b, nq, h d)` against `k` `(b, nk, h d)` provably gives the
+    /// dead columns probability 0: one task per batch element and head, each row's sums in
+    /// element order (the same bound on any thread count).
+    fn proven(&self, q: &View<'_>, k: &View<'_>, heads: usize, scale: f32) -> bool {
+        let (b, nq, c) = q.dims();
+        let (nk, d) = (self.nk, c / heads);
         let dot = |a: &[f32], b: &[f32]| a.iter().zip(b).map(|(x, y)| x * y).sum::<f32>();
-        for bi in 0..b {
+        (0..b * heads).into_par_iter().all(|task| {
+            let (bi, h) = (task / heads, task % heads);
             let blk = if self.blocks == 1 { 0 } else { bi };
-            for h in 0..heads {
-                let key = |t: usize| head(kk, (bi * nk + t) * c + h * d, d);
-                let k_max = (0..nk)
-                    .filter(|&t| self.dead[t])
-                    .map(|t| dot(key(t), key(t)).sqrt())
-                    .fold(0f32, f32::max);
-                for r in 0..nq {
-                    let qr = head(qv, (bi * nq + r) * c + h * d, d);
-                    let at = blk * nq + r;
-                    let dropped =
-                        self.dead_bias[at] + (scale * dot(qr, qr).sqrt() * k_max).max(0.0) * 1.001;
-                    let kept = self.kept[at]
-                        .iter()
-                        .map(|&(t, kp, bias)| scale * dot(qr, key(t)) * kp + bias)
-                        .fold(f32::NEG_INFINITY, f32::max);
-                    let slack = 1e-3 * (dropped.abs() + kept.abs());
-                    // (NaN fails the proof too.)
-                    let proven = dropped - kept < MARGIN - slack;
-                    if !proven {
-                        return false;
-                    }
-                }
-            }
-        }
-        true
+            let key = |t: usize| head(k.row(bi, t), h * d, d);
+            let k_max = (0..nk)
+                .filter(|&t| self.dead[t])
+                .map(|t| dot(key(t), key(t)).sqrt())
+                .fold(0f32, f32::max);
+            (0..nq).all(|r| {
+                let qr = head(q.row(bi, r), h * d, d);
+                let at = blk * nq + r;
+                let dropped =
+                    self.dead_bias[at] + (scale * dot(qr, qr).sqrt() * k_max).max(0.0) * 1.001;
+                let kept = self.kept[at]
+                    .iter()
+                    .map(|&(t, kp, bias)| scale * dot(qr, key(t)) * kp + bias)
+                    .fold(f32::NEG_INFINITY, f32::max);
+                let slack = 1e-3 * (dropped.abs() + kept.abs());
+                // (NaN fails the proof too.)
+                dropped - kept < MARGIN - slack
+            })
+        })
     }
 }
 
@@ -195,27 +193,88 @@ impl LiveKeys {
         if columns.nq != nq || columns.nk != nk || (columns.blocks != 1 && columns.blocks != b) {
             return Ok(None);
         }
-        let (qv, kk) = (values(q)?, values(k)?);
-        if !columns.proven(&qv, &kk, (b, heads, c / heads), scale as f32) {
+        let proven = with_view(q, |q| {
+            with_view(k, |k| columns.proven(q, k, heads, scale as f32))
+        });
+        if proven.flatten() != Some(true) {
             return Ok(None);
         }
         Ok(Some(Self {
             index: columns.index.clone(),
+            live: columns.live.clone(),
             keys: nk,
             keep: columns.keep.clone(),
             bias: Some(columns.bias.clone()),
         }))
     }
 
-    /// `(b, nk, c)` keys or values restricted to the live columns.
+    /// `(b, nk, c)` keys or values restricted to the live columns: the rows gathered in
+    /// parallel from where they lie (a slice of the packed projection, say).
     pub(crate) fn select(&self, t: &Tensor) -> Result<Tensor> {
-        t.contiguous()?.index_select(&self.index, 1)
+        let gathered = with_view(t, |v| {
+            let (b, _, c) = v.dims();
+            let n = self.live.len();
+            let mut out = vec![0f32; b * n * c];
+            out.par_chunks_mut(c.max(1))
+                .enumerate()
+                .for_each(|(i, row)| row.copy_from_slice(v.row(i / n, self.live[i % n])));
+            Tensor::from_vec(out, (b, n, c), t.device())
+        });
+        match gathered {
+            Some(t) => t,
+            None => t.contiguous()?.index_select(&self.index, 1),
+        }
     }
 
-    /// A `(b, live, c)` gradient put back at the live rows of `(b, nk, c)`, zero elsewhere.
-    pub(crate) fn scatter(&self, g: &Tensor) -> Result<Tensor> {
-        let (b, _, c) = g.dims3()?;
-        Tensor::zeros((b, self.keys, c), g.dtype(), g.device())?.index_add(&self.index, g, 1)
+    /// The packed `(b, nk, 3 c)` gradient of a self-attention's q|k|v from `dq` `(b, nk, c)`
+    /// and the live keys' `dk`, `dv` `(b, live, c)`: the dropped keys' rows of `dk` and `dv`
+    /// are 0. One parallel pass over the rows.
+    pub(crate) fn packed_grad(&self, dq: &Tensor, dk: &Tensor, dv: &Tensor) -> Result<Tensor> {
+        let (b, nk, c) = dq.dims3()?;
+        let n = self.live.len();
+        if nk != self.keys || dk.dims() != [b, n, c] || dv.dims() != [b, n, c] {
+            candle_core::bail!(
+                "live keys: gradients {:?}, {:?}, {:?} for {} keys, {n} live",
+                dq.dims(),
+                dk.dims(),
+                dv.dims(),
+                self.keys
+            )
+        }
+        // Where each key's row lies among the live ones.
+        let mut at = vec![None; nk];
+        for (i, &t) in self.live.iter().enumerate() {
+            at[t] = Some(i);
+        }
+        let packed = with_view(dq, |q| {
+            with_view(dk, |k| {
+                with_view(dv, |v| {
+                    let mut out = vec![0f32; b * nk * 3 * c];
+                    out.par_chunks_mut((3 * c).max(1))
+                        .enumerate()
+                        .for_each(|(i, row)| {
+                            let (bi, t) = (i / nk, i % nk);
+                            row[..c].copy_from_slice(q.row(bi, t));
+                            if let Some(j) = at[t] {
+                                row[c..2 * c].copy_from_slice(k.row(bi, j));
+                                row[2 * c..].copy_from_slice(v.row(bi, j));
+                            }
+                        });
+                    out
+                })
+            })
+        })
+        .flatten()
+        .flatten();
+        match packed {
+            Some(out) => Tensor::from_vec(out, (b, nk, 3 * c), dq.device()),
+            None => {
+                let scatter = |g: &Tensor| {
+                    Tensor::zeros((b, nk, c), g.dtype(), g.device())?.index_add(&self.index, g, 1)
+                };
+                Tensor::cat(&[dq.clone(), scatter(dk)?, scatter(dv)?], 2)
+            }
+        }
     }
 }
 
@@ -308,6 +367,51 @@ mod tests {
             }
         }
         assert!(g.iter().flatten().any(|v| v[c..].iter().any(|&x| x != 0.0)));
+    }
+
+    /// The parallel gather of the live keys from a slice of the packed projection, and the
+    /// packed gradient with the dropped keys' rows 0, equal candle's `index_select` and
+    /// `index_add` + `cat` bit for bit; a gradient of the wrong shape is refused.
+    #[test]
+    fn gathers_and_scatters_like_index_select_and_index_add() {
+        let dev = Device::Cpu;
+        let (b, steps, tokens, queries, heads, d) = (2, 3, 7, 3, 2, 8);
+        let (n, c) = (steps * tokens, heads * d);
+        let (keep, bias) = trunk_mask(b, steps, tokens, queries);
+        let qkv = Tensor::from_vec(ramp(b * n * 3 * c, 5, 1.0), (b, n, 3 * c), &dev).unwrap();
+        let (q, k) = (qkv.narrow(2, 0, c).unwrap(), qkv.narrow(2, c, c).unwrap());
+        let live = LiveKeys::find(&q, &k, heads, 0.25, (Some(&keep), Some(&bias)))
+            .unwrap()
+            .expect("dead keys");
+        let m = steps * (tokens - queries);
+        let bits = |t: &Tensor| -> Vec<u32> {
+            let v: Vec<f32> = t.flatten_all().unwrap().to_vec1().unwrap();
+            v.iter().map(|x| x.to_bits()).collect()
+        };
+        let gathered = live.select(&k).unwrap();
+        let expected = k
+            .contiguous()
+            .unwrap()
+            .index_select(&live.index, 1)
+            .unwrap();
+        assert_eq!(gathered.dims(), &[b, m, c]);
+        assert_eq!(bits(&gathered), bits(&expected));
+
+        let dq = Tensor::from_vec(ramp(b * n * c, 6, 1.0), (b, n, c), &dev).unwrap();
+        let dk = Tensor::from_vec(ramp(b * m * c, 7, 1.0), (b, m, c), &dev).unwrap();
+        let dv = Tensor::from_vec(ramp(b * m * c, 8, 1.0), (b, m, c), &dev).unwrap();
+        let scatter = |g: &Tensor| {
+            Tensor::zeros((b, n, c), g.dtype(), &dev)
+                .unwrap()
+                .index_add(&live.index, g, 1)
+                .unwrap()
+        };
+        let expected = Tensor::cat(&[dq.clone(), scatter(&dk), scatter(&dv)], 2).unwrap();
+        let packed = live.packed_grad(&dq, &dk, &dv).unwrap();
+        assert_eq!(packed.dims(), &[b, n, 3 * c]);
+        assert_eq!(bits(&packed), bits(&expected));
+        let err = live.packed_grad(&dq, &dq, &dv).unwrap_err().to_string();
+        assert!(err.contains("live keys: gradients"), "{err}");
     }
 
     /// No dead column, or a row whose bound fails (a query so large that a masked score could

@@ -21,7 +21,7 @@ use super::head_products::{self as hp, Rows, Scalars};
 use super::SyncPtr;
 
 /// A read-only f32 view of a 3-D tensor `(b, n, c)` whose last dimension is contiguous.
-struct View<'a> {
+pub(crate) struct View<'a> {
     data: &'a [f32],
     offset: usize,
     batch_stride: usize,
@@ -44,6 +44,25 @@ impl<'a> View<'a> {
             dims: (dims[0], dims[1], dims[2]),
         })
     }
+
+    /// `(b, n, c)`.
+    pub(crate) fn dims(&self) -> (usize, usize, usize) {
+        self.dims
+    }
+
+    /// Row `r` of batch element `bi`: its `c` values.
+    pub(crate) fn row(&self, bi: usize, r: usize) -> &'a [f32] {
+        let at = self.offset + bi * self.batch_stride + r * self.row_stride;
+        &self.data[at..at + self.dims.2]
+    }
+}
+
+/// `f` on the view of `t`, an f32 CPU tensor `(b, n, c)` whose last dimension is contiguous
+/// (a slice of a packed projection, say); None for any other tensor.
+pub(crate) fn with_view<R>(t: &Tensor, f: impl FnOnce(&View<'_>) -> R) -> Option<R> {
+    let (s, l) = cpu_f32(t)?;
+    let view = View::new(as_f32(&s), l)?;
+    Some(f(&view))
 }
 
 fn cpu_f32(t: &Tensor) -> Option<(candle_core::StorageRef<'_>, &Layout)> {

@@ -171,6 +171,16 @@ multiversion! {
 }
 
 multiversion! {
+    /// `out[i] = max(x[i], 0)`, ReLU as candle computes it (`f32::max`, so NaN comes out 0 and
+    /// the sign of a zero as candle's).
+    pub fn relu_slice(x: &[f32], out: &mut [MaybeUninit<f32>]) {
+        for (o, &v) in out.iter_mut().zip(x) {
+            o.write(v.max(0.0));
+        }
+    }
+}
+
+multiversion! {
     /// `out[i] = g[i] * (x[i] >= 0)`, ReLU's backward pass as candle computes it (a product
     /// with 1 or 0, so the sign of a zero and NaN gradients come out the same).
     pub fn relu_backward_slice(x: &[f32], g: &[f32], out: &mut [MaybeUninit<f32>]) {

@@ -437,6 +437,17 @@ impl CustomOp1 for GeluOp {
     }
 }
 
+/// ReLU, `max(x, 0)`, in parallel chunks with candle's bits (`relu()`), for inference and
+/// the fused blocks' forward pass; candle's differentiable `relu` on tracked tensors.
+pub fn relu(x: &Tensor) -> Result<Tensor> {
+    if fast_ok(&[x]) {
+        x.contiguous()?
+            .apply_op1_no_bwd(&Elementwise("gr1-relu", math::relu_slice))
+    } else {
+        x.relu()
+    }
+}
+
 /// The backward pass of the exact GELU at `x` for the output's gradient `grad`.
 pub(crate) fn gelu_backward(x: &Tensor, grad: &Tensor) -> Result<Tensor> {
     activation_backward(x, grad, "gelu backward", math::gelu_backward_slice)
@@ -525,6 +536,35 @@ pub(crate) mod head_products;
 mod tests {
     use super::*;
     use candle_core::{Device, Var};
+
+    /// ReLU in parallel chunks gives candle's bits: signed zeros, NaN, infinities, odd sizes
+    /// across the chunk boundary; on a tracked tensor it stays differentiable.
+    #[test]
+    fn relu_gives_candles_bits() -> Result<()> {
+        set_kernel_set(KernelSet::Fast);
+        let specials = [
+            -0.0f32,
+            0.0,
+            f32::NAN,
+            f32::INFINITY,
+            f32::NEG_INFINITY,
+            -1e-40,
+        ];
+        for n in [1usize, 6, 1025, (1 << 16) + 3] {
+            let v: Vec<f32> = (0..n)
+                .map(|i| specials.get(i).copied().unwrap_or((i % 13) as f32 - 6.5))
+                .collect();
+            let x = Tensor::from_vec(v, n, &Device::Cpu)?;
+            let bits = |t: &Tensor| -> Result<Vec<u32>> {
+                Ok(t.to_vec1::<f32>()?.iter().map(|x| x.to_bits()).collect())
+            };
+            assert_eq!(bits(&relu(&x)?)?, bits(&x.relu()?)?, "{n}");
+        }
+        let x = Var::from_vec(vec![-1f32, 2.0], 2, &Device::Cpu)?;
+        let g = relu(x.as_tensor())?.sum_all()?.backward()?;
+        assert_eq!(g.get(x.as_tensor()).unwrap().to_vec1::<f32>()?, [0.0, 1.0]);
+        Ok(())
+    }
 
     #[test]
     fn trainable_gelu_matches_candles_gelu_and_its_gradient() -> Result<()> {
