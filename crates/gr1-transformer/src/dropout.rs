@@ -8,6 +8,8 @@
 
 use std::cell::Cell;
 
+use std::mem::MaybeUninit;
+
 use candle_core::{DType, Device, Result, Shape, Tensor};
 
 thread_local! {
@@ -50,14 +52,14 @@ fn mix(mut z: u64) -> u64 {
 /// the loop vectorises.
 #[inline(always)]
 fn fill<T: Copy>(
-    out: &mut [T],
+    out: &mut [MaybeUninit<T>],
     (seed, start): (u64, u64),
     threshold: u64,
     (dropped, kept): (T, T),
 ) {
     for (j, o) in (start + 1..).zip(out.iter_mut()) {
         let z = mix(seed.wrapping_add(j.wrapping_mul(GOLDEN)));
-        *o = if z < threshold { dropped } else { kept };
+        o.write(if z < threshold { dropped } else { kept });
     }
 }
 
@@ -67,12 +69,17 @@ fn fill<T: Copy>(
 /// The CPU must have AVX-512F and AVX-512DQ.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx512dq,avx512bw,avx512vl")]
-unsafe fn fill_avx512<T: Copy>(out: &mut [T], at: (u64, u64), threshold: u64, values: (T, T)) {
+unsafe fn fill_avx512<T: Copy>(
+    out: &mut [MaybeUninit<T>],
+    at: (u64, u64),
+    threshold: u64,
+    values: (T, T),
+) {
     fill(out, at, threshold, values)
 }
 
 /// [`fill`] on the widest vectors this CPU has.
-fn fill_fast<T: Copy>(out: &mut [T], at: (u64, u64), threshold: u64, values: (T, T)) {
+fn fill_fast<T: Copy>(out: &mut [MaybeUninit<T>], at: (u64, u64), threshold: u64, values: (T, T)) {
     #[cfg(target_arch = "x86_64")]
     if std::arch::is_x86_feature_detected!("avx512f")
         && std::arch::is_x86_feature_detected!("avx512dq")
@@ -135,9 +142,10 @@ fn draw<T: Copy + Send + Sync>(n: usize, p: f32, dropped: T, kept: T) -> Vec<T> 
     const BLOCK: usize = 1 << 16;
     let seed = next_seed();
     let threshold = (p as f64 * u64::MAX as f64) as u64;
-    // Every element is written below; starting from `dropped` (0 in every use) lets the
-    // allocator hand over zeroed pages instead of a fill on this thread.
-    let mut out = vec![dropped; n];
+    // Written in parallel below, with no fill on this thread first.
+    let mut out: Vec<MaybeUninit<T>> = Vec::with_capacity(n);
+    // SAFETY: MaybeUninit needs no initialisation.
+    unsafe { out.set_len(n) };
     out.par_chunks_mut(BLOCK)
         .enumerate()
         .for_each(|(i, block)| {
@@ -148,7 +156,10 @@ fn draw<T: Copy + Send + Sync>(n: usize, p: f32, dropped: T, kept: T) -> Vec<T> 
                 (dropped, kept),
             );
         });
-    out
+    // SAFETY: the blocks cover every element and `fill` writes each one; MaybeUninit<T> has
+    // T's layout.
+    let mut out = std::mem::ManuallyDrop::new(out);
+    unsafe { Vec::from_raw_parts(out.as_mut_ptr() as *mut T, n, out.capacity()) }
 }
 
 #[cfg(test)]

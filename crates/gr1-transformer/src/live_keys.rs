@@ -9,6 +9,8 @@
 //! PyTorch's is exactly 0. Where the proof fails for any row, nothing is dropped. The
 //! attention then runs on the live keys only, and the dropped keys' gradients are exactly 0.
 
+use std::mem::MaybeUninit;
+
 use candle_core::{Result, Tensor};
 use rayon::prelude::*;
 
@@ -214,10 +216,15 @@ impl LiveKeys {
         let gathered = with_view(t, |v| {
             let (b, _, c) = v.dims();
             let n = self.live.len();
-            let mut out = vec![0f32; b * n * c];
-            out.par_chunks_mut(c.max(1))
-                .enumerate()
-                .for_each(|(i, row)| row.copy_from_slice(v.row(i / n, self.live[i % n])));
+            let out = crate::kernels::filled(b * n * c, |out| {
+                out.par_chunks_mut(c.max(1))
+                    .enumerate()
+                    .for_each(|(i, row)| {
+                        for (o, &x) in row.iter_mut().zip(v.row(i / n, self.live[i % n])) {
+                            o.write(x);
+                        }
+                    })
+            });
             Tensor::from_vec(out, (b, n, c), t.device())
         });
         match gathered {
@@ -249,18 +256,26 @@ impl LiveKeys {
         let packed = with_view(dq, |q| {
             with_view(dk, |k| {
                 with_view(dv, |v| {
-                    let mut out = vec![0f32; b * nk * 3 * c];
-                    out.par_chunks_mut((3 * c).max(1))
-                        .enumerate()
-                        .for_each(|(i, row)| {
-                            let (bi, t) = (i / nk, i % nk);
-                            row[..c].copy_from_slice(q.row(bi, t));
-                            if let Some(j) = at[t] {
-                                row[c..2 * c].copy_from_slice(k.row(bi, j));
-                                row[2 * c..].copy_from_slice(v.row(bi, j));
-                            }
-                        });
-                    out
+                    crate::kernels::filled(b * nk * 3 * c, |out| {
+                        out.par_chunks_mut((3 * c).max(1))
+                            .enumerate()
+                            .for_each(|(i, row)| {
+                                let (bi, t) = (i / nk, i % nk);
+                                let (rq, rest) = row.split_at_mut(c);
+                                let (rk, rv) = rest.split_at_mut(c);
+                                let put = |o: &mut [MaybeUninit<f32>], x: Option<&[f32]>| match x {
+                                    Some(x) => o.iter_mut().zip(x).for_each(|(o, &x)| {
+                                        o.write(x);
+                                    }),
+                                    None => o.iter_mut().for_each(|o| {
+                                        o.write(0.0);
+                                    }),
+                                };
+                                put(rq, Some(q.row(bi, t)));
+                                put(rk, at[t].map(|j| k.row(bi, j)));
+                                put(rv, at[t].map(|j| v.row(bi, j)));
+                            })
+                    })
                 })
             })
         })
