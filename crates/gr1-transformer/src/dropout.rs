@@ -7,7 +7,6 @@
 //! call order (the forward pass is deterministic, so the order is too).
 
 use std::cell::Cell;
-
 use std::mem::MaybeUninit;
 
 use candle_core::{DType, Device, Result, Shape, Tensor};

@@ -520,6 +520,19 @@ impl BlockNode {
 }
 
 impl BlockNode {
+    /// [`Self::grads`] on detached, contiguous copies of the node's inputs and gradient.
+    fn backward(
+        &self,
+        x: &Tensor,
+        tail: Option<&Tensor>,
+        grad: &Tensor,
+        need_params: bool,
+    ) -> Result<(Tensor, Option<Tensor>, Vec<Tensor>)> {
+        let x = x.detach().contiguous()?;
+        let tail = tail.map(|t| t.detach().contiguous()).transpose()?;
+        self.grads(&x, tail.as_ref(), &grad.detach(), need_params)
+    }
+
     /// Hands the parameters' gradients over, each variable's own ([`Sunk`]).
     fn hand_over(&self, dparams: Vec<Tensor>) -> Result<()> {
         let vars = self.vars.as_deref().unwrap_or_default();
@@ -553,9 +566,7 @@ impl CustomOp1 for Sunk {
     }
 
     fn bwd(&self, x: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
-        let input = x.detach().contiguous()?;
-        let need = self.0.has_variables();
-        let (dx, _, dparams) = self.0.grads(&input, None, &grad.detach(), need)?;
+        let (dx, _, dparams) = self.0.backward(x, None, grad, self.0.has_variables())?;
         self.0.hand_over(dparams)?;
         Ok(x.track_op().then_some(dx))
     }
@@ -583,9 +594,9 @@ impl CustomOp2 for Sunk {
         _res: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>)> {
-        let (h, t) = (head.detach().contiguous()?, tail.detach().contiguous()?);
-        let need = self.0.has_variables();
-        let (dh, dt, dparams) = self.0.grads(&h, Some(&t), &grad.detach(), need)?;
+        let (dh, dt, dparams) = self
+            .0
+            .backward(head, Some(tail), grad, self.0.has_variables())?;
         self.0.hand_over(dparams)?;
         Ok((
             head.track_op().then_some(dh),
@@ -616,8 +627,7 @@ impl CustomOp2 for BlockNode {
         _res: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>)> {
-        let input = x.detach().contiguous()?;
-        let (dx, _, dparams) = self.grads(&input, None, &grad.detach(), packed.track_op())?;
+        let (dx, _, dparams) = self.backward(x, None, grad, packed.track_op())?;
         let dpacked = packed.track_op().then(|| self.pack(&dparams)).transpose()?;
         Ok((x.track_op().then_some(dx), dpacked))
     }
@@ -648,8 +658,7 @@ impl CustomOp3 for BlockNode {
         _res: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let (h, t) = (head.detach().contiguous()?, tail.detach().contiguous()?);
-        let (dh, dt, dparams) = self.grads(&h, Some(&t), &grad.detach(), packed.track_op())?;
+        let (dh, dt, dparams) = self.backward(head, Some(tail), grad, packed.track_op())?;
         let dpacked = packed.track_op().then(|| self.pack(&dparams)).transpose()?;
         Ok((
             head.track_op().then_some(dh),

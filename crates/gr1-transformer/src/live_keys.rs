@@ -25,10 +25,8 @@ const MARGIN: f32 = -88.0;
 
 /// The live key columns of one attention and its masks restricted to them.
 pub(crate) struct LiveKeys {
-    /// Indices of the live columns (u32), for `index_select`.
-    pub(crate) index: Tensor,
-    /// The same indices.
-    live: std::sync::Arc<[usize]>,
+    /// Indices of the live columns, in order.
+    pub(crate) live: std::sync::Arc<[usize]>,
     /// How many keys there were.
     pub(crate) keys: usize,
     /// `keep` and `bias` restricted to the live columns.
@@ -53,7 +51,6 @@ struct DeadColumns {
     /// Per block and row, the kept scores' columns (the first live key, and the row's own when
     /// live) with their keep and bias.
     kept: Vec<Vec<(usize, f32, f32)>>,
-    index: Tensor,
     live: std::sync::Arc<[usize]>,
     keep: Option<Tensor>,
     bias: Tensor,
@@ -113,7 +110,6 @@ impl DeadColumns {
             live: live.iter().map(|&t| t as usize).collect(),
             keep: keep.map(select).transpose()?,
             bias: select(bias)?,
-            index,
         }))
     }
 
@@ -202,12 +198,18 @@ impl LiveKeys {
             return Ok(None);
         }
         Ok(Some(Self {
-            index: columns.index.clone(),
             live: columns.live.clone(),
             keys: nk,
             keep: columns.keep.clone(),
             bias: Some(columns.bias.clone()),
         }))
+    }
+
+    /// The live columns as a u32 index tensor, for candle's `index_select` / `index_add` on
+    /// tensors that are not f32 views.
+    pub(crate) fn index(&self, device: &candle_core::Device) -> Result<Tensor> {
+        let live: Vec<u32> = self.live.iter().map(|&t| t as u32).collect();
+        Tensor::new(live.as_slice(), device)
     }
 
     /// `(b, nk, c)` keys or values restricted to the live columns: the rows gathered in
@@ -229,7 +231,7 @@ impl LiveKeys {
         });
         match gathered {
             Some(t) => t,
-            None => t.contiguous()?.index_select(&self.index, 1),
+            None => t.contiguous()?.index_select(&self.index(t.device())?, 1),
         }
     }
 
@@ -284,8 +286,9 @@ impl LiveKeys {
         match packed {
             Some(out) => Tensor::from_vec(out, (b, nk, 3 * c), dq.device()),
             None => {
+                let index = self.index(dq.device())?;
                 let scatter = |g: &Tensor| {
-                    Tensor::zeros((b, nk, c), g.dtype(), g.device())?.index_add(&self.index, g, 1)
+                    Tensor::zeros((b, nk, c), g.dtype(), g.device())?.index_add(&index, g, 1)
                 };
                 Tensor::cat(&[dq.clone(), scatter(dk)?, scatter(dv)?], 2)
             }
@@ -346,7 +349,7 @@ mod tests {
         let live = LiveKeys::find(&q, &k, heads, scale, (Some(&keep), Some(&bias)))
             .unwrap()
             .expect("the query tokens' keys are dead");
-        assert_eq!(live.index.dims(), &[steps * (tokens - queries)]);
+        assert_eq!(live.live.len(), steps * (tokens - queries));
         let weights = Tensor::from_vec(ramp(b * n * c, 4, 1.0), (b, n, c), &Device::Cpu).unwrap();
         let run = |all: bool| {
             crate::attention::tests::KEEP_ALL_KEYS.with(|f| f.set(all));
@@ -407,7 +410,7 @@ mod tests {
         let expected = k
             .contiguous()
             .unwrap()
-            .index_select(&live.index, 1)
+            .index_select(&live.index(&dev).unwrap(), 1)
             .unwrap();
         assert_eq!(gathered.dims(), &[b, m, c]);
         assert_eq!(bits(&gathered), bits(&expected));
@@ -418,7 +421,7 @@ mod tests {
         let scatter = |g: &Tensor| {
             Tensor::zeros((b, n, c), g.dtype(), &dev)
                 .unwrap()
-                .index_add(&live.index, g, 1)
+                .index_add(&live.index(&dev).unwrap(), g, 1)
                 .unwrap()
         };
         let expected = Tensor::cat(&[dq.clone(), scatter(&dk), scatter(&dv)], 2).unwrap();
