@@ -4,7 +4,7 @@
 //! A clip dataset is a folder with `manifest.jsonl`, one JSON object per line:
 //! `{"clip_id": str, "source": str (video uid or file), "start_sec": f64, "end_sec": f64,
 //! "narration": str, "frames_dir": str (relative to the manifest), "fps": f64}` and, in each
-//! `frames_dir`, the frames as `000000.jpg` / `.png`, in order. [`prepare_from_narrations`]
+//! `frames_dir`, the frames as `000000.jpg` / `.png`, in order. [`clips_from_narrations`]
 //! builds such a folder from Ego4D's `annotations/narration.json` and its videos, with the
 //! `ffmpeg` command.
 

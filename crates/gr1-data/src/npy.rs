@@ -2,7 +2,7 @@
 //! and the pickle payload of a 0-d object array (`np.save` of a dict).
 //!
 //! Numeric arrays are read with their stored dtype and converted by the caller's request
-//! ([`Array::to_f32`], [`Array::to_u8`], [`Array::to_i64`]); object arrays are refused except
+//! ([`Array::to_f32`], [`Array::to_i64`]); object arrays are refused except
 //! through [`object_payload`].
 
 use std::io::Read as _;

@@ -10,7 +10,7 @@ use candle_core::Device;
 use gr1_data::loader::SampleSource;
 use gr1_encoders::ClipTokenizer;
 use gr1_model::weights::WeightStore;
-use gr1_model::{Gr1, Gr1Config};
+use gr1_model::{Gr1, Gr1Config, Kernels};
 use gr1_sim::chain::draw_chains;
 use gr1_sim::rollout::{summarize, EvalConfig, EvalSummary, ZeroPolicy};
 use gr1_train::sources::{open_source, validation_batches};
@@ -188,6 +188,7 @@ fn eval_model(trainer: &Trainer) -> Result<(Gr1, gr1_model::weights::LoadedWeigh
         trainer.model.config(),
         &store,
         &Device::Cpu,
+        trainer.model.kernels(),
     )?)
 }
 
@@ -374,13 +375,15 @@ pub fn run_demo(cfg: &DemoConfig, out: &Path, ui: &mut dyn Ui) -> Result<DemoRep
 }
 
 /// Evaluates a model folder (e.g. a demo's `model/`) in the world with `cfg`'s chains, step
-/// budget and phrasings, through the policy server; the zero policy on the same chains too.
+/// budget and phrasings, through the policy server running with `kernels`; the zero policy on
+/// the same chains too.
 pub fn evaluate_model_dir(
     dir: &Path,
     cfg: &DemoConfig,
+    kernels: Kernels,
     ui: &mut dyn Ui,
 ) -> Result<BTreeMap<String, EvalSummary>> {
-    let (model, _) = gr1_model::io::load_model_dir(dir, &Device::Cpu)?;
+    let (model, _) = gr1_model::io::load_model_dir(dir, &Device::Cpu, kernels)?;
     let size = model.config().mae.img_size;
     let chains = eval_chains(cfg);
     let ecfg = EvalConfig {

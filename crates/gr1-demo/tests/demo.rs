@@ -65,7 +65,8 @@ fn the_same_seed_gives_the_same_data_losses_and_evaluation() {
         assert!(a.path().join(f).exists(), "{f} missing");
     }
     assert!(a.path().join("images/step_00000003_static.png").exists());
-    gr1_model::io::load_model_dir(&a.path().join("model"), &candle_core::Device::Cpu).unwrap();
+    let (dir, cpu) = (a.path().join("model"), candle_core::Device::Cpu);
+    gr1_model::io::load_model_dir(&dir, &cpu, gr1_model::Kernels::FAST).unwrap();
     assert_eq!(ra.data.train_frames, rb.data.train_frames);
     for k in ["pretrain", "finetune"] {
         assert_eq!(ra.training[k].first_loss, rb.training[k].first_loss, "{k}");

@@ -62,12 +62,13 @@ fn zero_rows(tensors: &mut BTreeMap<String, Tensor>, key: &str, rows: usize) -> 
 /// let cfg = ClipTextConfig { embed_dim: 16, context_length: 77, vocab_size: 49408,
 ///     transformer_width: 16, transformer_heads: 2, transformer_layers: 2, layer_norm_eps: 1e-5 };
 /// let varmap = VarMap::new();
-/// ClipTextEncoder::new(&cfg, VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu))?;
+/// let k = gr1_transformer::Kernels::FAST;
+/// ClipTextEncoder::new(&cfg, k, VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu))?;
 /// let mut tensors: BTreeMap<String, Tensor> = varmap.data().lock().unwrap().iter()
 ///     .map(|(k, v)| (k.clone(), v.as_tensor().clone())).collect();
 /// bag_of_words_init(&mut tensors, "", &cfg)?;
 /// let vb = VarBuilder::from_tensors(tensors.into_iter().collect(), DType::F32, &Device::Cpu);
-/// let text = ClipTextEncoder::new(&cfg, vb)?;
+/// let text = ClipTextEncoder::new(&cfg, k, vb)?;
 ///
 /// let tok = ClipTokenizer::embedded();
 /// let ids = |s: &str| Tensor::new(tok.encode(s, true).unwrap(), &Device::Cpu)?.unsqueeze(0);

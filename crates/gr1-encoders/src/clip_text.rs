@@ -15,7 +15,7 @@
 use candle_core::{DType, Module, Result, Tensor};
 use candle_nn::VarBuilder;
 use gr1_transformer::attention::{multi_head_attention, ScoreMask};
-use gr1_transformer::{Activation, LayerNorm, Linear};
+use gr1_transformer::{Activation, Kernels, LayerNorm, Linear};
 use serde::{Deserialize, Serialize};
 
 /// OpenAI CLIP's text-side constructor arguments (`clip.model.CLIP`).
@@ -66,22 +66,24 @@ struct ResidualAttentionBlock {
     c_fc: Linear,
     c_proj: Linear,
     heads: usize,
+    kernels: Kernels,
 }
 
 impl ResidualAttentionBlock {
-    fn new(cfg: &ClipTextConfig, vb: VarBuilder) -> Result<Self> {
+    fn new(cfg: &ClipTextConfig, k: Kernels, vb: VarBuilder) -> Result<Self> {
         let w = cfg.transformer_width;
         let attn = vb.pp("attn");
         let in_w = attn.get((3 * w, w), "in_proj_weight")?;
         let in_b = attn.get(3 * w, "in_proj_bias")?;
         Ok(Self {
-            ln_1: LayerNorm::new(w, cfg.layer_norm_eps, vb.pp("ln_1"))?,
-            in_proj: Linear::from_tensors(in_w, Some(in_b)),
-            out_proj: Linear::new(w, w, attn.pp("out_proj"))?,
-            ln_2: LayerNorm::new(w, cfg.layer_norm_eps, vb.pp("ln_2"))?,
-            c_fc: Linear::new(w, 4 * w, vb.pp("mlp").pp("c_fc"))?,
-            c_proj: Linear::new(4 * w, w, vb.pp("mlp").pp("c_proj"))?,
+            ln_1: LayerNorm::new(w, cfg.layer_norm_eps, k, vb.pp("ln_1"))?,
+            in_proj: Linear::from_tensors(in_w, Some(in_b), k),
+            out_proj: Linear::new(w, w, k, attn.pp("out_proj"))?,
+            ln_2: LayerNorm::new(w, cfg.layer_norm_eps, k, vb.pp("ln_2"))?,
+            c_fc: Linear::new(w, 4 * w, k, vb.pp("mlp").pp("c_fc"))?,
+            c_proj: Linear::new(4 * w, w, k, vb.pp("mlp").pp("c_proj"))?,
             heads: cfg.transformer_heads,
+            kernels: k,
         })
     }
 
@@ -98,9 +100,10 @@ impl ResidualAttentionBlock {
             keep: None,
             bias: Some(causal_bias),
         };
-        let attn = multi_head_attention(&q, &k, &v, self.heads, scale, mask, None)?;
+        let attn = multi_head_attention(&q, &k, &v, self.heads, scale, mask, None, self.kernels)?;
         let xs = (xs + self.out_proj.forward(&attn)?)?;
-        let hidden = Activation::QuickGelu.apply(&self.c_fc.forward(&self.ln_2.forward(&xs)?)?)?;
+        let hidden = self.c_fc.forward(&self.ln_2.forward(&xs)?)?;
+        let hidden = Activation::QuickGelu.apply(&hidden, self.kernels)?;
         &xs + self.c_proj.forward(&hidden)?
     }
 }
@@ -118,16 +121,18 @@ pub struct ClipTextEncoder {
 
 impl ClipTextEncoder {
     /// Loads the text tower from `vb` positioned at the CLIP root (GR-1: `model_clip`).
-    pub fn new(cfg: &ClipTextConfig, vb: VarBuilder) -> Result<Self> {
+    pub fn new(cfg: &ClipTextConfig, k: Kernels, vb: VarBuilder) -> Result<Self> {
         let w = cfg.transformer_width;
         let token_embedding = vb
             .pp("token_embedding")
             .get((cfg.vocab_size, w), "weight")?;
         let positional_embedding = vb.get((cfg.context_length, w), "positional_embedding")?;
         let resblocks = (0..cfg.transformer_layers)
-            .map(|i| ResidualAttentionBlock::new(cfg, vb.pp("transformer").pp("resblocks").pp(i)))
+            .map(|i| {
+                ResidualAttentionBlock::new(cfg, k, vb.pp("transformer").pp("resblocks").pp(i))
+            })
             .collect::<Result<Vec<_>>>()?;
-        let ln_final = LayerNorm::new(w, cfg.layer_norm_eps, vb.pp("ln_final"))?;
+        let ln_final = LayerNorm::new(w, cfg.layer_norm_eps, k, vb.pp("ln_final"))?;
         let text_projection = vb.get((w, cfg.embed_dim), "text_projection")?;
         Ok(Self {
             token_embedding,

@@ -11,25 +11,27 @@
 //! * [`StateEncoder`]: arm pose + one-hot gripper -> one token;
 //! * [`ClipTokenizer`]: OpenAI's `clip.tokenize` (77 ids), with the vocabulary embedded.
 //!
-//! Each takes a `candle_nn::VarBuilder` positioned at its checkpoint prefix. A tiny MAE encoder
-//! with zero weights, to show the shapes:
+//! Each takes a `candle_nn::VarBuilder` positioned at its checkpoint prefix and the
+//! [`gr1_transformer::Kernels`] it runs with. A tiny MAE encoder with zero weights, to show the
+//! shapes:
 //!
 //! ```
 //! use candle_core::{DType, Device, Tensor};
 //! use candle_nn::VarBuilder;
 //! use gr1_encoders::{MaeConfig, MaeImageEncoder, PerceiverResampler, PerceiverResamplerConfig};
+//! use gr1_transformer::Kernels;
 //!
 //! # fn main() -> candle_core::Result<()> {
 //! let dev = Device::Cpu;
 //! let cfg = MaeConfig { embed_dim: 32, depth: 1, num_heads: 2, ..MaeConfig::vit_base_patch16() };
-//! let mae = MaeImageEncoder::new(&cfg, VarBuilder::zeros(DType::F32, &dev))?;
+//! let mae = MaeImageEncoder::new(&cfg, Kernels::FAST, VarBuilder::zeros(DType::F32, &dev))?;
 //! let images = Tensor::zeros((2, 3, 224, 224), DType::F32, &dev)?;
 //! let features = mae.forward(&images)?;
 //! assert_eq!(features.cls.dims(), &[2, 32]);
 //! assert_eq!(features.patches.dims(), &[2, 196, 32]);
 //!
 //! let rcfg = PerceiverResamplerConfig { dim: 32, depth: 1, dim_head: 8, heads: 2, ..PerceiverResamplerConfig::gr1_calvin() };
-//! let resampler = PerceiverResampler::new(&rcfg, VarBuilder::zeros(DType::F32, &dev))?;
+//! let resampler = PerceiverResampler::new(&rcfg, Kernels::FAST, VarBuilder::zeros(DType::F32, &dev))?;
 //! assert_eq!(resampler.forward_frames(&features.patches)?.dims(), &[2, 9, 32]);
 //! # Ok(())
 //! # }

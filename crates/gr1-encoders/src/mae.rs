@@ -13,7 +13,7 @@
 
 use candle_core::{Module, Result, Tensor};
 use candle_nn::VarBuilder;
-use gr1_transformer::{LayerNorm, Linear, VitBlock, VitBlockConfig};
+use gr1_transformer::{Kernels, LayerNorm, Linear, VitBlock, VitBlockConfig};
 use serde::{Deserialize, Serialize};
 
 /// Constructor arguments of the MAE ViT encoder.
@@ -103,19 +103,19 @@ pub struct MaeImageEncoder {
 
 impl MaeImageEncoder {
     /// Loads the encoder from `vb` positioned at its root (GR-1: `model_mae`).
-    pub fn new(cfg: &MaeConfig, vb: VarBuilder) -> Result<Self> {
+    pub fn new(cfg: &MaeConfig, k: Kernels, vb: VarBuilder) -> Result<Self> {
         let (d, c, p) = (cfg.embed_dim, cfg.in_chans, cfg.patch_size);
         let proj = vb.pp("patch_embed").pp("proj");
         let conv_w = proj.get((d, c, p, p), "weight")?;
         let conv_b = proj.get(d, "bias")?;
-        let patch_proj = Linear::from_tensors(conv_w.reshape((d, c * p * p))?, Some(conv_b));
+        let patch_proj = Linear::from_tensors(conv_w.reshape((d, c * p * p))?, Some(conv_b), k);
         let cls_token = vb.get((1, 1, d), "cls_token")?;
         let pos_embed = vb.get((1, cfg.num_patches() + 1, d), "pos_embed")?;
         let block_cfg = cfg.block();
         let blocks = (0..cfg.depth)
-            .map(|i| VitBlock::new(&block_cfg, vb.pp("blocks").pp(i)))
+            .map(|i| VitBlock::new(&block_cfg, k, vb.pp("blocks").pp(i)))
             .collect::<Result<Vec<_>>>()?;
-        let norm = LayerNorm::new(d, cfg.layer_norm_eps, vb.pp("norm"))?;
+        let norm = LayerNorm::new(d, cfg.layer_norm_eps, k, vb.pp("norm"))?;
         Ok(Self {
             patch_proj,
             cls_token,

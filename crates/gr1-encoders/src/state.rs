@@ -7,7 +7,7 @@
 
 use candle_core::{Module, Result, Tensor};
 use candle_nn::VarBuilder;
-use gr1_transformer::Linear;
+use gr1_transformer::{Kernels, Linear};
 use serde::{Deserialize, Serialize};
 
 /// Sizes of the state encoder.
@@ -42,12 +42,12 @@ pub struct StateEncoder {
 
 impl StateEncoder {
     /// Loads the three layers from `vb` positioned at the GR-1 root.
-    pub fn new(cfg: &StateEncoderConfig, vb: VarBuilder) -> Result<Self> {
+    pub fn new(cfg: &StateEncoderConfig, k: Kernels, vb: VarBuilder) -> Result<Self> {
         let h = cfg.hidden_size;
         Ok(Self {
-            embed_arm_state: Linear::new(cfg.arm_dim, h, vb.pp("embed_arm_state"))?,
-            embed_gripper_state: Linear::new(cfg.gripper_dim, h, vb.pp("embed_gripper_state"))?,
-            embed_state: Linear::new(2 * h, h, vb.pp("embed_state"))?,
+            embed_arm_state: Linear::new(cfg.arm_dim, h, k, vb.pp("embed_arm_state"))?,
+            embed_gripper_state: Linear::new(cfg.gripper_dim, h, k, vb.pp("embed_gripper_state"))?,
+            embed_state: Linear::new(2 * h, h, k, vb.pp("embed_state"))?,
         })
     }
 

@@ -1,5 +1,5 @@
 //! GR-1's action head (spec section 6): `pred_act_mlps.0`, `pred_act_mlps.1`, then
-//! `pred_arm_act` and `pred_gripper_act` on the [ACT] token of every timestep.
+//! `pred_arm_act` and `pred_gripper_act` on the \[ACT\] token of every timestep.
 //!
 //! bytedance/GR-1@4a2e956:models/gr1.py applies the two `pred_act_mlps` layers in a loop with
 //! **no activation** between or after them, so the whole head is one affine map; the four layers
@@ -8,13 +8,13 @@
 
 use candle_core::{Module, Result, Tensor};
 use candle_nn::VarBuilder;
-use gr1_transformer::Linear;
+use gr1_transformer::{Kernels, Linear};
 use serde::{Deserialize, Serialize};
 
 /// Sizes of the action head.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ActionHeadConfig {
-    /// Width of the [ACT] token (H, 384).
+    /// Width of the \[ACT\] token (H, 384).
     pub hidden_size: usize,
     /// Width of the two stacked layers (`hidden_size / 2` = 192 in the official code).
     pub mlp_hidden: usize,
@@ -52,15 +52,16 @@ pub struct ActionHead {
 
 impl ActionHead {
     /// Loads the four layers from `vb` positioned at the GR-1 root.
-    pub fn new(cfg: &ActionHeadConfig, vb: VarBuilder) -> Result<Self> {
+    pub fn new(cfg: &ActionHeadConfig, k: Kernels, vb: VarBuilder) -> Result<Self> {
+        let (h, hidden) = (cfg.hidden_size, cfg.mlp_hidden);
         let mlps = vb.pp("pred_act_mlps");
         Ok(Self {
             pred_act_mlps: [
-                Linear::new(cfg.hidden_size, cfg.mlp_hidden, mlps.pp(0))?,
-                Linear::new(cfg.mlp_hidden, cfg.mlp_hidden, mlps.pp(1))?,
+                Linear::new(h, hidden, k, mlps.pp(0))?,
+                Linear::new(hidden, hidden, k, mlps.pp(1))?,
             ],
-            pred_arm_act: Linear::new(cfg.mlp_hidden, cfg.arm_dim, vb.pp("pred_arm_act"))?,
-            pred_gripper_act: Linear::new(cfg.mlp_hidden, 1, vb.pp("pred_gripper_act"))?,
+            pred_arm_act: Linear::new(hidden, cfg.arm_dim, k, vb.pp("pred_arm_act"))?,
+            pred_gripper_act: Linear::new(hidden, 1, k, vb.pp("pred_gripper_act"))?,
         })
     }
 

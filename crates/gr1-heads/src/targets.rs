@@ -8,6 +8,7 @@
 //! `sqrt(var + 1e-6)`; GR-1 differs).
 
 use candle_core::{Result, Tensor, D};
+use gr1_kernels::Kernels;
 
 /// `(..., c, h, w)` images -> `(..., (h/p) * (w/p), p * p * c)` patches in `(py, px, c)` order.
 pub fn patchify(images: &Tensor, patch: usize) -> Result<Tensor> {
@@ -40,20 +41,12 @@ pub fn normalize_patches(patches: &Tensor) -> Result<Tensor> {
 
 /// The video target for images `(..., c, h, w)`: patchified and, if `normalize`, normalised.
 ///
-/// For contiguous f32 CPU images (and gr1's kernels selected) this is one parallel pass that
-/// gathers each patch and normalises it where it lies, its mean and deviation summed in f64;
-/// otherwise, and with candle's kernels, the composition of [`patchify`] and
+/// For contiguous f32 CPU images with gr1's kernels this is one parallel pass
+/// ([`gr1_kernels::pixel_targets`]); otherwise the composition of [`patchify`] and
 /// [`normalize_patches`] (a strided copy and five passes over the patches, on one thread).
-pub fn pixel_targets(images: &Tensor, patch: usize, normalize: bool) -> Result<Tensor> {
-    let fast = gr1_transformer::kernels::kernel_set() == gr1_transformer::kernels::KernelSet::Fast;
-    if fast && images.rank() >= 3 {
-        let shape = patch_shape(images.dims(), patch)?;
-        let values = gr1_transformer::kernels::with_f32_values(images, |v| {
-            gather_patches(v, images.dims(), patch, normalize)
-        });
-        if let Some(values) = values {
-            return Tensor::from_vec(values, shape, images.device());
-        }
+pub fn pixel_targets(images: &Tensor, patch: usize, normalize: bool, k: Kernels) -> Result<Tensor> {
+    if let Some(targets) = gr1_kernels::pixel_targets(k, images, patch, normalize) {
+        return targets;
     }
     let patches = patchify(images, patch)?;
     if normalize {
@@ -61,63 +54,6 @@ pub fn pixel_targets(images: &Tensor, patch: usize, normalize: bool) -> Result<T
     } else {
         Ok(patches)
     }
-}
-
-/// The shape [`patchify`] gives images of `dims`.
-fn patch_shape(dims: &[usize], patch: usize) -> Result<Vec<usize>> {
-    let (lead, tail) = dims.split_at(dims.len() - 3);
-    let (c, h, w) = (tail[0], tail[1], tail[2]);
-    if patch == 0 || h % patch != 0 || w % patch != 0 {
-        candle_core::bail!("image {h}x{w} is not a multiple of the patch size {patch}")
-    }
-    let mut shape = lead.to_vec();
-    shape.extend([(h / patch) * (w / patch), patch * patch * c]);
-    Ok(shape)
-}
-
-/// The patches of row-major images `(..., c, h, w)` in [`patchify`]'s order, each normalised
-/// as [`normalize_patches`] does when `normalize`; one task per row of patches.
-fn gather_patches(images: &[f32], dims: &[usize], patch: usize, normalize: bool) -> Vec<f32> {
-    use rayon::prelude::*;
-    let (c, h, w) = (
-        dims[dims.len() - 3],
-        dims[dims.len() - 2],
-        dims[dims.len() - 1],
-    );
-    let (gw, p) = (w / patch, patch);
-    let per_patch = p * p * c;
-    let mut out = vec![0f32; images.len()];
-    out.par_chunks_mut((gw * per_patch).max(1))
-        .enumerate()
-        .for_each(|(row, out_row)| {
-            // row = image * gh + gy
-            let (img, gy) = (row / (h / p), row % (h / p));
-            let image = &images[img * c * h * w..(img + 1) * c * h * w];
-            for (gx, target) in out_row.chunks_exact_mut(per_patch).enumerate() {
-                for py in 0..p {
-                    for px in 0..p {
-                        let (y, x) = (gy * p + py, gx * p + px);
-                        for ch in 0..c {
-                            target[(py * p + px) * c + ch] = image[(ch * h + y) * w + x];
-                        }
-                    }
-                }
-                if normalize {
-                    let n = per_patch as f64;
-                    let mean = target.iter().map(|&v| v as f64).sum::<f64>() / n;
-                    let var = target
-                        .iter()
-                        .map(|&v| (v as f64 - mean).powi(2))
-                        .sum::<f64>()
-                        / (n - 1.0);
-                    let denom = var.sqrt() + 1e-6;
-                    for v in target.iter_mut() {
-                        *v = ((*v as f64 - mean) / denom) as f32;
-                    }
-                }
-            }
-        });
-    out
 }
 
 /// Undoes [`normalize_patches`] for display with a reference patch's statistics, as MAE's
@@ -188,13 +124,8 @@ mod tests {
             .collect();
         let img = Tensor::from_vec(v, &dims[..], &Device::Cpu)?;
         for normalize in [false, true] {
-            let fast = pixel_targets(&img, 4, normalize)?;
-            let patches = patchify(&img, 4)?;
-            let reference = if normalize {
-                normalize_patches(&patches)?
-            } else {
-                patches
-            };
+            let fast = pixel_targets(&img, 4, normalize, Kernels::FAST)?;
+            let reference = pixel_targets(&img, 4, normalize, Kernels::CANDLE)?;
             assert_eq!(fast.dims(), reference.dims());
             let (a, e) = (
                 fast.flatten_all()?.to_vec1::<f32>()?,

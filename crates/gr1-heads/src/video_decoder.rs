@@ -1,4 +1,4 @@
-//! GR-1's video-prediction decoder (spec section 5): from the [OBS] query outputs of a timestep
+//! GR-1's video-prediction decoder (spec section 5): from the \[OBS\] query outputs of a timestep
 //! to the 196 patches of the future frame.
 //!
 //! bytedance/GR-1@4a2e956:models/gr1.py: `decoder_embed` on the 10 query outputs; 196 mask tokens
@@ -13,7 +13,7 @@
 
 use candle_core::{Module, Result, Tensor};
 use candle_nn::{Init, VarBuilder};
-use gr1_transformer::{LayerNorm, Linear, VitBlock, VitBlockConfig};
+use gr1_transformer::{Kernels, LayerNorm, Linear, VitBlock, VitBlockConfig};
 use serde::{Deserialize, Serialize};
 
 use crate::sincos::sincos_2d;
@@ -113,7 +113,7 @@ pub struct VideoDecoder {
 
 impl VideoDecoder {
     /// Loads the decoder from `vb` positioned at the GR-1 root.
-    pub fn new(cfg: &VideoDecoderConfig, vb: VarBuilder) -> Result<Self> {
+    pub fn new(cfg: &VideoDecoderConfig, k: Kernels, vb: VarBuilder) -> Result<Self> {
         let h = cfg.hidden_size;
         let n = cfg.num_patches();
         let decoder_pos_embed = if vb.contains_tensor("decoder_pos_embed") {
@@ -129,14 +129,14 @@ impl VideoDecoder {
             layer_norm_eps: cfg.layer_norm_eps,
         };
         Ok(Self {
-            decoder_embed: Linear::new(h, h, vb.pp("decoder_embed"))?,
+            decoder_embed: Linear::new(h, h, k, vb.pp("decoder_embed"))?,
             mask_token: vb.get_with_hints((1, 1, 1, h), "mask_token", Init::Const(0.0))?,
             decoder_pos_embed,
             decoder_blocks: (0..cfg.depth)
-                .map(|i| VitBlock::new(&block, vb.pp("decoder_blocks").pp(i)))
+                .map(|i| VitBlock::new(&block, k, vb.pp("decoder_blocks").pp(i)))
                 .collect::<Result<Vec<_>>>()?,
-            decoder_norm: LayerNorm::new(h, cfg.layer_norm_eps, vb.pp("decoder_norm"))?,
-            decoder_pred: Linear::new(h, cfg.patch_values(), vb.pp("decoder_pred"))?,
+            decoder_norm: LayerNorm::new(h, cfg.layer_norm_eps, k, vb.pp("decoder_norm"))?,
+            decoder_pred: Linear::new(h, cfg.patch_values(), k, vb.pp("decoder_pred"))?,
             cfg: cfg.clone(),
         })
     }

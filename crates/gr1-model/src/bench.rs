@@ -10,7 +10,7 @@ use std::time::Instant;
 use candle_core::{DType, Device, Tensor};
 
 use crate::gr1::{Camera, Gr1, Gr1Inputs, RobotState, TokenInputs};
-use crate::TrainingTargets;
+use crate::{Kernels, TrainingTargets};
 
 /// The samples of one workload.
 #[derive(Debug, Clone)]
@@ -153,14 +153,14 @@ pub fn model_workloads(
             };
             model
                 .core
-                .forward_tokens(&tokens, &layout, false, None)
+                .forward_tokens(&tokens, &layout, None, None)
                 .map(drop)
         },
     )?);
     push(time(
         "(c) whole evaluation step, everything re-encoded",
         repeats,
-        || model.forward(&inputs, &layout, false, None).map(drop),
+        || model.forward(&inputs, &layout, None, None).map(drop),
     )?);
     Ok(out)
 }
@@ -176,27 +176,24 @@ pub struct KernelTiming {
     pub gr1_ms: f64,
 }
 
-/// Times `f` under both kernel sets, alternating so that machine noise hits both alike.
+/// Times `f` under both kernel sets (`f` takes the set to run with), alternating so that machine
+/// noise hits both alike.
 pub fn time_both(
     name: &str,
     repeats: usize,
-    f: impl Fn() -> candle_core::Result<()>,
+    f: impl Fn(Kernels) -> candle_core::Result<()>,
 ) -> candle_core::Result<KernelTiming> {
-    use gr1_transformer::kernels::{set_kernel_set, KernelSet};
     let (mut a, mut b) = (Vec::new(), Vec::new());
-    for set in [KernelSet::Candle, KernelSet::Fast] {
-        set_kernel_set(set);
-        f()?; // warm-up
+    for k in [Kernels::CANDLE, Kernels::FAST] {
+        f(k)?; // warm-up
     }
     for _ in 0..repeats.max(1) {
-        for (set, out) in [(KernelSet::Candle, &mut a), (KernelSet::Fast, &mut b)] {
-            set_kernel_set(set);
+        for (k, out) in [(Kernels::CANDLE, &mut a), (Kernels::FAST, &mut b)] {
             let t = Instant::now();
-            f()?;
+            f(k)?;
             out.push(t.elapsed().as_secs_f64() * 1e3);
         }
     }
-    set_kernel_set(KernelSet::Fast);
     Ok(KernelTiming {
         name: name.to_string(),
         candle_ms: median(&a),
@@ -211,7 +208,8 @@ pub fn kernel_workloads(
     mut report: impl FnMut(&KernelTiming),
 ) -> candle_core::Result<Vec<KernelTiming>> {
     use gr1_transformer::attention::{multi_head_attention, ScoreMask};
-    use gr1_transformer::{kernels, Activation, LayerNorm, Linear};
+    use gr1_transformer::norm::softmax_last_dim;
+    use gr1_transformer::{Activation, LayerNorm, Linear};
     let dev = Device::Cpu;
     let r = |shape: &[usize]| Tensor::randn(0f32, 1.0, shape, &dev);
     let mut out = Vec::new();
@@ -220,7 +218,7 @@ pub fn kernel_workloads(
         out.push(t);
     };
     let a = r(&[2048, 2048])?;
-    push(time_both("f32 matmul 2048^3", repeats, || {
+    push(time_both("f32 matmul 2048^3", repeats, |_| {
         a.matmul(&a).map(drop)
     })?);
     let x = r(&[1970, 768])?;
@@ -228,15 +226,19 @@ pub fn kernel_workloads(
         ("linear 1970x768 -> 2304 (qkv)", 2304),
         ("linear 1970x768 -> 3072 (fc1)", 3072),
     ] {
-        let lin = Linear::from_tensors(r(&[n_out, 768])?, Some(r(&[n_out])?));
-        push(time_both(name, repeats, || {
-            candle_core::Module::forward(&lin, &x).map(drop)
+        let (w, b) = (r(&[n_out, 768])?, r(&[n_out])?);
+        let lin = |k| Linear::from_tensors(w.clone(), Some(b.clone()), k);
+        let both = [lin(Kernels::CANDLE), lin(Kernels::FAST)];
+        push(time_both(name, repeats, |k| {
+            candle_core::Module::forward(&both[(k == Kernels::FAST) as usize], &x).map(drop)
         })?);
     }
     let x3 = r(&[1970, 3072])?;
-    let fc2 = Linear::from_tensors(r(&[768, 3072])?, Some(r(&[768])?));
-    push(time_both("linear 1970x3072 -> 768 (fc2)", repeats, || {
-        candle_core::Module::forward(&fc2, &x3).map(drop)
+    let (w, b) = (r(&[768, 3072])?, r(&[768])?);
+    let fc2 = [Kernels::CANDLE, Kernels::FAST]
+        .map(|k| Linear::from_tensors(w.clone(), Some(b.clone()), k));
+    push(time_both("linear 1970x3072 -> 768 (fc2)", repeats, |k| {
+        candle_core::Module::forward(&fc2[(k == Kernels::FAST) as usize], &x3).map(drop)
     })?);
     let qkv = r(&[10, 197, 3 * 768])?;
     let (q, k, v) = (
@@ -247,36 +249,48 @@ pub fn kernel_workloads(
     push(time_both(
         "attention (10, 12, 197, 64), softmax(q k^T) v",
         repeats,
-        || multi_head_attention(&q, &k, &v, 12, 0.125, ScoreMask::default(), None).map(drop),
+        |kernels| {
+            let mask = ScoreMask::default();
+            multi_head_attention(&q, &k, &v, 12, 0.125, mask, None, kernels).map(drop)
+        },
     )?);
     let scores = r(&[10, 12, 197, 197])?;
     push(time_both(
         "softmax over the last dim (10, 12, 197, 197)",
         repeats,
-        || kernels::softmax_last_dim(&scores).map(drop),
+        |k| softmax_last_dim(&scores, k).map(drop),
     )?);
-    let ln = LayerNorm::from_tensors(r(&[768])?, r(&[768])?, 1e-6);
-    push(time_both("LayerNorm (1970 x 768)", repeats, || {
-        candle_core::Module::forward(&ln, &x).map(drop)
+    let (w, b) = (r(&[768])?, r(&[768])?);
+    let ln = [Kernels::CANDLE, Kernels::FAST]
+        .map(|k| LayerNorm::from_tensors(w.clone(), b.clone(), 1e-6, k));
+    push(time_both("LayerNorm (1970 x 768)", repeats, |k| {
+        candle_core::Module::forward(&ln[(k == Kernels::FAST) as usize], &x).map(drop)
     })?);
-    push(time_both("GELU (erf), 1970 x 3072", repeats, || {
-        Activation::Gelu.apply(&x3).map(drop)
+    push(time_both("GELU (erf), 1970 x 3072", repeats, |k| {
+        Activation::Gelu.apply(&x3, k).map(drop)
     })?);
     let ab = a.to_dtype(DType::BF16)?;
     push(time_both(
         "bf16 matmul 2048^3 (candle: widened to f32)",
         repeats,
-        || ab.matmul(&ab).map(drop),
+        |_| ab.matmul(&ab).map(drop),
     )?);
     let cfg = crate::Gr1Config::gr1_calvin();
     let zeros = crate::WeightStore::zeros();
     let (vb, _) = zeros.builder(DType::F32, &dev, None);
-    let mae = gr1_encoders::MaeImageEncoder::new(&cfg.mae, vb.pp("model_mae"))?;
+    let mae = [Kernels::CANDLE, Kernels::FAST]
+        .map(|k| gr1_encoders::MaeImageEncoder::new(&cfg.mae, k, vb.pp("model_mae")));
+    let [candle_mae, fast_mae] = mae;
+    let mae = [candle_mae?, fast_mae?];
     let images = r(&[10, 3, 224, 224])?;
     push(time_both(
         "whole MAE ViT-B/16 encoder, 10 images",
         repeats,
-        || mae.forward(&images).map(drop),
+        |k| {
+            mae[(k == Kernels::FAST) as usize]
+                .forward(&images)
+                .map(drop)
+        },
     )?);
     Ok(out)
 }

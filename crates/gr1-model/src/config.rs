@@ -17,11 +17,11 @@ use crate::error::{Error, Result};
 /// Which outputs a forward pass computes (the official `training_target` list).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 pub struct TrainingTargets {
-    /// Arm and gripper actions from the [ACT] query.
+    /// Arm and gripper actions from the \[ACT\] query.
     pub act_pred: bool,
-    /// Static-camera future frame from the [OBS] queries.
+    /// Static-camera future frame from the \[OBS\] queries.
     pub fwd_pred: bool,
-    /// Hand-camera future frame from the [OBS_HAND] queries.
+    /// Hand-camera future frame from the \[OBS_HAND\] queries.
     pub fwd_pred_hand: bool,
 }
 
@@ -278,7 +278,7 @@ impl Gr1Config {
         }
     }
 
-    /// The token layout of video pre-training (language, static-camera tokens, [OBS]).
+    /// The token layout of video pre-training (language, static-camera tokens, \[OBS\]).
     pub fn pretrain_layout(&self) -> TokenLayout {
         TokenLayout::pretrain(self.num_latents())
     }

@@ -16,7 +16,7 @@ pub enum Error {
     /// A configuration value is missing or wrong.
     #[error("{file}: field `{field}`: {message}")]
     Config {
-        /// The config file (or "<preset>").
+        /// The config file (or `"<preset>"`).
         file: String,
         /// The offending field.
         field: String,

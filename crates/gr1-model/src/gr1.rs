@@ -13,7 +13,7 @@
 //!   + embed_timestep[t] on every observation token (not on queries) <----------------+
 //!   -> per timestep [lang, state, 9 patches, CLS, 9 hand patches, hand CLS, ACT, 10 OBS, 10 OBS_HAND]
 //!   -> embed_ln -> GPT-2 (causal, key mask: padding and queries invisible) -> ln_f
-//!   -> [ACT] -> ActionHead -> arm (6) + gripper logit;  [OBS] -> VideoDecoder -> 196 x 768
+//!   -> \[ACT\] -> ActionHead -> arm (6) + gripper logit;  \[OBS\] -> VideoDecoder -> 196 x 768
 //! ```
 
 use std::collections::BTreeMap;
@@ -26,7 +26,9 @@ use gr1_encoders::{
 };
 use gr1_heads::targets::pixel_targets;
 use gr1_heads::{ActionHead, VideoDecoder};
-use gr1_transformer::{CausalTransformer, LayerNorm, Linear, TokenKind, TokenLayout};
+use gr1_transformer::{
+    CausalTransformer, DropoutStream, Kernels, LayerNorm, Linear, TokenKind, TokenLayout,
+};
 
 use crate::config::Gr1Config;
 
@@ -51,10 +53,10 @@ pub struct FrozenEncoders {
 
 impl FrozenEncoders {
     /// Loads both encoders from `vb` at the GR-1 root (`model_clip.*`, `model_mae.*`).
-    pub fn new(cfg: &Gr1Config, vb: VarBuilder) -> Result<Self> {
+    pub fn new(cfg: &Gr1Config, k: Kernels, vb: VarBuilder) -> Result<Self> {
         Ok(Self {
-            clip: ClipTextEncoder::new(&cfg.clip, vb.pp("model_clip"))?,
-            mae: MaeImageEncoder::new(&cfg.mae, vb.pp("model_mae"))?,
+            clip: ClipTextEncoder::new(&cfg.clip, k, vb.pp("model_clip"))?,
+            mae: MaeImageEncoder::new(&cfg.mae, k, vb.pp("model_mae"))?,
         })
     }
 
@@ -192,11 +194,12 @@ pub struct Gr1Core {
     pub action_head: ActionHead,
     /// The video decoder (shared by both cameras).
     pub decoder: VideoDecoder,
+    kernels: Kernels,
 }
 
 impl Gr1Core {
     /// Loads the trainable part from `vb` at the GR-1 root.
-    pub fn new(cfg: &Gr1Config, vb: VarBuilder) -> Result<Self> {
+    pub fn new(cfg: &Gr1Config, k: Kernels, vb: VarBuilder) -> Result<Self> {
         let h = cfg.hidden_size;
         let (img, patch, lang) = (cfg.mae.embed_dim, cfg.resampler.dim, cfg.clip.embed_dim);
         let normal = candle_nn::Init::Randn {
@@ -207,20 +210,21 @@ impl Gr1Core {
         Ok(Self {
             perceiver_resampler: PerceiverResampler::new(
                 &cfg.resampler,
+                k,
                 vb.pp("perceiver_resampler"),
             )?,
-            state_encoder: StateEncoder::new(&cfg.state, vb.clone())?,
+            state_encoder: StateEncoder::new(&cfg.state, k, vb.clone())?,
             embed_timestep: vb.pp("embed_timestep").get_with_hints(
                 (cfg.seq_len, h),
                 "weight",
                 normal,
             )?,
-            embed_lang: Linear::new(lang, h, vb.pp("embed_lang"))?,
-            embed_img: Linear::new(img, h, vb.pp("embed_img"))?,
-            embed_patch: Linear::new(patch, h, vb.pp("embed_patch"))?,
-            embed_hand_img: Linear::new(img, h, vb.pp("embed_hand_img"))?,
-            embed_hand_patch: Linear::new(patch, h, vb.pp("embed_hand_patch"))?,
-            embed_ln: LayerNorm::new(h, 1e-5, vb.pp("embed_ln"))?,
+            embed_lang: Linear::new(lang, h, k, vb.pp("embed_lang"))?,
+            embed_img: Linear::new(img, h, k, vb.pp("embed_img"))?,
+            embed_patch: Linear::new(patch, h, k, vb.pp("embed_patch"))?,
+            embed_hand_img: Linear::new(img, h, k, vb.pp("embed_hand_img"))?,
+            embed_hand_patch: Linear::new(patch, h, k, vb.pp("embed_hand_patch"))?,
+            embed_ln: LayerNorm::new(h, 1e-5, k, vb.pp("embed_ln"))?,
             action_queries: vb
                 .pp("action_queries")
                 .get_with_hints((1, h), "weight", normal)?,
@@ -232,16 +236,22 @@ impl Gr1Core {
                 "weight",
                 normal,
             )?,
-            transformer: CausalTransformer::new(&cfg.transformer, vb.pp("transformer"))?,
-            action_head: ActionHead::new(&cfg.action_head, vb.clone())?,
-            decoder: VideoDecoder::new(&cfg.decoder, vb)?,
+            transformer: CausalTransformer::new(&cfg.transformer, k, vb.pp("transformer"))?,
+            action_head: ActionHead::new(&cfg.action_head, k, vb.clone())?,
+            decoder: VideoDecoder::new(&cfg.decoder, k, vb)?,
             cfg: cfg.clone(),
+            kernels: k,
         })
     }
 
     /// The configuration.
     pub fn config(&self) -> &Gr1Config {
         &self.cfg
+    }
+
+    /// The kernels the model runs with.
+    pub fn kernels(&self) -> Kernels {
+        self.kernels
     }
 
     /// Normalised CLIP feature `(b, lang_dim)` -> language token `(b, H)`.
@@ -357,14 +367,13 @@ impl Gr1Core {
         Ok((stacked, key_mask))
     }
 
-    /// Runs the trunk and the heads the layout asks for. `targets` supplies the pixel targets
-    /// (computed by the caller from the input images). Returns the outputs and the trunk's
-    /// `last_hidden_state` `(b, l * n, H)`.
+    /// Runs the trunk and the heads the layout asks for. Returns the outputs and the trunk's
+    /// `last_hidden_state` `(b, l * n, H)`. `train` is the step's dropout stream in training.
     pub fn forward_tokens(
         &self,
         inputs: &TokenInputs<'_>,
         layout: &TokenLayout,
-        train: bool,
+        train: Option<&DropoutStream>,
         mut trace: Option<&mut Trace>,
     ) -> Result<(Gr1Outputs, Tensor)> {
         layout.validate().map_err(candle_core::Error::Msg)?;
@@ -422,12 +431,17 @@ pub struct Gr1 {
 }
 
 impl Gr1 {
-    /// Builds GR-1 from `vb` at the root of an official state dict.
-    pub fn new(cfg: &Gr1Config, vb: VarBuilder) -> Result<Self> {
+    /// Builds GR-1 from `vb` at the root of an official state dict, running with `k`.
+    pub fn new(cfg: &Gr1Config, k: Kernels, vb: VarBuilder) -> Result<Self> {
         Ok(Self {
-            encoders: FrozenEncoders::new(cfg, vb.clone())?,
-            core: Gr1Core::new(cfg, vb)?,
+            encoders: FrozenEncoders::new(cfg, k, vb.clone())?,
+            core: Gr1Core::new(cfg, k, vb)?,
         })
+    }
+
+    /// The kernels the model runs with.
+    pub fn kernels(&self) -> Kernels {
+        self.core.kernels()
     }
 
     /// The configuration.
@@ -435,13 +449,14 @@ impl Gr1 {
         self.core.config()
     }
 
-    /// The official forward pass with `layout` (see [`Gr1Config::layout`]); `train` enables
-    /// dropout. With `trace`, the fixture's intermediates (`inter.*`) are recorded.
+    /// The official forward pass with `layout` (see [`Gr1Config::layout`]); `train`, the
+    /// step's dropout stream, enables dropout. With `trace`, the fixture's intermediates
+    /// (`inter.*`) are recorded.
     pub fn forward(
         &self,
         inputs: &Gr1Inputs,
         layout: &TokenLayout,
-        train: bool,
+        train: Option<&DropoutStream>,
         mut trace: Option<&mut Trace>,
     ) -> Result<Gr1Outputs> {
         let encoded = self.encode_inputs(inputs, layout, trace.as_deref_mut())?;
@@ -496,7 +511,7 @@ impl Gr1 {
         inputs: &Gr1Inputs,
         encoded: &EncodedInputs,
         layout: &TokenLayout,
-        train: bool,
+        train: Option<&DropoutStream>,
         mut trace: Option<&mut Trace>,
     ) -> Result<Gr1Outputs> {
         let (b, l, _, _, _) = inputs.rgb.dims5()?;
@@ -543,13 +558,13 @@ impl Gr1 {
             attention_mask: &inputs.attention_mask,
         };
         let (mut out, _) = self.core.forward_tokens(&tokens, layout, train, trace)?;
-        let patch = cfg.decoder.patch_size;
+        let (patch, norm, k) = (cfg.decoder.patch_size, cfg.norm_pixel_loss, self.kernels());
         if layout.obs_queries {
-            out.obs_targets = Some(pixel_targets(&inputs.rgb, patch, cfg.norm_pixel_loss)?);
+            out.obs_targets = Some(pixel_targets(&inputs.rgb, patch, norm, k)?);
         }
         if layout.obs_hand_queries {
             if let Some(hand) = &inputs.hand_rgb {
-                out.obs_hand_targets = Some(pixel_targets(hand, patch, cfg.norm_pixel_loss)?);
+                out.obs_hand_targets = Some(pixel_targets(hand, patch, norm, k)?);
             }
         }
         Ok(out)

@@ -11,6 +11,7 @@ use crate::config::Gr1Config;
 use crate::error::{Error, Result};
 use crate::gr1::{Gr1, Gr1Inputs, RobotState};
 use crate::weights::{write_atomic, LoadedWeights, WeightStore};
+use crate::Kernels;
 
 /// The config file of a model folder.
 pub const CONFIG_FILE: &str = "config.json";
@@ -44,23 +45,24 @@ pub fn read_official_config(path: &Path) -> Result<Gr1Config> {
     Gr1Config::from_official_json(&json, &path.display().to_string())
 }
 
-/// Builds GR-1 from a store with the strict key check.
+/// Builds GR-1 from a store with the strict key check, running with `k`.
 pub fn build_model(
     cfg: &Gr1Config,
     store: &WeightStore,
     dev: &Device,
+    k: Kernels,
 ) -> Result<(Gr1, LoadedWeights)> {
     let (vb, recorder) = store.builder(DType::F32, dev, None);
-    let model = Gr1::new(cfg, vb)?;
+    let model = Gr1::new(cfg, k, vb)?;
     let weights = LoadedWeights::check(store, &recorder)?;
     Ok((model, weights))
 }
 
-/// Loads a model folder (`config.json` + `model.safetensors`).
-pub fn load_model_dir(dir: &Path, dev: &Device) -> Result<(Gr1, LoadedWeights)> {
+/// Loads a model folder (`config.json` + `model.safetensors`), running with `k`.
+pub fn load_model_dir(dir: &Path, dev: &Device, k: Kernels) -> Result<(Gr1, LoadedWeights)> {
     let cfg = read_config(&dir.join(CONFIG_FILE))?;
     let store = WeightStore::from_safetensors(&dir.join(WEIGHTS_FILE))?;
-    build_model(&cfg, &store, dev)
+    build_model(&cfg, &store, dev, k)
 }
 
 /// Writes a model folder: `config.json`, `model.safetensors` (every used tensor, official

@@ -10,12 +10,12 @@
 //!
 //! ```
 //! use candle_core::{DType, Device, Tensor};
-//! use gr1_model::{build_model, Gr1Config, Gr1Inputs, RobotState, TrainingTargets, WeightStore};
+//! use gr1_model::{build_model, Gr1Config, Gr1Inputs, Kernels, RobotState, TrainingTargets, WeightStore};
 //!
 //! # fn main() -> Result<(), Box<dyn std::error::Error>> {
 //! let dev = Device::Cpu;
 //! let cfg = Gr1Config::tiny();
-//! let (model, weights) = build_model(&cfg, &WeightStore::zeros(), &dev)?;
+//! let (model, weights) = build_model(&cfg, &WeightStore::zeros(), &dev, Kernels::FAST)?;
 //! assert_eq!(weights.count(gr1_model::weights::is_trainable), 369_511);
 //!
 //! let (b, l) = (1, cfg.seq_len);
@@ -29,7 +29,7 @@
 //!     language: Tensor::new(&[[49406u32, 320, 49407]], &dev)?,
 //!     attention_mask: Tensor::ones((b, l), DType::U8, &dev)?,
 //! };
-//! let out = model.forward(&inputs, &cfg.layout(TrainingTargets::ACT_ONLY), false, None)?;
+//! let out = model.forward(&inputs, &cfg.layout(TrainingTargets::ACT_ONLY), None, None)?; // no dropout
 //! assert_eq!(out.arm_action_preds.unwrap().dims(), &[1, 3, 6]);
 //! # Ok(())
 //! # }
@@ -52,7 +52,6 @@ pub use gr1::{
     Camera, EncodedInputs, FrameTokens, FrozenEncoders, Gr1, Gr1Core, Gr1Inputs, Gr1Outputs,
     RobotState, TokenInputs, Trace,
 };
-/// The CPU kernels and precision switches (re-exported from `gr1-transformer`).
-pub use gr1_transformer::kernels;
+pub use gr1_transformer::{DropoutStream, KernelSet, Kernels};
 pub use io::{build_model, load_model_dir, read_inputs, save_model_dir};
 pub use weights::{LoadedWeights, WeightStore};

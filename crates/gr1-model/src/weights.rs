@@ -75,15 +75,10 @@ impl WeightStore {
                 source: std::io::Error::new(std::io::ErrorKind::NotFound, "no such file"),
             });
         }
-        // SAFETY: the file is only read; a concurrent writer could change the mapped bytes, which
-        // is the usual caveat of memory-mapped model files.
-        let mmap =
-            unsafe { candle_core::safetensors::MmapedSafetensors::new(path) }.map_err(|e| {
-                Error::Format {
-                    path: path.to_path_buf(),
-                    message: format!("not a readable safetensors file: {}", root_cause(&e)),
-                }
-            })?;
+        let mmap = gr1_kernels::mmap::safetensors(path).map_err(|e| Error::Format {
+            path: path.to_path_buf(),
+            message: format!("not a readable safetensors file: {}", root_cause(&e)),
+        })?;
         let names = mmap
             .tensors()
             .into_iter()

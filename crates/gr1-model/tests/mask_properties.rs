@@ -10,7 +10,7 @@ use gr1_model::{Gr1Inputs, Gr1Outputs, RobotState, TrainingTargets};
 fn run(inputs: &Gr1Inputs, targets: TrainingTargets) -> Gr1Outputs {
     let model = fixture_model();
     let layout = model.config().layout(targets);
-    model.forward(inputs, &layout, false, None).unwrap()
+    model.forward(inputs, &layout, None, None).unwrap()
 }
 
 /// Max difference of every prediction at timesteps `ts` of batch row `b`.
@@ -130,8 +130,7 @@ fn query_tokens_never_change_observation_tokens() {
     let layout = base_model.config().layout(TrainingTargets::ALL);
     let hidden = |m: &gr1_model::Gr1| {
         let mut trace = gr1_model::Trace::new();
-        m.forward(&inputs, &layout, false, Some(&mut trace))
-            .unwrap();
+        m.forward(&inputs, &layout, None, Some(&mut trace)).unwrap();
         trace.remove("inter.last_hidden_state").unwrap()
     };
     let (a, b) = (hidden(&base_model), hidden(&changed_model));

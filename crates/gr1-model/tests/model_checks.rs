@@ -10,12 +10,14 @@ use candle_nn::VarMap;
 use common::*;
 use gr1_model::io::{inputs_from_tensors, read_inputs};
 use gr1_model::weights::is_trainable;
+use gr1_model::DropoutStream;
 use gr1_model::{build_model, Error, Gr1, Gr1Config, TrainingTargets, WeightStore};
 
 #[test]
 fn official_configuration_has_the_published_parameter_counts() {
     let cfg = Gr1Config::gr1_calvin();
-    let (_model, weights) = build_model(&cfg, &WeightStore::zeros(), &Device::Cpu).unwrap();
+    let (_model, weights) =
+        build_model(&cfg, &WeightStore::zeros(), &Device::Cpu, Kernels::FAST).unwrap();
     assert_eq!(weights.count(is_trainable), 45_988_039);
     assert_eq!(weights.count(|n| n.starts_with("model_mae.")), 85_798_656);
     assert_eq!(weights.count(|n| n.starts_with("model_clip.")), 63_428_096);
@@ -32,11 +34,16 @@ fn gradients_reach_every_trainable_tensor() {
     let store = WeightStore::from_tensors("fixture", fixture_tensors());
     let varmap = VarMap::new();
     let (vb, recorder) = store.builder(DType::F32, &dev, Some(&varmap));
-    let model = Gr1::new(&cfg, vb).unwrap();
+    let model = Gr1::new(&cfg, Kernels::FAST, vb).unwrap();
     gr1_model::LoadedWeights::check(&store, &recorder).unwrap();
     let inputs = fixture_inputs();
     let out = model
-        .forward(&inputs, &cfg.layout(TrainingTargets::ALL), true, None)
+        .forward(
+            &inputs,
+            &cfg.layout(TrainingTargets::ALL),
+            Some(&DropoutStream::new(0)),
+            None,
+        )
         .unwrap();
     let loss = [
         out.arm_action_preds
@@ -90,7 +97,7 @@ fn gradients_reach_every_trainable_tensor() {
 
 fn weights_error(tensors: HashMap<String, Tensor>) -> String {
     let store = WeightStore::from_tensors("weights.safetensors", tensors);
-    match build_model(&Gr1Config::tiny(), &store, &Device::Cpu) {
+    match build_model(&Gr1Config::tiny(), &store, &Device::Cpu, Kernels::FAST) {
         Err(e @ Error::Weights { .. }) => e.to_string(),
         Err(e) => panic!("wrong error kind: {e}"),
         Ok(_) => panic!("bad weights were accepted"),
@@ -244,7 +251,12 @@ fn model_configs_in_the_repository_match_the_presets() {
     }
     // The demo's small world configuration builds a model.
     let cfg = gr1_model::io::read_config(&dir.join("gr1-demo.json")).unwrap();
-    let (model, _) =
-        gr1_model::build_model(&cfg, &gr1_model::WeightStore::seeded(0), &Device::Cpu).unwrap();
+    let (model, _) = gr1_model::build_model(
+        &cfg,
+        &gr1_model::WeightStore::seeded(0),
+        &Device::Cpu,
+        Kernels::FAST,
+    )
+    .unwrap();
     assert_eq!(model.config().mae.img_size, 48);
 }

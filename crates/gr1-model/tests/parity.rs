@@ -3,22 +3,16 @@
 //! Every output and every recorded intermediate must agree within 1e-4 absolute.
 
 use std::collections::HashMap;
-use std::path::PathBuf;
 
-use candle_core::{DType, Device, Tensor};
+use candle_core::{Device, Tensor};
 use gr1_model::io::read_inputs;
-use gr1_model::{build_model, Gr1Config, TrainingTargets, WeightStore};
+use gr1_model::{build_model, Gr1Config, Kernels, TrainingTargets, WeightStore};
+use gr1_testkit::{max_abs_diff, tiny as fixture};
 
 const ATOL: f32 = 1e-4;
 
-fn fixture(name: &str) -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-        .join("../../tests/fixtures/gr1-tiny")
-        .join(name)
-}
-
 fn golden() -> HashMap<String, Tensor> {
-    candle_core::safetensors::load(fixture("outputs.safetensors"), &Device::Cpu).unwrap()
+    gr1_testkit::load_tensors(&fixture("outputs.safetensors"))
 }
 
 fn tiny_config() -> Gr1Config {
@@ -27,33 +21,24 @@ fn tiny_config() -> Gr1Config {
     Gr1Config::from_official_json(&json, "config.json").unwrap()
 }
 
-fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
-    assert_eq!(a.dims(), b.dims(), "shape");
-    let a = a.to_dtype(DType::F32).unwrap();
-    let b = b.to_dtype(DType::F32).unwrap();
-    (a - b)
-        .unwrap()
-        .abs()
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .max(0)
-        .unwrap()
-        .to_scalar::<f32>()
-        .unwrap()
-}
-
 #[test]
 fn fixture_config_translates_to_the_tiny_preset() {
     assert_eq!(tiny_config(), Gr1Config::tiny());
 }
 
+/// gr1's kernels and candle's composition (`--kernels candle`, what other devices run) both.
 #[test]
 fn every_output_and_intermediate_matches_pytorch() {
+    for k in [Kernels::FAST, Kernels::CANDLE] {
+        every_output_and_intermediate_matches_pytorch_with(k);
+    }
+}
+
+fn every_output_and_intermediate_matches_pytorch_with(k: Kernels) {
     let dev = Device::Cpu;
     let cfg = tiny_config();
     let store = WeightStore::from_safetensors(&fixture("model.safetensors")).unwrap();
-    let (model, weights) = build_model(&cfg, &store, &dev).unwrap();
+    let (model, weights) = build_model(&cfg, &store, &dev, k).unwrap();
     // The known-unused keys are reported, not loaded.
     assert!(weights
         .ignored
@@ -75,7 +60,7 @@ fn every_output_and_intermediate_matches_pytorch() {
         .forward(
             &inputs,
             &cfg.layout(TrainingTargets::ALL),
-            false,
+            None,
             Some(&mut trace),
         )
         .unwrap();
@@ -83,8 +68,8 @@ fn every_output_and_intermediate_matches_pytorch() {
     let mut checked = 0;
     for (name, got) in out.named() {
         let d = max_abs_diff(got, &golden[name]);
-        eprintln!("{name}: max abs diff {d:.2e}");
-        assert!(d <= ATOL, "{name}: max abs diff {d}");
+        eprintln!("{k:?} {name}: max abs diff {d:.2e}");
+        assert!(d <= ATOL, "{k:?} {name}: max abs diff {d}");
         checked += 1;
     }
     assert_eq!(checked, 6, "all six official outputs");
@@ -93,8 +78,8 @@ fn every_output_and_intermediate_matches_pytorch() {
             .get(name)
             .unwrap_or_else(|| panic!("{name} not traced"));
         let d = max_abs_diff(got, want);
-        eprintln!("{name}: max abs diff {d:.2e}");
-        assert!(d <= ATOL, "{name}: max abs diff {d}");
+        eprintln!("{k:?} {name}: max abs diff {d:.2e}");
+        assert!(d <= ATOL, "{k:?} {name}: max abs diff {d}");
         checked += 1;
     }
     assert_eq!(checked, 6 + 11, "all eleven recorded intermediates");

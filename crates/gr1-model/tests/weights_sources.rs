@@ -45,7 +45,7 @@ fn assert_parity(tensors: BTreeMap<String, Tensor>) {
         .forward(
             &fixture_inputs(),
             &Gr1Config::tiny().layout(TrainingTargets::ALL),
-            false,
+            None,
             None,
         )
         .unwrap();
@@ -134,7 +134,8 @@ fn half_precision_clip_in_the_snapshot_is_widened() {
         }
     }
     let store = WeightStore::from_tensors("snapshot", t.into_iter().collect());
-    let (model, loaded) = build_model(&Gr1Config::tiny(), &store, &Device::Cpu).unwrap();
+    let (model, loaded) =
+        build_model(&Gr1Config::tiny(), &store, &Device::Cpu, Kernels::FAST).unwrap();
     assert!(loaded
         .widened
         .iter()
@@ -147,7 +148,7 @@ fn half_precision_clip_in_the_snapshot_is_widened() {
         .forward(
             &fixture_inputs(),
             &Gr1Config::tiny().layout(TrainingTargets::ACT_ONLY),
-            false,
+            None,
             None,
         )
         .unwrap();

@@ -9,11 +9,11 @@
 //! use std::sync::Arc;
 //! use candle_core::Device;
 //! use gr1_encoders::ClipTokenizer;
-//! use gr1_model::{build_model, Gr1Config, WeightStore};
+//! use gr1_model::{build_model, Gr1Config, Kernels, WeightStore};
 //! use gr1_policy::{Gr1Policy, Image, InferenceMode, Observation};
 //!
 //! # fn main() -> Result<(), Box<dyn std::error::Error>> {
-//! let (model, _) = build_model(&Gr1Config::tiny(), &WeightStore::zeros(), &Device::Cpu)?;
+//! let (model, _) = build_model(&Gr1Config::tiny(), &WeightStore::zeros(), &Device::Cpu, Kernels::FAST)?;
 //! let mut policy = Gr1Policy::new(Arc::new(model), Arc::new(ClipTokenizer::embedded()), InferenceMode::Cached);
 //! policy.reset("open the drawer")?;
 //! let frame = |side: usize| Image { height: side, width: side, pixels: vec![128; side * side * 3] };

@@ -345,7 +345,7 @@ impl Gr1Policy {
             hand_frames: hand.as_ref(),
             attention_mask: &mask,
         };
-        let (out, _) = core.forward_tokens(&tokens, &layout, false, None)?;
+        let (out, _) = core.forward_tokens(&tokens, &layout, None, None)?;
         last_action(&out, l - 1)
     }
 
@@ -392,7 +392,7 @@ impl Gr1Policy {
         };
         let out =
             self.model
-                .forward(&inputs, &cfg.layout(TrainingTargets::ACT_ONLY), false, None)?;
+                .forward(&inputs, &cfg.layout(TrainingTargets::ACT_ONLY), None, None)?;
         last_action(&out, n - 1)
     }
 }

@@ -4,7 +4,7 @@
 //! an array is `{b"__ndarray__": True, b"data": <C-order bytes>, b"dtype": "<f4", b"shape": [..]}`
 //! and a numpy scalar `{b"__npgeneric__": True, b"data": value, b"dtype": ".."}`. The marker
 //! keys are msgpack `bin`, not `str`; openpi's `unpack_array` only recognises them that way, so
-//! [`array`] writes them as bin. Reading accepts both. Outer dict keys are `str`.
+//! [`array()`] writes them as bin. Reading accepts both. Outer dict keys are `str`.
 
 use rmpv::Value;
 

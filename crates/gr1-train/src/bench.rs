@@ -6,7 +6,7 @@ use std::time::Instant;
 
 use candle_core::{DType, Device, Tensor};
 use gr1_data::Batch;
-use gr1_model::Gr1Config;
+use gr1_model::{Gr1Config, Kernels};
 
 use crate::config::TrainConfig;
 use crate::trainer::{Result, Trainer};
@@ -44,7 +44,7 @@ pub struct TrainTiming {
     /// Peak resident memory of the process so far (VmHWM), bytes, where the OS reports it.
     pub peak_rss_bytes: Option<u64>,
     /// Floating-point operations of the matrix products gr1's kernels ran in each timed
-    /// forward + backward pass ([`gr1_transformer::kernels::flops`]); empty where none were
+    /// forward + backward pass ([`gr1_kernels::flops`]); empty where none were
     /// counted (candle's own kernels).
     pub product_flops: Vec<u64>,
 }
@@ -121,10 +121,15 @@ fn cache_batch(trainer: &mut Trainer, batch: &mut Batch, dir: &std::path::Path) 
     Ok(())
 }
 
-/// Times `repeats` training steps (after one warm-up step) of a fresh `model` at `batch_size`,
-/// encoders frozen (the paper's fine-tuning).
-pub fn time_training(model: &Gr1Config, batch_size: usize, repeats: usize) -> Result<TrainTiming> {
-    time_training_with(model, batch_size, repeats, None)
+/// Times `repeats` training steps (after one warm-up step) of a fresh `model` at `batch_size`
+/// with the kernels `k`, encoders frozen (the paper's fine-tuning).
+pub fn time_training(
+    model: &Gr1Config,
+    batch_size: usize,
+    repeats: usize,
+    k: Kernels,
+) -> Result<TrainTiming> {
+    time_training_with(model, batch_size, repeats, k, None)
 }
 
 /// As [`time_training`]; with `cache_dir`, the encoders' outputs are first written to a feature
@@ -133,11 +138,13 @@ pub fn time_training_with(
     model: &Gr1Config,
     batch_size: usize,
     repeats: usize,
+    k: Kernels,
     cache_dir: Option<&std::path::Path>,
 ) -> Result<TrainTiming> {
     let cfg = TrainConfig {
         batch_size,
         augment: false,
+        kernels: k,
         ..TrainConfig::finetune()
     };
     let mut trainer = Trainer::fresh(model, cfg, gr1_encoders::ClipTokenizer::embedded())?;
@@ -154,11 +161,11 @@ pub fn time_training_with(
         product_flops: Vec::new(),
     };
     for i in 0..=repeats {
-        let flops = gr1_transformer::kernels::flops::product_flops();
+        let flops = gr1_kernels::flops::product_flops();
         let t = Instant::now();
         let (acc, loss) = trainer.accumulate(&[(batch.clone(), "synthetic".into())])?;
         let fb = t.elapsed().as_secs_f64() * 1e3;
-        let flops = gr1_transformer::kernels::flops::product_flops() - flops;
+        let flops = gr1_kernels::flops::product_flops() - flops;
         let t = Instant::now();
         trainer.apply(acc, loss, batch_size)?;
         let opt = t.elapsed().as_secs_f64() * 1e3;

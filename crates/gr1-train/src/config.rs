@@ -1,6 +1,7 @@
 //! The training configuration (paper Table 3 defaults), written to `train_config.json` of every
 //! run and checkpoint.
 
+use gr1_model::Kernels;
 use serde::{Deserialize, Serialize};
 
 /// What a run trains.
@@ -8,7 +9,7 @@ use serde::{Deserialize, Serialize};
 #[serde(rename_all = "snake_case")]
 pub enum Stage {
     /// Language-conditioned video prediction on clips (paper 3.2.1): language, static-camera
-    /// tokens and [OBS]; loss L_video on the static camera only.
+    /// tokens and \[OBS\]; loss L_video on the static camera only.
     Pretrain,
     /// Robot data: L = L_arm + L_gripper + L_video (both cameras).
     Finetune,
@@ -76,7 +77,7 @@ pub struct TrainConfig {
     pub loss: LossWeights,
     /// Frames between an input step and its video target (3 robot data, 1 clips).
     pub delta_t: usize,
-    /// Train the video-prediction head (the [OBS] queries); false is the "no video prediction"
+    /// Train the video-prediction head (the \[OBS\] queries); false is the "no video prediction"
     /// ablation of Table 4.
     pub video_prediction: bool,
     /// Also train the image encoder (for small models without pre-trained MAE weights).
@@ -106,6 +107,10 @@ pub struct TrainConfig {
     pub val_every: u64,
     /// Write a predicted-vs-true frame grid every this many steps.
     pub image_every: u64,
+    /// The kernels the model trains with: gr1's (the default) or candle's composition, what
+    /// other devices run. A runtime choice, not saved with the run.
+    #[serde(skip)]
+    pub kernels: Kernels,
 }
 
 impl TrainConfig {
@@ -137,6 +142,7 @@ impl TrainConfig {
             keep_checkpoints: 3,
             val_every: 500,
             image_every: 1000,
+            kernels: Kernels::FAST,
         }
     }
 

@@ -271,8 +271,7 @@ impl FeatureCache {
         let mut rows = HashMap::new();
         for (k, name) in manifest.shards.iter().enumerate() {
             let p = dir.join(name);
-            // SAFETY: the cache files are not modified while training reads them.
-            let m = unsafe { MmapedSafetensors::new(&p) }.map_err(|e| err(&p, e))?;
+            let m = gr1_kernels::mmap::safetensors(&p).map_err(|e| err(&p, e))?;
             let idx = m
                 .load("frame_index", &Device::Cpu)
                 .map_err(|e| err(&p, e))?;

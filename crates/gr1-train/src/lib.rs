@@ -27,7 +27,6 @@ pub mod feature_cache;
 pub mod images;
 pub mod losses;
 pub mod optim;
-pub mod optim_kernels;
 pub mod run;
 pub mod schedule;
 pub mod sources;

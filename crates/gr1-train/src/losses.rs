@@ -15,7 +15,7 @@ use gr1_data::Batch;
 use gr1_heads::losses::{bce_with_logits, masked_timestep_mean, smooth_l1};
 use gr1_heads::targets::pixel_targets;
 use gr1_heads::video_loss::video_loss;
-use gr1_model::{Gr1Config, Gr1Outputs};
+use gr1_model::{Gr1Config, Gr1Outputs, Kernels};
 
 use crate::config::LossWeights;
 
@@ -38,17 +38,24 @@ fn scalar(t: &Tensor) -> Result<f64> {
     t.to_dtype(DType::F64)?.to_scalar::<f64>()
 }
 
-fn video_term(pred: &Tensor, future: &Tensor, mask: &Tensor, cfg: &Gr1Config) -> Result<Tensor> {
-    let target = pixel_targets(future, cfg.decoder.patch_size, cfg.norm_pixel_loss)?;
-    video_loss(pred, &target, mask)
+fn video_term(
+    pred: &Tensor,
+    future: &Tensor,
+    mask: &Tensor,
+    cfg: &Gr1Config,
+    k: Kernels,
+) -> Result<Tensor> {
+    let target = pixel_targets(future, cfg.decoder.patch_size, cfg.norm_pixel_loss, k)?;
+    video_loss(pred, &target, mask, k)
 }
 
-/// The loss of `out` against `batch`, and its parts.
+/// The loss of `out` against `batch`, and its parts, computed with the kernels `k`.
 pub fn gr1_loss(
     out: &Gr1Outputs,
     batch: &Batch,
     w: &LossWeights,
     cfg: &Gr1Config,
+    k: Kernels,
 ) -> Result<(Tensor, LossParts)> {
     let dev = batch.rgb.device();
     let mut total = Tensor::new(0f32, dev)?;
@@ -65,12 +72,12 @@ pub fn gr1_loss(
         total = (total + (l * w.gripper)?)?;
     }
     if let Some(pred) = &out.obs_preds {
-        let l = video_term(pred, &batch.future_rgb, &batch.target_mask, cfg)?;
+        let l = video_term(pred, &batch.future_rgb, &batch.target_mask, cfg, k)?;
         parts.video = scalar(&l)?;
         total = (total + (l * w.video)?)?;
     }
     if let (Some(pred), Some(future)) = (&out.obs_hand_preds, &batch.future_hand_rgb) {
-        let l = video_term(pred, future, &batch.target_mask, cfg)?;
+        let l = video_term(pred, future, &batch.target_mask, cfg, k)?;
         parts.video_hand = scalar(&l)?;
         total = (total + (l * w.video)?)?;
     }

@@ -5,9 +5,8 @@
 use std::collections::BTreeMap;
 
 use candle_core::{backprop::GradStore, DType, Result, Tensor, Var};
-use gr1_transformer::param_grads::{self, ParamGrads};
-
-use crate::optim_kernels;
+use gr1_kernels::adamw as optim_kernels;
+use gr1_kernels::param_grads::{self, ParamGrads};
 
 /// A contiguous copy of `t` that shares no storage with it.
 fn owned(t: &Tensor) -> Result<Tensor> {
@@ -132,7 +131,7 @@ impl AdamW {
 
     /// One update with learning rate `lr` from `grads` (parameters without a gradient are left
     /// alone, as PyTorch does). On the CPU in f32 the moments and the parameter are updated in
-    /// place, one pass each ([`crate::optim_kernels`]); elsewhere as tensor ops. Both give the
+    /// place, one pass each ([`gr1_kernels::adamw`]); elsewhere as tensor ops. Both give the
     /// same numbers.
     pub fn step(&mut self, grads: &BTreeMap<String, Tensor>, lr: f64) -> Result<()> {
         self.step_with(grads, lr, None, true)

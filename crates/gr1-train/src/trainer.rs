@@ -11,7 +11,7 @@ use gr1_data::Batch;
 use gr1_encoders::ClipTokenizer;
 use gr1_model::weights::{is_trainable, LoadedWeights, WeightStore};
 use gr1_model::{Gr1, Gr1Config, Gr1Inputs, RobotState, TrainingTargets};
-use gr1_transformer::TokenLayout;
+use gr1_transformer::{DropoutStream, KernelSet, TokenLayout};
 
 use crate::config::{Stage, TextEncoderInit, TrainConfig};
 use crate::losses::{gr1_loss, LossParts};
@@ -94,7 +94,7 @@ fn trainable_with_both_encoders(name: &str) -> bool {
 }
 
 /// Keys that start fresh when fine-tuning from a pre-trained checkpoint (paper 3.3: the state
-/// encoder, the [ACT] query and the action head are new).
+/// encoder, the \[ACT\] query and the action head are new).
 pub fn fresh_for_finetuning(name: &str) -> bool {
     [
         "embed_arm_state.",
@@ -143,7 +143,7 @@ impl Trainer {
         };
         let (vb, recorder) =
             store.builder_with(DType::F32, &Device::Cpu, Some(&varmap), Some(pick));
-        let model = Gr1::new(model_cfg, vb)?;
+        let model = Gr1::new(model_cfg, cfg.kernels, vb)?;
         let loaded = LoadedWeights::check(store, &recorder)?;
         let vars: BTreeMap<String, Var> = varmap
             .data()
@@ -181,7 +181,8 @@ impl Trainer {
         match cfg.text_encoder_init {
             TextEncoderInit::Random => Self::build(model_cfg, &seeded, cfg, tokenizer),
             TextEncoderInit::BagOfWords => {
-                let (_, init) = gr1_model::build_model(model_cfg, &seeded, &Device::Cpu)?;
+                let (_, init) =
+                    gr1_model::build_model(model_cfg, &seeded, &Device::Cpu, cfg.kernels)?;
                 let mut all = init.tensors;
                 gr1_encoders::bag_of_words_init(&mut all, "model_clip.", &model_cfg.clip)?;
                 let store = WeightStore::from_tensors("initial weights", all.into_iter().collect());
@@ -199,8 +200,8 @@ impl Trainer {
         cfg: TrainConfig,
         tokenizer: ClipTokenizer,
     ) -> Result<(Self, Vec<String>)> {
-        let (_, init) =
-            gr1_model::build_model(model_cfg, &WeightStore::seeded(cfg.seed), &Device::Cpu)?;
+        let seeded = WeightStore::seeded(cfg.seed);
+        let (_, init) = gr1_model::build_model(model_cfg, &seeded, &Device::Cpu, cfg.kernels)?;
         let mut all = init.tensors;
         let mut fresh = Vec::new();
         for (name, t) in all.iter_mut() {
@@ -288,15 +289,22 @@ impl Trainer {
     pub fn evaluate(&self, batch: &Batch) -> Result<(LossParts, gr1_model::Gr1Outputs)> {
         let out = self
             .model
-            .forward(&self.inputs(batch)?, &self.layout(), false, None)?;
-        let (_, parts) = gr1_loss(&out, batch, &self.cfg.loss, self.model.config())?;
+            .forward(&self.inputs(batch)?, &self.layout(), None, None)?;
+        let (_, parts) = gr1_loss(
+            &out,
+            batch,
+            &self.cfg.loss,
+            self.model.config(),
+            self.cfg.kernels,
+        )?;
         Ok((parts, out))
     }
 
     /// Forward and backward over micro-batches, gradients summed (each loss scaled by
     /// `1 / micro.len()`, so the sum is the mean gradient).
     pub fn accumulate(&self, micro: &[(Batch, String)]) -> Result<(Accumulated, LossParts)> {
-        gr1_transformer::dropout::set_seed(
+        // The step's dropout masks: one stream, seeded by the run seed and the step.
+        let stream = DropoutStream::new(
             self.cfg.seed ^ (self.state.step + 1).wrapping_mul(0x2545_f491_4f6c_dd1d),
         );
         let mut acc = Accumulated::default();
@@ -305,13 +313,19 @@ impl Trainer {
         let layout = self.layout();
         for (batch, origins) in micro {
             // The fused blocks hand their parameters' gradients over directly.
-            let ((grads, parts), sunk) = gr1_transformer::param_grads::collect(|| {
+            let ((grads, parts), sunk) = gr1_kernels::param_grads::collect(|| {
                 let inputs = self.inputs(batch)?;
                 let encoded = self.encoded(batch, &inputs)?;
-                let out = self
-                    .model
-                    .forward_encoded(&inputs, &encoded, &layout, true, None)?;
-                let (loss, parts) = gr1_loss(&out, batch, &self.cfg.loss, self.model.config())?;
+                let out =
+                    self.model
+                        .forward_encoded(&inputs, &encoded, &layout, Some(&stream), None)?;
+                let (loss, parts) = gr1_loss(
+                    &out,
+                    batch,
+                    &self.cfg.loss,
+                    self.model.config(),
+                    self.cfg.kernels,
+                )?;
                 if !parts.total.is_finite() {
                     return Err(TrainError::NonFinite {
                         step: self.state.step + 1,
@@ -359,7 +373,8 @@ impl Trainer {
         let total = self.total_steps();
         let warmup = (self.cfg.warmup_epochs * self.state.steps_per_epoch as f64).round() as u64;
         let lr = lr_at(self.state.step, total, warmup, self.cfg.lr, self.cfg.min_lr);
-        self.opt.step_scaled(acc.grads(), lr, grad_scale)?;
+        let in_place = self.cfg.kernels.set == KernelSet::Fast;
+        self.opt.step_with(acc.grads(), lr, grad_scale, in_place)?;
         self.state.step += 1;
         self.state.step_in_epoch += 1;
         self.state.samples += samples as u64;

@@ -12,7 +12,7 @@ use gr1_data::loader::SampleSource;
 use gr1_data::window::{windows, WindowConfig, WindowRef, WindowSource};
 use gr1_data::{Batch, Sample};
 use gr1_encoders::ClipTokenizer;
-use gr1_model::Gr1Config;
+use gr1_model::{DropoutStream, Gr1Config, Kernels};
 use gr1_train::{checkpoint, run, Stage, TrainConfig, Trainer};
 
 fn calvin() -> CalvinSplit {
@@ -215,14 +215,17 @@ fn frozen_encoders_are_untouched_and_every_trainable_tensor_moves() {
 /// the packed path's bit for bit, for every trainable parameter.
 #[test]
 fn handed_over_block_gradients_equal_the_packed_ones() {
-    use gr1_transformer::param_grads::{self, ParamGrads};
+    use gr1_kernels::param_grads::{self, ParamGrads};
     let src = source(2);
     let b = batch(&src, 0..2);
     let t = trainer(cfg());
     let pass = || -> Result<_, gr1_train::TrainError> {
-        gr1_transformer::dropout::set_seed(7);
-        let out = t.model.forward(&t.inputs(&b)?, &t.layout(), true, None)?;
-        let (loss, _) = gr1_train::losses::gr1_loss(&out, &b, &t.cfg.loss, t.model.config())?;
+        let stream = DropoutStream::new(7);
+        let out = t
+            .model
+            .forward(&t.inputs(&b)?, &t.layout(), Some(&stream), None)?;
+        let (cfg, k) = (t.model.config(), t.model.kernels());
+        let (loss, _) = gr1_train::losses::gr1_loss(&out, &b, &t.cfg.loss, cfg, k)?;
         Ok(loss.backward()?)
     };
     let mut packed = gr1_train::optim::Accumulated::default();
@@ -256,16 +259,15 @@ fn autograd_matches_finite_differences() {
     });
     let loss_of = |t: &Trainer| t.evaluate(&b).unwrap().0.total;
     let (acc, _) = {
-        gr1_transformer::dropout::set_seed(0);
         let out = t
             .model
-            .forward(&t.inputs(&b).unwrap(), &t.layout(), false, None)
+            .forward(&t.inputs(&b).unwrap(), &t.layout(), None, None)
             .unwrap();
-        let (loss, _) =
-            gr1_train::losses::gr1_loss(&out, &b, &t.cfg.loss, t.model.config()).unwrap();
+        let (cfg, k) = (t.model.config(), t.model.kernels());
+        let (loss, _) = gr1_train::losses::gr1_loss(&out, &b, &t.cfg.loss, cfg, k).unwrap();
         let grads = loss.backward().unwrap();
         let mut acc = gr1_train::optim::Accumulated::default();
-        let none = gr1_transformer::param_grads::ParamGrads::default();
+        let none = gr1_kernels::param_grads::ParamGrads::default();
         acc.add(&t.opt.vars, &grads, &none).unwrap();
         (acc, ())
     };
@@ -379,7 +381,7 @@ fn an_interrupted_checkpoint_leaves_the_previous_one_loadable() {
     let back = checkpoint::load(&last, ClipTokenizer::embedded()).unwrap();
     assert_eq!(back.state.step, 1);
     // The checkpoint is a model folder gr1 can serve.
-    gr1_model::load_model_dir(&last, &Device::Cpu).unwrap();
+    gr1_model::load_model_dir(&last, &Device::Cpu, Kernels::FAST).unwrap();
 }
 
 #[test]

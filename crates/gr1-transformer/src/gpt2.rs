@@ -11,11 +11,11 @@
 
 use candle_core::{DType, Module, Result, Tensor};
 use candle_nn::VarBuilder;
+use gr1_kernels::{BlockActivation, Dropout, DropoutStream, Kernels};
 use serde::{Deserialize, Serialize};
 
 use crate::activation::Activation;
 use crate::attention::{multi_head_self_attention, ScoreMask};
-use crate::fused_block::{self, BlockSpec, LinearRef};
 use crate::linear::Conv1D;
 use crate::norm::LayerNorm;
 
@@ -81,29 +81,34 @@ struct Attention {
     n_head: usize,
     attn_pdrop: f32,
     resid_pdrop: f32,
+    kernels: Kernels,
 }
 
 impl Attention {
-    fn new(cfg: &Gpt2Config, vb: VarBuilder) -> Result<Self> {
+    fn new(cfg: &Gpt2Config, k: Kernels, vb: VarBuilder) -> Result<Self> {
         Ok(Self {
-            c_attn: Conv1D::new(cfg.n_embd, 3 * cfg.n_embd, vb.pp("c_attn"))?,
-            c_proj: Conv1D::new(cfg.n_embd, cfg.n_embd, vb.pp("c_proj"))?,
+            c_attn: Conv1D::new(cfg.n_embd, 3 * cfg.n_embd, k, vb.pp("c_attn"))?,
+            c_proj: Conv1D::new(cfg.n_embd, cfg.n_embd, k, vb.pp("c_proj"))?,
             n_head: cfg.n_head,
             attn_pdrop: cfg.attn_pdrop,
             resid_pdrop: cfg.resid_pdrop,
+            kernels: k,
         })
     }
 
-    fn forward(&self, xs: &Tensor, mask: &TrunkMask, train: bool) -> Result<Tensor> {
+    fn forward(
+        &self,
+        xs: &Tensor,
+        mask: &TrunkMask,
+        train: Option<&DropoutStream>,
+    ) -> Result<Tensor> {
         let h = xs.dim(2)?;
         let qkv = self.c_attn.forward(xs)?; // (b, s, 3h)
         let scale = 1.0 / ((h / self.n_head) as f64).sqrt();
-        let score_mask = ScoreMask {
-            keep: Some(&mask.causal_keep),
-            bias: Some(&mask.bias),
-        };
-        let attn_drop = train.then_some(self.attn_pdrop);
-        let ys = multi_head_self_attention(&qkv, self.n_head, scale, score_mask, attn_drop)?;
+        let attn_drop = train.map(|stream| Dropout::new(self.attn_pdrop, stream));
+        let mask = mask.score_mask();
+        let ys =
+            multi_head_self_attention(&qkv, self.n_head, scale, mask, attn_drop, self.kernels)?;
         dropout(&self.c_proj.forward(&ys)?, self.resid_pdrop, train)
     }
 }
@@ -115,20 +120,22 @@ struct Mlp {
     c_proj: Conv1D,
     act: Activation,
     resid_pdrop: f32,
+    kernels: Kernels,
 }
 
 impl Mlp {
-    fn new(cfg: &Gpt2Config, vb: VarBuilder) -> Result<Self> {
+    fn new(cfg: &Gpt2Config, k: Kernels, vb: VarBuilder) -> Result<Self> {
         Ok(Self {
-            c_fc: Conv1D::new(cfg.n_embd, cfg.n_inner, vb.pp("c_fc"))?,
-            c_proj: Conv1D::new(cfg.n_inner, cfg.n_embd, vb.pp("c_proj"))?,
+            c_fc: Conv1D::new(cfg.n_embd, cfg.n_inner, k, vb.pp("c_fc"))?,
+            c_proj: Conv1D::new(cfg.n_inner, cfg.n_embd, k, vb.pp("c_proj"))?,
             act: cfg.activation_function,
             resid_pdrop: cfg.resid_pdrop,
+            kernels: k,
         })
     }
 
-    fn forward(&self, xs: &Tensor, train: bool) -> Result<Tensor> {
-        let ys = self.act.apply(&self.c_fc.forward(xs)?)?;
+    fn forward(&self, xs: &Tensor, train: Option<&DropoutStream>) -> Result<Tensor> {
+        let ys = self.act.apply(&self.c_fc.forward(xs)?, self.kernels)?;
         dropout(&self.c_proj.forward(&ys)?, self.resid_pdrop, train)
     }
 }
@@ -140,53 +147,69 @@ struct Block {
     attn: Attention,
     ln_2: LayerNorm,
     mlp: Mlp,
+    kernels: Kernels,
 }
 
 impl Block {
-    fn new(cfg: &Gpt2Config, vb: VarBuilder) -> Result<Self> {
+    fn new(cfg: &Gpt2Config, k: Kernels, vb: VarBuilder) -> Result<Self> {
         let eps = cfg.layer_norm_epsilon;
         Ok(Self {
-            ln_1: LayerNorm::new(cfg.n_embd, eps, vb.pp("ln_1"))?,
-            attn: Attention::new(cfg, vb.pp("attn"))?,
-            ln_2: LayerNorm::new(cfg.n_embd, eps, vb.pp("ln_2"))?,
-            mlp: Mlp::new(cfg, vb.pp("mlp"))?,
+            ln_1: LayerNorm::new(cfg.n_embd, eps, k, vb.pp("ln_1"))?,
+            attn: Attention::new(cfg, k, vb.pp("attn"))?,
+            ln_2: LayerNorm::new(cfg.n_embd, eps, k, vb.pp("ln_2"))?,
+            mlp: Mlp::new(cfg, k, vb.pp("mlp"))?,
+            kernels: k,
         })
     }
 
-    /// The block layer by layer, each layer its own autograd node in training.
-    fn forward_layers(&self, xs: &Tensor, mask: &TrunkMask, train: bool) -> Result<Tensor> {
+    /// The block layer by layer.
+    fn forward_layers(
+        &self,
+        xs: &Tensor,
+        mask: &TrunkMask,
+        train: Option<&DropoutStream>,
+    ) -> Result<Tensor> {
         let xs = (xs + self.attn.forward(&self.ln_1.forward(xs)?, mask, train)?)?;
         &xs + self.mlp.forward(&self.ln_2.forward(&xs)?, train)?
     }
 
-    /// In training on the CPU (f32, gr1's kernels) the block is one autograd node
-    /// ([`crate::fused_block`], the dropout masks drawn in the same order); otherwise
-    /// [`Self::forward_layers`]. Both give the same numbers.
-    fn forward(&self, xs: &Tensor, mask: &TrunkMask, train: bool) -> Result<Tensor> {
-        let spec = BlockSpec {
-            ln_1: (self.ln_1.weight(), self.ln_1.bias()),
-            ln_2: (self.ln_2.weight(), self.ln_2.bias()),
-            eps: self.ln_1.eps(),
-            qkv: LinearRef::from(&self.attn.c_attn),
-            proj: LinearRef::from(&self.attn.c_proj),
-            fc1: LinearRef::from(&self.mlp.c_fc),
-            fc2: LinearRef::from(&self.mlp.c_proj),
-            transposed: false,
-            activation: self.mlp.act,
-            heads: self.attn.n_head,
-            scale: 1.0 / ((xs.dim(2)? / self.attn.n_head) as f64).sqrt(),
-            mask: ScoreMask {
-                keep: Some(&mask.causal_keep),
-                bias: Some(&mask.bias),
-            },
-            attn_dropout: train.then_some(self.attn.attn_pdrop),
-            resid_dropout: train.then_some(self.attn.resid_pdrop),
-        };
-        let same_dropout = self.attn.resid_pdrop == self.mlp.resid_pdrop;
-        if same_dropout && self.ln_1.eps() == self.ln_2.eps() && fused_block::applies(&spec, xs) {
-            return fused_block::forward(&spec, xs);
+    /// [`Self::forward_layers`], or in training on the CPU (f32, gr1's kernels) the same as one
+    /// autograd node ([`gr1_kernels::block`], the dropout masks drawn in the same order), bit
+    /// for bit.
+    fn forward(
+        &self,
+        xs: &Tensor,
+        mask: &TrunkMask,
+        train: Option<&DropoutStream>,
+    ) -> Result<Tensor> {
+        if let Some(ys) = gr1_kernels::block(self.kernels, &self.spec(xs, mask)?, xs, train) {
+            return ys;
         }
         self.forward_layers(xs, mask, train)
+    }
+
+    /// The block's parameters as gr1's block node takes them.
+    fn spec<'a>(&'a self, xs: &Tensor, mask: &'a TrunkMask) -> Result<gr1_kernels::Block<'a>> {
+        let activation = match self.mlp.act {
+            Activation::Relu => Some(BlockActivation::Relu),
+            Activation::Gelu => Some(BlockActivation::Gelu),
+            _ => None,
+        };
+        Ok(gr1_kernels::Block {
+            ln_1: self.ln_1.kernel_args(),
+            ln_2: self.ln_2.kernel_args(),
+            qkv: self.attn.c_attn.kernel_args(),
+            proj: self.attn.c_proj.kernel_args(),
+            fc1: self.mlp.c_fc.kernel_args(),
+            fc2: self.mlp.c_proj.kernel_args(),
+            transposed: false,
+            activation,
+            heads: self.attn.n_head,
+            scale: 1.0 / ((xs.dim(2)? / self.attn.n_head) as f64).sqrt(),
+            mask: mask.score_mask(),
+            attn_dropout: self.attn.attn_pdrop,
+            resid_dropout: (self.attn.resid_pdrop, self.mlp.resid_pdrop),
+        })
     }
 }
 
@@ -215,13 +238,20 @@ impl TrunkMask {
         let bias = key_bias.broadcast_add(&causal_bias)?;
         Ok(Self { causal_keep, bias })
     }
+
+    fn score_mask(&self) -> ScoreMask<'_> {
+        ScoreMask {
+            keep: Some(&self.causal_keep),
+            bias: Some(&self.bias),
+        }
+    }
 }
 
-fn dropout(xs: &Tensor, p: f32, train: bool) -> Result<Tensor> {
-    if train && p > 0.0 {
-        crate::dropout::dropout(xs, p)
-    } else {
-        Ok(xs.clone())
+/// Inverted dropout with probability `p` in training (masks from the step's stream).
+fn dropout(xs: &Tensor, p: f32, train: Option<&DropoutStream>) -> Result<Tensor> {
+    match train {
+        Some(stream) if p > 0.0 => stream.dropout(xs, p),
+        _ => Ok(xs.clone()),
     }
 }
 
@@ -236,7 +266,7 @@ pub struct CausalTransformer {
 
 impl CausalTransformer {
     /// Loads `wte.weight`, `h.{0..n_layer}.*` and `ln_f.*` from `vb`.
-    pub fn new(cfg: &Gpt2Config, vb: VarBuilder) -> Result<Self> {
+    pub fn new(cfg: &Gpt2Config, k: Kernels, vb: VarBuilder) -> Result<Self> {
         let wte = vb.pp("wte").get_with_hints(
             (cfg.vocab_size, cfg.n_embd),
             "weight",
@@ -246,9 +276,9 @@ impl CausalTransformer {
             },
         )?;
         let h = (0..cfg.n_layer)
-            .map(|i| Block::new(cfg, vb.pp("h").pp(i)))
+            .map(|i| Block::new(cfg, k, vb.pp("h").pp(i)))
             .collect::<Result<Vec<_>>>()?;
-        let ln_f = LayerNorm::new(cfg.n_embd, cfg.layer_norm_epsilon, vb.pp("ln_f"))?;
+        let ln_f = LayerNorm::new(cfg.n_embd, cfg.layer_norm_epsilon, k, vb.pp("ln_f"))?;
         Ok(Self {
             wte,
             h,
@@ -273,12 +303,12 @@ impl CausalTransformer {
     /// `inputs_embeds` `(b, s, H)`; `key_mask` `(b, s)`, 1 for a token others may attend to,
     /// 0 for one they may not (padding, query tokens). Returns `(b, s, H)`.
     ///
-    /// `train` turns dropout on.
+    /// `train` is the step's dropout stream in training (dropout on), None at inference.
     pub fn forward(
         &self,
         inputs_embeds: &Tensor,
         key_mask: &Tensor,
-        train: bool,
+        train: Option<&DropoutStream>,
     ) -> Result<Tensor> {
         let (b, s, hidden) = inputs_embeds.dims3()?;
         if hidden != self.cfg.n_embd {
@@ -302,5 +332,88 @@ impl CausalTransformer {
             xs = block.forward(&xs, &mask, train)?;
         }
         self.ln_f.forward(&xs)
+    }
+
+    /// [`Self::forward`] in training with every block layer by layer (the reference of the
+    /// fused blocks' test).
+    #[cfg(test)]
+    fn forward_layers(
+        &self,
+        inputs_embeds: &Tensor,
+        key_mask: &Tensor,
+        train: &DropoutStream,
+    ) -> Result<Tensor> {
+        let mask = TrunkMask::new(key_mask, inputs_embeds.dtype())?;
+        let mut xs = dropout(inputs_embeds, self.cfg.embd_pdrop, Some(train))?;
+        for block in &self.h {
+            xs = block.forward_layers(&xs, &mask, Some(train))?;
+        }
+        self.ln_f.forward(&xs)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use candle_core::{DType, Device, Tensor, Var};
+    use candle_nn::{VarBuilder, VarMap};
+    use gr1_testkit::{assert_same, outputs_and_grads, values};
+
+    use super::*;
+    use crate::TokenLayout;
+
+    fn calls() -> usize {
+        gr1_kernels::blocks_applied()
+    }
+
+    /// The GPT-2 trunk in training (dropout on, causal and padding masks): fused and layer by
+    /// layer give the same outputs and gradients bit for bit, and draw the same masks.
+    #[test]
+    fn fused_gpt2_trunk_equals_the_per_layer_nodes_bit_for_bit() {
+        let dev = Device::Cpu;
+        let cfg = Gpt2Config {
+            n_embd: 32,
+            n_layer: 2,
+            n_head: 4,
+            n_inner: 64,
+            ..Gpt2Config::gr1_calvin()
+        };
+        let varmap = VarMap::new();
+        let vb = VarBuilder::from_varmap(&varmap, DType::F32, &dev);
+        let trunk = CausalTransformer::new(&cfg, Kernels::FAST, vb.pp("transformer")).unwrap();
+        for (name, var) in varmap.data().lock().unwrap().iter() {
+            if name.contains("ln_") || name.ends_with("bias") {
+                let t = Tensor::randn(0f32, 0.5, var.dims(), &dev).unwrap();
+                var.set(&(var.as_tensor() + t).unwrap()).unwrap();
+            }
+        }
+        let layout = TokenLayout::evaluation(9, true);
+        let key_mask = layout
+            .key_mask(&Tensor::new(&[[1u8, 1], [1, 0]], &dev).unwrap(), DType::F32)
+            .unwrap();
+        let s = 2 * layout.tokens_per_step();
+        let x = Var::from_tensor(&Tensor::randn(0f32, 1.0, (2, s, 32), &dev).unwrap()).unwrap();
+        let r = Tensor::randn(0f32, 1.0, (2, s, 32), &dev).unwrap();
+        let run = |layers_only: bool| {
+            let stream = DropoutStream::new(17);
+            let h = if layers_only {
+                trunk.forward_layers(x.as_tensor(), &key_mask, &stream)
+            } else {
+                trunk.forward(x.as_tensor(), &key_mask, Some(&stream))
+            };
+            outputs_and_grads(&h.unwrap(), &r, &x, &varmap)
+        };
+        let before = calls();
+        let fused = run(false);
+        assert_eq!(calls(), before + 2, "both blocks ran fused");
+        let layers = run(true);
+        assert_eq!(calls(), before + 2);
+        assert_eq!(fused.len(), 2 + 2 * 12 + 2, "blocks and ln_f");
+        assert_same(&fused, &layers);
+        // Dropout is on: another mask stream gives another result.
+        let stream = DropoutStream::new(18);
+        let other = trunk
+            .forward(x.as_tensor(), &key_mask, Some(&stream))
+            .unwrap();
+        assert_ne!(values(&other), fused[0].1);
     }
 }

@@ -9,9 +9,9 @@
 //! | static-camera patch latents | `num_latents` (9) | always |
 //! | static-camera CLS | 1 | always |
 //! | hand-camera patch latents, hand CLS | `num_latents` + 1 | `use_hand_rgb` |
-//! | [ACT] query | 1 | `act_pred` |
-//! | [OBS] queries | `num_latents` + 1 | `fwd_pred` |
-//! | [OBS_HAND] queries | `num_latents` + 1 | `fwd_pred` and `fwd_pred_hand` |
+//! | \[ACT\] query | 1 | `act_pred` |
+//! | \[OBS\] queries | `num_latents` + 1 | `fwd_pred` |
+//! | \[OBS_HAND\] queries | `num_latents` + 1 | `fwd_pred` and `fwd_pred_hand` |
 //!
 //! and flattens timestep-major: token `k` of timestep `t` sits at `t * tokens_per_step + k`.
 //!
@@ -19,9 +19,9 @@
 //! The trunk receives a *key* mask `(b, l * tokens_per_step)` of 0/1 values: 1 means "other tokens
 //! may attend to this token", 0 means nobody may, not even the token itself. Every observation
 //! token of timestep t carries the timestep's `attention_mask[b, t]`; every query token carries 0.
-//! Combined with causal order, an [ACT] query of timestep t therefore sees exactly the real
+//! Combined with causal order, an \[ACT\] query of timestep t therefore sees exactly the real
 //! observation tokens of timesteps 0..=t, and no token ever sees a query token. Video
-//! pre-training (paper section 3.2.1) uses language, image tokens and [OBS] only.
+//! pre-training (paper section 3.2.1) uses language, image tokens and \[OBS\] only.
 
 use candle_core::{DType, Result, Tensor};
 
@@ -40,11 +40,11 @@ pub enum TokenKind {
     HandPatch,
     /// The hand-camera MAE CLS token.
     HandCls,
-    /// The [ACT] query.
+    /// The \[ACT\] query.
     ActQuery,
-    /// One of the [OBS] queries (static camera).
+    /// One of the \[OBS\] queries (static camera).
     ObsQuery,
-    /// One of the [OBS_HAND] queries.
+    /// One of the \[OBS_HAND\] queries.
     ObsHandQuery,
 }
 
@@ -64,11 +64,11 @@ pub struct TokenLayout {
     pub state: bool,
     /// Whether the hand camera contributes tokens.
     pub hand: bool,
-    /// Whether the [ACT] query is present.
+    /// Whether the \[ACT\] query is present.
     pub act_query: bool,
-    /// Whether the [OBS] queries are present.
+    /// Whether the \[OBS\] queries are present.
     pub obs_queries: bool,
-    /// Whether the [OBS_HAND] queries are present.
+    /// Whether the \[OBS_HAND\] queries are present.
     pub obs_hand_queries: bool,
 }
 
@@ -97,7 +97,7 @@ impl TokenLayout {
         }
     }
 
-    /// Video pre-training: language, static-camera image tokens and [OBS] (21 tokens).
+    /// Video pre-training: language, static-camera image tokens and \[OBS\] (21 tokens).
     pub fn pretrain(num_latents: usize) -> Self {
         Self {
             num_latents,
@@ -169,12 +169,12 @@ impl TokenLayout {
         self.kinds().iter().position(|k| *k == kind)
     }
 
-    /// Index of the [ACT] query within a timestep.
+    /// Index of the \[ACT\] query within a timestep.
     pub fn act_index(&self) -> Option<usize> {
         self.offset(TokenKind::ActQuery)
     }
 
-    /// Number of [OBS] (or [OBS_HAND]) queries: `num_latents + 1`.
+    /// Number of \[OBS\] (or \[OBS_HAND\]) queries: `num_latents + 1`.
     pub fn num_obs_queries(&self) -> usize {
         self.num_latents + 1
     }

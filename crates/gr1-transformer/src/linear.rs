@@ -11,9 +11,7 @@
 
 use candle_core::{Module, Result, Tensor, D};
 use candle_nn::{Init, VarBuilder};
-
-/// The bf16 copy of a weight, made on first use of the bf16 path.
-type Bf16Weight = std::sync::Arc<std::sync::OnceLock<Vec<u16>>>;
+use gr1_kernels::{Bf16Weight, Kernels, LinearRef};
 
 fn matmul_last_dim(xs: &Tensor, weight_in_out: &Tensor, bias: Option<&Tensor>) -> Result<Tensor> {
     let mut out_shape = xs.dims().to_vec();
@@ -34,22 +32,29 @@ fn matmul_last_dim(xs: &Tensor, weight_in_out: &Tensor, bias: Option<&Tensor>) -
 pub struct Linear {
     weight: Tensor,
     bias: Option<Tensor>,
+    kernels: Kernels,
     bf16: Bf16Weight,
 }
 
 impl Linear {
     /// Linear with bias; init as PyTorch's default (uniform in `±1/sqrt(in)`).
-    pub fn new(in_dim: usize, out_dim: usize, vb: VarBuilder) -> Result<Self> {
-        Self::with_bias(in_dim, out_dim, true, vb)
+    pub fn new(in_dim: usize, out_dim: usize, k: Kernels, vb: VarBuilder) -> Result<Self> {
+        Self::with_bias(in_dim, out_dim, true, k, vb)
     }
 
     /// Linear without bias (flamingo-pytorch's `to_q`, `to_kv`, `to_out`, feed-forward).
-    pub fn no_bias(in_dim: usize, out_dim: usize, vb: VarBuilder) -> Result<Self> {
-        Self::with_bias(in_dim, out_dim, false, vb)
+    pub fn no_bias(in_dim: usize, out_dim: usize, k: Kernels, vb: VarBuilder) -> Result<Self> {
+        Self::with_bias(in_dim, out_dim, false, k, vb)
     }
 
     /// Linear with or without bias.
-    pub fn with_bias(in_dim: usize, out_dim: usize, bias: bool, vb: VarBuilder) -> Result<Self> {
+    pub fn with_bias(
+        in_dim: usize,
+        out_dim: usize,
+        bias: bool,
+        k: Kernels,
+        vb: VarBuilder,
+    ) -> Result<Self> {
         let bound = 1.0 / (in_dim.max(1) as f64).sqrt();
         let init = Init::Uniform {
             lo: -bound,
@@ -61,14 +66,15 @@ impl Linear {
         } else {
             None
         };
-        Ok(Self::from_tensors(weight, bias))
+        Ok(Self::from_tensors(weight, bias, k))
     }
 
     /// Builds a layer from tensors already in hand (`weight` `(out, in)`).
-    pub fn from_tensors(weight: Tensor, bias: Option<Tensor>) -> Self {
+    pub fn from_tensors(weight: Tensor, bias: Option<Tensor>, k: Kernels) -> Self {
         Self {
             weight,
             bias,
+            kernels: k,
             bf16: Bf16Weight::default(),
         }
     }
@@ -82,16 +88,23 @@ impl Linear {
     pub fn bias(&self) -> Option<&Tensor> {
         self.bias.as_ref()
     }
+
+    /// The layer as gr1's fused nodes take it.
+    pub fn kernel_args(&self) -> LinearRef<'_> {
+        LinearRef {
+            weight: &self.weight,
+            bias: self.bias.as_ref(),
+        }
+    }
 }
 
 impl Module for Linear {
     fn forward(&self, xs: &Tensor) -> Result<Tensor> {
-        if let Some(out) =
-            crate::kernels::gemm::linear(xs, &self.weight, self.bias.as_ref(), true, &self.bf16)
-        {
+        let (w, b) = (&self.weight, self.bias.as_ref());
+        if let Some(out) = gr1_kernels::linear(self.kernels, xs, w, b, true, &self.bf16) {
             return out;
         }
-        matmul_last_dim(xs, &self.weight.t()?, self.bias.as_ref())
+        matmul_last_dim(xs, &w.t()?, b)
     }
 }
 
@@ -100,23 +113,30 @@ impl Module for Linear {
 pub struct Conv1D {
     weight: Tensor,
     bias: Tensor,
+    kernels: Kernels,
     bf16: Bf16Weight,
 }
 
 impl Conv1D {
     /// Init N(0, 0.02) weight and zero bias, as GPT-2's `_init_weights`.
-    pub fn new(in_dim: usize, out_dim: usize, vb: VarBuilder) -> Result<Self> {
+    pub fn new(in_dim: usize, out_dim: usize, k: Kernels, vb: VarBuilder) -> Result<Self> {
         let init = Init::Randn {
             mean: 0.0,
             stdev: 0.02,
         };
         let weight = vb.get_with_hints((in_dim, out_dim), "weight", init)?;
         let bias = vb.get_with_hints(out_dim, "bias", Init::Const(0.0))?;
-        Ok(Self {
+        Ok(Self::from_tensors(weight, bias, k))
+    }
+
+    /// Builds a layer from tensors already in hand (`weight` `(in, out)`).
+    pub fn from_tensors(weight: Tensor, bias: Tensor, k: Kernels) -> Self {
+        Self {
             weight,
             bias,
+            kernels: k,
             bf16: Bf16Weight::default(),
-        })
+        }
     }
 
     /// The stored `(in, out)` weight.
@@ -128,16 +148,23 @@ impl Conv1D {
     pub fn bias(&self) -> &Tensor {
         &self.bias
     }
+
+    /// The layer as gr1's fused nodes take it.
+    pub fn kernel_args(&self) -> LinearRef<'_> {
+        LinearRef {
+            weight: &self.weight,
+            bias: Some(&self.bias),
+        }
+    }
 }
 
 impl Module for Conv1D {
     fn forward(&self, xs: &Tensor) -> Result<Tensor> {
-        if let Some(out) =
-            crate::kernels::gemm::linear(xs, &self.weight, Some(&self.bias), false, &self.bf16)
-        {
+        let (w, b) = (&self.weight, Some(&self.bias));
+        if let Some(out) = gr1_kernels::linear(self.kernels, xs, w, b, false, &self.bf16) {
             return out;
         }
-        matmul_last_dim(xs, &self.weight, Some(&self.bias))
+        matmul_last_dim(xs, w, b)
     }
 }
 
@@ -156,12 +183,8 @@ mod tests {
         let x = Tensor::arange(0f32, 30., &dev)?
             .reshape((2, 5, 3))?
             .affine(0.05, 0.0)?;
-        let conv = Conv1D {
-            weight: w_in_out.clone(),
-            bias: b.clone(),
-            bf16: Bf16Weight::default(),
-        };
-        let lin = Linear::from_tensors(w_in_out.t()?.contiguous()?, Some(b));
+        let conv = Conv1D::from_tensors(w_in_out.clone(), b.clone(), Kernels::FAST);
+        let lin = Linear::from_tensors(w_in_out.t()?.contiguous()?, Some(b), Kernels::FAST);
         let diff = (conv.forward(&x)? - lin.forward(&x)?)?
             .abs()?
             .max_all()?
@@ -193,17 +216,13 @@ mod tests {
         w: &Tensor,
         b: Option<&Tensor>,
         transposed: bool,
+        k: Kernels,
     ) -> Result<(Tensor, candle_core::backprop::GradStore)> {
         let y = match transposed {
-            true => Linear::from_tensors(w.clone(), b.cloned()).forward(x)?,
+            true => Linear::from_tensors(w.clone(), b.cloned(), k).forward(x)?,
             false => {
                 let b = b.expect("Conv1D has a bias").clone();
-                let conv = Conv1D {
-                    weight: w.clone(),
-                    bias: b,
-                    bf16: Bf16Weight::default(),
-                };
-                conv.forward(x)?
+                Conv1D::from_tensors(w.clone(), b, k).forward(x)?
             }
         };
         let r = sample(y.dims(), 13);
@@ -211,11 +230,10 @@ mod tests {
         Ok((y, grads))
     }
 
-    use crate::test_util::max_abs_diff;
+    use gr1_testkit::max_abs_diff;
 
     #[test]
     fn trainable_linear_matches_the_composition_and_its_gradients() -> Result<()> {
-        use crate::kernels::{set_kernel_set, KernelSet, THREAD_KERNELS};
         use candle_core::Var;
         // (leading dims of x, in, out), including one row and sizes that are not multiples of 16.
         for (lead, in_dim, out_dim) in [(vec![1], 1, 1), (vec![2, 7], 5, 3), (vec![3, 33], 40, 17)]
@@ -232,13 +250,9 @@ mod tests {
                 let w = Var::from_tensor(&sample(&w_shape, 2))?;
                 let b = Var::from_tensor(&sample(&[out_dim], 3))?;
                 let b = with_bias.then_some(b.as_tensor());
-                set_kernel_set(KernelSet::Fast);
-                let (y, g) = run(x.as_tensor(), w.as_tensor(), b, transposed)?;
-                // candle's kernels on this thread only (the other tests keep gr1's).
-                THREAD_KERNELS.with(|k| k.set(Some(KernelSet::Candle)));
-                let reference = run(x.as_tensor(), w.as_tensor(), b, transposed);
-                THREAD_KERNELS.with(|k| k.set(None));
-                let (y_ref, g_ref) = reference?;
+                let (y, g) = run(x.as_tensor(), w.as_tensor(), b, transposed, Kernels::FAST)?;
+                let (y_ref, g_ref) =
+                    run(x.as_tensor(), w.as_tensor(), b, transposed, Kernels::CANDLE)?;
                 let what = format!("{lead:?} {in_dim}->{out_dim} transposed {transposed}");
                 assert!(max_abs_diff(&y, &y_ref) < 1e-5, "{what}: output");
                 let mut params = vec![x.as_tensor(), w.as_tensor()];
@@ -258,13 +272,12 @@ mod tests {
     #[test]
     fn trainable_linear_gives_no_gradient_to_a_constant_input() -> Result<()> {
         use candle_core::Var;
-        crate::kernels::set_kernel_set(crate::kernels::KernelSet::Fast);
         let x = sample(&[4, 6], 1);
         let w = Var::from_tensor(&sample(&[3, 6], 2))?;
-        let (_, g) = run(&x, w.as_tensor(), None, true)?;
+        let (_, g) = run(&x, w.as_tensor(), None, true, Kernels::FAST)?;
         assert!(g.get(&x).is_none(), "a frozen input got a gradient");
         // dW = sum over rows of r^T x, checked against a hand-made product.
-        let y = Linear::from_tensors(w.as_tensor().clone(), None).forward(&x)?;
+        let y = Linear::from_tensors(w.as_tensor().clone(), None, Kernels::FAST).forward(&x)?;
         let r = sample(y.dims(), 13);
         let want = r.t()?.matmul(&x)?;
         assert!(max_abs_diff(g.get(w.as_tensor()).unwrap(), &want) < 1e-5);

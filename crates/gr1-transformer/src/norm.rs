@@ -2,16 +2,17 @@
 //!
 //! candle's fused `candle_nn::ops::layer_norm` and `softmax_last_dim` record no backward pass
 //! (huggingface/candle#3011), so a trainable module that used them would silently stop learning.
-//! [`softmax_last_dim`] picks the fused kernel only when no input takes part in a gradient graph
-//! ([`Tensor::track_op`] is false everywhere) and the differentiable composition otherwise.
-//! [`LayerNorm`] runs gr1's fused kernel for f32 CPU tensors, recording its own backward pass
-//! when an input tracks gradients (it keeps only its inputs), and the composition elsewhere
-//! (other dtypes and devices, or candle's kernels selected). The paths compute
+//! [`softmax_last_dim`] picks a fused kernel (gr1's, or candle's) only when no input takes part
+//! in a gradient graph ([`Tensor::track_op`] is false everywhere) and the differentiable
+//! composition otherwise. [`LayerNorm`] runs gr1's kernel ([`gr1_kernels::layer_norm`]) for
+//! f32 CPU tensors, which records its own backward pass when an input tracks gradients, and the
+//! composition elsewhere (other dtypes and devices, or candle's kernels chosen). The paths compute
 //! `(x - mean) / sqrt(var + eps) * weight + bias` with the biased variance, as
 //! `torch.nn.LayerNorm` does; they agree to float rounding (tested below).
 
 use candle_core::{DType, Result, Tensor, D};
 use candle_nn::VarBuilder;
+use gr1_kernels::Kernels;
 
 /// `torch.nn.LayerNorm` over the last dimension, with affine weight and bias.
 ///
@@ -21,19 +22,25 @@ pub struct LayerNorm {
     weight: Tensor,
     bias: Tensor,
     eps: f64,
+    kernels: Kernels,
 }
 
 impl LayerNorm {
     /// Loads `weight` and `bias` of size `dim` from `vb` (init: ones and zeros).
-    pub fn new(dim: usize, eps: f64, vb: VarBuilder) -> Result<Self> {
+    pub fn new(dim: usize, eps: f64, k: Kernels, vb: VarBuilder) -> Result<Self> {
         let weight = vb.get_with_hints(dim, "weight", candle_nn::Init::Const(1.0))?;
         let bias = vb.get_with_hints(dim, "bias", candle_nn::Init::Const(0.0))?;
-        Ok(Self { weight, bias, eps })
+        Ok(Self::from_tensors(weight, bias, eps, k))
     }
 
     /// Builds a layer norm from tensors already in hand.
-    pub fn from_tensors(weight: Tensor, bias: Tensor, eps: f64) -> Self {
-        Self { weight, bias, eps }
+    pub fn from_tensors(weight: Tensor, bias: Tensor, eps: f64, k: Kernels) -> Self {
+        Self {
+            weight,
+            bias,
+            eps,
+            kernels: k,
+        }
     }
 
     /// The epsilon added to the variance.
@@ -51,8 +58,22 @@ impl LayerNorm {
         &self.bias
     }
 
-    /// The differentiable composition, whatever the inputs: used by [`Self::forward`] when
-    /// gradients are tracked and the fused op does not apply, and by tests as the reference.
+    /// The kernels the layer runs with.
+    pub fn kernels(&self) -> Kernels {
+        self.kernels
+    }
+
+    /// The layer as gr1's fused nodes take it.
+    pub fn kernel_args(&self) -> gr1_kernels::Norm<'_> {
+        gr1_kernels::Norm {
+            weight: &self.weight,
+            bias: &self.bias,
+            eps: self.eps,
+        }
+    }
+
+    /// The differentiable composition, whatever the inputs: used by `forward` when
+    /// gradients are tracked and gr1's kernel does not apply, and by tests as the reference.
     pub fn forward_differentiable(&self, xs: &Tensor) -> Result<Tensor> {
         let in_dtype = xs.dtype();
         let xs = match in_dtype {
@@ -72,7 +93,9 @@ impl LayerNorm {
 
 impl candle_core::Module for LayerNorm {
     fn forward(&self, xs: &Tensor) -> Result<Tensor> {
-        if let Some(out) = crate::kernels::layer_norm(xs, &self.weight, &self.bias, self.eps) {
+        if let Some(out) =
+            gr1_kernels::layer_norm(self.kernels, xs, &self.weight, &self.bias, self.eps)
+        {
             out
         } else if xs.track_op() || self.weight.track_op() || self.bias.track_op() {
             self.forward_differentiable(xs)
@@ -82,10 +105,17 @@ impl candle_core::Module for LayerNorm {
     }
 }
 
-/// Softmax over the last dimension: a fast kernel for inference, the differentiable
-/// max-subtracted composition when `xs` takes part in a gradient graph.
-pub fn softmax_last_dim(xs: &Tensor) -> Result<Tensor> {
-    crate::kernels::softmax_last_dim(xs)
+/// Softmax over the last dimension: a fused kernel for inference (gr1's where `k` allows it,
+/// else candle's), the differentiable max-subtracted composition when `xs` takes part in a
+/// gradient graph.
+pub fn softmax_last_dim(xs: &Tensor, k: Kernels) -> Result<Tensor> {
+    if let Some(out) = gr1_kernels::softmax_last_dim(k, xs) {
+        out
+    } else if xs.track_op() {
+        candle_nn::ops::softmax(xs, D::Minus1)
+    } else {
+        candle_nn::ops::softmax_last_dim(&xs.contiguous()?)
+    }
 }
 
 #[cfg(test)]
@@ -107,7 +137,7 @@ mod tests {
             let x = sample(&[3, 5, dim])?;
             let w = sample(&[dim])?;
             let b = sample(&[dim])?.affine(0.5, 0.1)?;
-            let ln = LayerNorm::from_tensors(w, b, 1e-5);
+            let ln = LayerNorm::from_tensors(w, b, 1e-5, Kernels::FAST);
             let fused = ln.forward(&x)?;
             let slow = ln.forward_differentiable(&x)?;
             let diff = (fused - slow)?.abs()?.max_all()?.to_scalar::<f32>()?;
@@ -121,7 +151,12 @@ mod tests {
         let x = Var::from_tensor(&sample(&[4, 16])?)?;
         let w = Var::from_tensor(&sample(&[16])?)?;
         let b = Var::from_tensor(&sample(&[16])?)?;
-        let ln = LayerNorm::from_tensors(w.as_tensor().clone(), b.as_tensor().clone(), 1e-5);
+        let ln = LayerNorm::from_tensors(
+            w.as_tensor().clone(),
+            b.as_tensor().clone(),
+            1e-5,
+            Kernels::FAST,
+        );
         let y = ln.forward(x.as_tensor())?;
         let loss = (y.sqr()?.sum_all()? + y.sum_all()?)?;
         let grads = loss.backward()?;
@@ -136,13 +171,17 @@ mod tests {
 
     #[test]
     fn fused_layer_norm_gradients_match_the_composition() -> Result<()> {
-        crate::kernels::set_kernel_set(crate::kernels::KernelSet::Fast);
         // 15 rows in one block of the backward pass, 150 rows over three.
         for &(rows, dim) in &[(5usize, 1usize), (5, 7), (5, 385), (50, 7), (50, 385)] {
             let x = Var::from_tensor(&sample(&[3, rows, dim])?)?;
             let w = Var::from_tensor(&sample(&[dim])?)?;
             let b = Var::from_tensor(&sample(&[dim])?.affine(0.5, 0.1)?)?;
-            let ln = LayerNorm::from_tensors(w.as_tensor().clone(), b.as_tensor().clone(), 1e-5);
+            let ln = LayerNorm::from_tensors(
+                w.as_tensor().clone(),
+                b.as_tensor().clone(),
+                1e-5,
+                Kernels::FAST,
+            );
             let weights = sample(&[3, rows, dim])?.affine(0.3, 0.2)?;
             let loss = |y: Tensor| y.mul(&weights)?.sum_all();
             let fused = loss(ln.forward(x.as_tensor())?)?.backward()?;
@@ -163,9 +202,11 @@ mod tests {
     #[test]
     fn softmax_paths_agree_and_sum_to_one() -> Result<()> {
         let x = sample(&[2, 3, 33])?;
-        let fused = softmax_last_dim(&x)?;
+        let fused = softmax_last_dim(&x, Kernels::FAST)?;
+        let candle = softmax_last_dim(&x, Kernels::CANDLE)?;
+        assert!(gr1_testkit::max_abs_diff(&fused, &candle) < 1e-6);
         let v = Var::from_tensor(&x)?;
-        let tracked = softmax_last_dim(v.as_tensor())?;
+        let tracked = softmax_last_dim(v.as_tensor(), Kernels::FAST)?;
         let diff = (&fused - &tracked)?.abs()?.max_all()?.to_scalar::<f32>()?;
         assert!(diff < 1e-6, "{diff}");
         let sums = fused.sum(D::Minus1)?.flatten_all()?.to_vec1::<f32>()?;

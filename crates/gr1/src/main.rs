@@ -9,23 +9,11 @@ use clap::{Parser, Subcommand};
 
 /// mimalloc instead of glibc's allocator: candle allocates a fresh buffer for every tensor op,
 /// and glibc serves the large ones with mmap/munmap, so a training step spent a fifth of its
-/// time in page faults and TLB shootdowns (perf). With mimalloc keeping freed memory (see
-/// [`keep_freed_memory`]) the demo's fine-tuning step takes 36.5 s per 50 steps instead of 47.9.
+/// time in page faults and TLB shootdowns (perf). With mimalloc keeping freed memory
+/// ([`gr1_kernels::alloc::keep_freed_memory`]; `MIMALLOC_PURGE_DELAY` overrides it) the demo's
+/// fine-tuning step takes 36.5 s per 50 steps instead of 47.9, at the price of resident memory.
 #[global_allocator]
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
-
-/// mimalloc's `mi_option_purge_delay` (its `mimalloc.h`, v3 enum order; the -sys crate does not
-/// name it): -1 never returns freed pages to the OS, so the next op of the same size reuses
-/// them without faulting. The cost is resident memory: a full-configuration training step of
-/// batch 4 peaks at 20.1 GiB instead of glibc's 16.4 (docs/PERFORMANCE.md); set
-/// `MIMALLOC_PURGE_DELAY` (milliseconds) to trade speed back for memory.
-fn keep_freed_memory() {
-    const MI_OPTION_PURGE_DELAY: libmimalloc_sys::mi_option_t = 15;
-    if std::env::var_os("MIMALLOC_PURGE_DELAY").is_none() {
-        // SAFETY: sets a process-wide option before any other thread exists.
-        unsafe { libmimalloc_sys::mi_option_set(MI_OPTION_PURGE_DELAY, -1) };
-    }
-}
 
 /// candle's pool for its element-wise ops (one worker per core but one, beside rayon's pool)
 /// spins for 25,000 rounds after each op before it parks. In training those ops are mostly
@@ -83,14 +71,14 @@ enum Command {
 }
 
 fn main() -> ExitCode {
-    keep_freed_memory();
+    gr1_kernels::alloc::keep_freed_memory();
     park_candle_workers_soon();
     // Intel OpenMP threads spin for 200 ms after each MKL call by default, stealing the cores
     // from gr1's own (rayon) kernels that run in between; make them sleep at once instead.
     #[cfg(feature = "mkl")]
     if std::env::var_os("KMP_BLOCKTIME").is_none() {
-        // SAFETY: set before any other thread exists.
-        unsafe { std::env::set_var("KMP_BLOCKTIME", "0") };
+        // Before any other thread exists (edition 2021: a safe call).
+        std::env::set_var("KMP_BLOCKTIME", "0");
     }
     let cli = Cli::parse();
     let result = match cli.command {
@@ -115,25 +103,5 @@ fn main() -> ExitCode {
             eprintln!("error: {e:#}");
             ExitCode::FAILURE
         }
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    #[test]
-    fn option_15_is_mimallocs_purge_delay() {
-        // mimalloc v3 (options.c) starts `mi_option_purge_delay` at 1000 ms, and the neighbours differ
-        // (14: a deprecated delay of 1, 16: `use_numa_nodes` 0), so a shifted enum shows here.
-        // SAFETY: reads process-wide options.
-        let (before, at, after) = unsafe {
-            (
-                libmimalloc_sys::mi_option_get(14),
-                libmimalloc_sys::mi_option_get(15),
-                libmimalloc_sys::mi_option_get(16),
-            )
-        };
-        assert_eq!(at, 1000, "options 14..16: {before} {at} {after}");
-        super::keep_freed_memory();
-        assert_eq!(unsafe { libmimalloc_sys::mi_option_get(15) }, -1);
     }
 }

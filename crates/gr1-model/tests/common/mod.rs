@@ -2,20 +2,15 @@
 #![allow(dead_code)]
 
 use std::collections::HashMap;
-use std::path::PathBuf;
 
 use candle_core::{DType, Device, Tensor};
 use gr1_model::io::read_inputs;
+pub use gr1_model::Kernels;
 use gr1_model::{build_model, Gr1, Gr1Config, Gr1Inputs, LoadedWeights, WeightStore};
-
-pub fn fixture(name: &str) -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-        .join("../../tests/fixtures/gr1-tiny")
-        .join(name)
-}
+pub use gr1_testkit::{max_abs_diff, tiny as fixture};
 
 pub fn fixture_tensors() -> HashMap<String, Tensor> {
-    candle_core::safetensors::load(fixture("model.safetensors"), &Device::Cpu).unwrap()
+    gr1_testkit::load_tensors(&fixture("model.safetensors"))
 }
 
 /// The fixture model built from `tensors` with the strict check.
@@ -24,6 +19,7 @@ pub fn model_from(tensors: HashMap<String, Tensor>) -> (Gr1, LoadedWeights) {
         &Gr1Config::tiny(),
         &WeightStore::from_tensors("fixture", tensors),
         &Device::Cpu,
+        Kernels::FAST,
     )
     .unwrap()
 }
@@ -39,22 +35,6 @@ pub fn fixture_inputs() -> Gr1Inputs {
         &Device::Cpu,
     )
     .unwrap()
-}
-
-pub fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
-    assert_eq!(a.dims(), b.dims(), "shape");
-    let a = a.to_dtype(DType::F32).unwrap();
-    let b = b.to_dtype(DType::F32).unwrap();
-    (a - b)
-        .unwrap()
-        .abs()
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .max(0)
-        .unwrap()
-        .to_scalar::<f32>()
-        .unwrap()
 }
 
 /// `t` with `delta` added to index `i` of dimension `dim` (e.g. one timestep).

@@ -1,27 +1,20 @@
 //! The tiny fixture model and deterministic observations shared by the policy tests.
 #![allow(dead_code)]
 
-use std::path::PathBuf;
 use std::sync::Arc;
 
 use candle_core::Device;
 use gr1_encoders::ClipTokenizer;
-use gr1_model::{build_model, Gr1, Gr1Config, WeightStore};
+use gr1_model::{build_model, Gr1, Gr1Config, Kernels, WeightStore};
 use gr1_policy::{Gr1Policy, Image, InferenceMode, Observation};
-
-pub fn fixture(name: &str) -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-        .join("../../tests/fixtures/gr1-tiny")
-        .join(name)
-}
+pub use gr1_testkit::tiny as fixture;
 
 /// The tiny official model with the fixture's random weights, but a 10-step history so that
 /// windows slide as in CALVIN.
 pub fn model() -> Arc<Gr1> {
     let mut cfg = Gr1Config::tiny();
     cfg.seq_len = 10;
-    let mut tensors =
-        candle_core::safetensors::load(fixture("model.safetensors"), &Device::Cpu).unwrap();
+    let mut tensors = gr1_testkit::load_tensors(&fixture("model.safetensors"));
     // Ten timestep rows: the fixture's three, then seven more derived from them.
     let t = &tensors["embed_timestep.weight"];
     let rows: Vec<_> = (0..10)
@@ -36,6 +29,7 @@ pub fn model() -> Arc<Gr1> {
             &cfg,
             &WeightStore::from_tensors("fixture", tensors),
             &Device::Cpu,
+            Kernels::FAST,
         )
         .unwrap()
         .0,

@@ -50,24 +50,20 @@ pub struct Args {
     speed: super::SpeedArgs,
 }
 
-fn load(args: &Args) -> Result<Gr1> {
+fn load(args: &Args, k: gr1_model::Kernels) -> Result<Gr1> {
     let dev = Device::Cpu;
     Ok(match &args.model {
-        Some(dir) => load_model_dir(dir, &dev)?.0,
+        Some(dir) => load_model_dir(dir, &dev, k)?.0,
         None => {
-            build_model(
-                &super::config::preset(&args.preset)?,
-                &WeightStore::zeros(),
-                &dev,
-            )?
-            .0
+            let cfg = super::config::preset(&args.preset)?;
+            build_model(&cfg, &WeightStore::zeros(), &dev, k)?.0
         }
     })
 }
 
 pub fn run(args: Args) -> Result<ExitCode> {
-    args.speed.apply()?;
-    println!("{}", super::SpeedArgs::describe());
+    let kernels = args.speed.kernels()?;
+    println!("{}", super::SpeedArgs::describe(kernels));
     if args.what == What::Kernels {
         println!(
             "{:55} {:>10} {:>10} {:>8}",
@@ -103,10 +99,11 @@ pub fn run(args: Args) -> Result<ExitCode> {
             // The cached variant first, so that its peak memory is its own.
             let dir =
                 std::env::temp_dir().join(format!("gr1-bench-cache-{}-{b}", std::process::id()));
-            let cached = gr1_train::bench::time_training_with(&cfg, b, args.repeats, Some(&dir));
+            let cached =
+                gr1_train::bench::time_training_with(&cfg, b, args.repeats, kernels, Some(&dir));
             let _ = std::fs::remove_dir_all(&dir);
             let cached = cached?;
-            let t = gr1_train::bench::time_training(&cfg, b, args.repeats)?;
+            let t = gr1_train::bench::time_training(&cfg, b, args.repeats, kernels)?;
             for (what, t) in [("encoders in the loop", &t), ("feature cache", &cached)] {
                 println!(
                     "batch {b:3}, {what:20}: step {:9.0} ms (forward+backward {:.0} ms, optimizer {:.0} ms), {:.3} samples/s, peak RSS so far {}",
@@ -139,7 +136,7 @@ pub fn run(args: Args) -> Result<ExitCode> {
         }
         return Ok(ExitCode::SUCCESS);
     }
-    let model = Arc::new(load(&args)?);
+    let model = Arc::new(load(&args, kernels)?);
     let threads = std::thread::available_parallelism()
         .map(|n| n.get())
         .unwrap_or(1);

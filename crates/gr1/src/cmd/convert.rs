@@ -7,7 +7,7 @@ use std::process::ExitCode;
 use anyhow::{Context, Result};
 use candle_core::Device;
 use gr1_model::sources::{assemble, EncoderSource, CLIP_HUB_REPO, MAE_HUB_REPO};
-use gr1_model::{build_model, save_model_dir, Gr1Config, WeightStore};
+use gr1_model::{build_model, save_model_dir, Gr1Config, Kernels, WeightStore};
 use sha2::Digest as _;
 
 #[derive(Debug, clap::Args)]
@@ -55,7 +55,7 @@ pub fn run(args: Args) -> Result<ExitCode> {
         args.weights.display().to_string(),
         assembly.tensors.into_iter().collect(),
     );
-    let (_model, weights) = build_model(&cfg, &store, &Device::Cpu)?;
+    let (_model, weights) = build_model(&cfg, &store, &Device::Cpu, Kernels::FAST)?;
     let mut sources = Vec::new();
     for file in &assembly.files {
         sources.push((file.clone(), sha256_file(file)?));

@@ -41,7 +41,7 @@ pub struct ConvertArgs {
     /// The CALVIN split folder (e.g. task_D_D/training).
     #[arg(long)]
     calvin: PathBuf,
-    /// Output folder for episode_<start>.mcap files.
+    /// Output folder for `episode_<start>.mcap` files.
     #[arg(long)]
     out: PathBuf,
 }

@@ -187,8 +187,9 @@ pub fn run(args: Args) -> Result<ExitCode> {
         start: Instant::now(),
     };
     if let Some(dir) = &args.evaluate {
-        let policies = gr1_demo::pipeline::evaluate_model_dir(dir, &cfg, &mut ui)
-            .with_context(|| format!("evaluating {}", dir.display()))?;
+        let policies =
+            gr1_demo::pipeline::evaluate_model_dir(dir, &cfg, gr1_model::Kernels::FAST, &mut ui)
+                .with_context(|| format!("evaluating {}", dir.display()))?;
         if let Some(b) = ui.bar.take() {
             b.finish();
         }

@@ -15,6 +15,7 @@ pub mod train;
 
 use std::path::PathBuf;
 
+use gr1_kernels::{Kernels, Precision};
 use gr1_model::hub::HubOptions;
 
 /// The hub settings of the environment: `HF_HUB_CACHE` / `HUGGINGFACE_HUB_CACHE`, else
@@ -47,47 +48,45 @@ pub fn hub_options() -> HubOptions {
 pub struct SpeedArgs {
     /// Element-wise, softmax, LayerNorm and attention kernels: gr1's (`fast`) or candle's.
     #[arg(long, value_enum, default_value = "fast")]
-    kernels: Kernels,
+    kernels: KernelChoice,
     /// Run the linear layers in bf16 with f32 accumulation (AMX; needs the `mkl` build).
     #[arg(long)]
     bf16: bool,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
-enum Kernels {
+enum KernelChoice {
     Fast,
     Candle,
 }
 
 impl SpeedArgs {
-    /// Applies the switches to the process.
-    pub fn apply(&self) -> anyhow::Result<()> {
-        use gr1_model::kernels::{bf16, set_kernel_set, KernelSet};
-        set_kernel_set(match self.kernels {
-            Kernels::Fast => KernelSet::Fast,
-            Kernels::Candle => KernelSet::Candle,
-        });
-        let p = if self.bf16 {
-            bf16::Precision::Bf16
-        } else {
-            bf16::Precision::F32
+    /// The kernels and precision the switches ask for.
+    pub fn kernels(&self) -> anyhow::Result<Kernels> {
+        let k = match self.kernels {
+            KernelChoice::Fast => Kernels::FAST,
+            KernelChoice::Candle => Kernels::CANDLE,
         };
-        bf16::set_precision(p).map_err(anyhow::Error::msg)
+        let p = if self.bf16 {
+            Precision::Bf16
+        } else {
+            Precision::F32
+        };
+        k.with_precision(p).map_err(anyhow::Error::msg)
     }
 
-    /// One line naming the matmul backend, kernels and precision in use.
-    pub fn describe() -> String {
-        use gr1_model::kernels::{bf16, kernel_set, math::simd_level};
+    /// One line naming the matmul backend, the kernels `k` and their precision.
+    pub fn describe(k: Kernels) -> String {
         format!(
             "matmul: {}; kernels: {:?} ({:?}); linear precision: {:?}",
-            if bf16::available() {
+            if gr1_kernels::bf16::available() {
                 "Intel MKL"
             } else {
                 "candle gemm (pure Rust)"
             },
-            kernel_set(),
-            simd_level(),
-            bf16::precision()
+            k.set,
+            gr1_kernels::math::simd_level(),
+            k.precision
         )
     }
 }

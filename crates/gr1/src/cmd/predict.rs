@@ -40,9 +40,8 @@ pub struct Args {
 }
 
 pub fn run(args: Args) -> Result<ExitCode> {
-    args.speed.apply()?;
     let dev = Device::Cpu;
-    let (model, _) = load_model_dir(&args.model, &dev)?;
+    let (model, _) = load_model_dir(&args.model, &dev, args.speed.kernels()?)?;
     let cfg = model.config().clone();
     let mut tensors = read_input_tensors(&args.inputs, &dev)?;
     if !args.instructions.is_empty() {
@@ -60,7 +59,7 @@ pub fn run(args: Args) -> Result<ExitCode> {
     let inputs = inputs_from_tensors(&args.inputs.display().to_string(), tensors, &cfg)?;
     let layout = cfg.layout(args.training_target);
     let mut trace = BTreeMap::new();
-    let out = model.forward(&inputs, &layout, false, args.trace.then_some(&mut trace))?;
+    let out = model.forward(&inputs, &layout, None, args.trace.then_some(&mut trace))?;
     let mut tensors: BTreeMap<String, candle_core::Tensor> = out
         .named()
         .into_iter()

@@ -34,8 +34,8 @@ pub struct Args {
 }
 
 pub fn run(args: Args) -> Result<ExitCode> {
-    args.speed.apply()?;
-    let (model, _) = gr1_model::load_model_dir(&args.model, &Device::Cpu)?;
+    let kernels = args.speed.kernels()?;
+    let (model, _) = gr1_model::load_model_dir(&args.model, &Device::Cpu, kernels)?;
     let tokenizer = gr1_model::sources::load_tokenizer(&super::hub_options());
     let config = ServerConfig {
         mode: if args.uncached {

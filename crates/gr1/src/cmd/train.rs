@@ -17,7 +17,7 @@ pub struct Args {
     #[arg(long)]
     out: PathBuf,
     /// Start from this model folder (a converted official model, or a pre-training checkpoint:
-    /// the state encoder, [ACT] and the action head then start fresh).
+    /// the state encoder, \[ACT\] and the action head then start fresh).
     #[arg(long, conflicts_with = "config")]
     init: Option<PathBuf>,
     /// Train from scratch with this model configuration (gr1's config.json).
@@ -47,7 +47,7 @@ pub struct Args {
     /// Frames between an input step and its video target.
     #[arg(long)]
     delta_t: Option<usize>,
-    /// Ablation: no video prediction (no [OBS] tokens, no L_video).
+    /// Ablation: no video prediction (no \[OBS\] tokens, no L_video).
     #[arg(long)]
     no_video: bool,
     /// Also train the MAE image encoder (small models without pre-trained MAE weights).

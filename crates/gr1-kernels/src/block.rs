@@ -8,52 +8,68 @@
 //! intermediates the backward pass needs; one node over `x` and the block's parameters (packed
 //! into one vector) then hands the result over, and its backward pass chains the layers'
 //! backward kernels directly. The kernels and their order are those of the per-layer nodes,
-//! so outputs and gradients are the same bit for bit (a test says so).
+//! so outputs and gradients are the same bit for bit (the model crates' tests say so).
 
 use std::sync::Arc;
 
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
 
-use crate::activation::Activation;
+use crate::attention::shared_tail::{self, SharedTailAttention};
 use crate::attention::{RecomputedAttention, ScoreMask};
-use crate::kernels::gemm::{linear_backward, linear_forward};
-use crate::kernels::Pending;
-use crate::shared_tail_attention::SharedTailAttention;
+use crate::dropout::{Dropout, DropoutStream};
+use crate::elementwise;
+use crate::gemm::{linear_backward, linear_forward};
+use crate::util::Pending;
+use crate::Kernels;
 
 /// One linear layer of a block: its weight (`(out, in)` when the block's `transposed`, as
 /// `torch.nn.Linear` stores it, else `(in, out)`, as GPT-2's `Conv1D`) and optional bias.
-#[derive(Clone, Copy)]
-pub(crate) struct LinearRef<'a> {
+#[derive(Debug, Clone, Copy)]
+pub struct LinearRef<'a> {
+    /// The weight.
     pub weight: &'a Tensor,
+    /// The bias, if the layer has one.
     pub bias: Option<&'a Tensor>,
 }
 
-impl<'a> From<&'a crate::Linear> for LinearRef<'a> {
-    fn from(l: &'a crate::Linear) -> Self {
-        Self {
-            weight: l.weight(),
-            bias: l.bias(),
-        }
-    }
-}
-
-impl<'a> From<&'a crate::Conv1D> for LinearRef<'a> {
-    fn from(c: &'a crate::Conv1D) -> Self {
-        Self {
-            weight: c.weight(),
-            bias: Some(c.bias()),
-        }
-    }
-}
-
-/// What a block is made of.
-pub(crate) struct BlockSpec<'a> {
-    /// `ln_1` / `norm1` weight and bias.
-    pub ln_1: (&'a Tensor, &'a Tensor),
-    /// `ln_2` / `norm2` weight and bias.
-    pub ln_2: (&'a Tensor, &'a Tensor),
-    /// LayerNorm epsilon of both norms.
+/// One LayerNorm of a block: weight, bias and epsilon.
+#[derive(Debug, Clone, Copy)]
+pub struct Norm<'a> {
+    /// The affine weight.
+    pub weight: &'a Tensor,
+    /// The affine bias.
+    pub bias: &'a Tensor,
+    /// The epsilon added to the variance.
     pub eps: f64,
+}
+
+/// The activations of the MLP that the block node differentiates.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum BlockActivation {
+    /// Exact-erf GELU (timm's ViT blocks).
+    Gelu,
+    /// ReLU (GR-1's GPT-2 trunk).
+    Relu,
+}
+
+thread_local! {
+    // Counts only (tests read it to see which path ran); it changes no result.
+    static APPLIED: std::cell::Cell<usize> = const { std::cell::Cell::new(0) };
+}
+
+/// How many block nodes ([`crate::block`], [`crate::block_shared_tail`]) this thread has
+/// built: a diagnostic, for tests that check which path a model took.
+pub fn blocks_applied() -> usize {
+    APPLIED.with(|c| c.get())
+}
+
+/// What a block is made of, as [`crate::block`] takes it.
+#[derive(Debug, Clone, Copy)]
+pub struct Block<'a> {
+    /// `ln_1` / `norm1`.
+    pub ln_1: Norm<'a>,
+    /// `ln_2` / `norm2`.
+    pub ln_2: Norm<'a>,
     /// The packed q|k|v projection.
     pub qkv: LinearRef<'a>,
     /// The attention output projection.
@@ -64,18 +80,19 @@ pub(crate) struct BlockSpec<'a> {
     pub fc2: LinearRef<'a>,
     /// Weights stored `(out, in)`.
     pub transposed: bool,
-    /// The MLP activation: [`Activation::Gelu`] or [`Activation::Relu`].
-    pub activation: Activation,
+    /// The MLP activation; None for one the node does not differentiate (the layers run).
+    pub activation: Option<BlockActivation>,
     /// Attention heads.
     pub heads: usize,
     /// Score scale.
     pub scale: f64,
     /// Constant masks of the attention scores.
     pub mask: ScoreMask<'a>,
-    /// Dropout on the attention probabilities.
-    pub attn_dropout: Option<f32>,
-    /// Dropout on each residual branch, after its output projection.
-    pub resid_dropout: Option<f32>,
+    /// Dropout probability on the attention probabilities (in training).
+    pub attn_dropout: f32,
+    /// Dropout probability on the attention branch and the MLP branch, after each output
+    /// projection (in training).
+    pub resid_dropout: (f32, f32),
 }
 
 /// Where each parameter sits in the packing order: weight and bias of `ln_1`, `qkv`, `proj`,
@@ -113,17 +130,17 @@ impl Slots {
     }
 }
 
-impl BlockSpec<'_> {
+impl Block<'_> {
     fn has_bias(&self) -> [bool; 4] {
         [self.qkv, self.proj, self.fc1, self.fc2].map(|l| l.bias.is_some())
     }
 
     /// The parameters in packing order ([`Slots`]).
     fn params(&self) -> Vec<&Tensor> {
-        let mut p = vec![self.ln_1.0, self.ln_1.1];
+        let mut p = vec![self.ln_1.weight, self.ln_1.bias];
         for (i, l) in [self.qkv, self.proj, self.fc1, self.fc2].iter().enumerate() {
             if i == 2 {
-                p.extend([self.ln_2.0, self.ln_2.1]);
+                p.extend([self.ln_2.weight, self.ln_2.bias]);
             }
             p.push(l.weight);
             p.extend(l.bias);
@@ -132,19 +149,19 @@ impl BlockSpec<'_> {
     }
 }
 
-/// Whether [`forward`] applies: gr1's kernels, f32 CPU tensors, the activation one the node
-/// differentiates, and something tracking gradients (inference keeps the per-layer path).
-pub(crate) fn applies(spec: &BlockSpec<'_>, x: &Tensor) -> bool {
-    #[cfg(test)]
-    if tests::LAYERS_ONLY.with(|c| c.get()) {
-        return false;
-    }
+/// Whether the node applies: gr1's kernels, f32 CPU tensors, an activation the node
+/// differentiates, one epsilon and one residual dropout for both halves, and something
+/// tracking gradients (inference keeps the per-layer path).
+pub(crate) fn applies(k: Kernels, spec: &Block<'_>, x: &Tensor, tail: Option<&Tensor>) -> bool {
     let mut all = spec.params();
     all.push(x);
+    all.extend(tail);
     all.extend(spec.mask.keep);
     all.extend(spec.mask.bias);
-    crate::kernels::fast_f32_cpu(&all)
-        && matches!(spec.activation, Activation::Gelu | Activation::Relu)
+    k.apply_to(&all)
+        && spec.activation.is_some()
+        && spec.ln_1.eps == spec.ln_2.eps
+        && spec.resid_dropout.0 == spec.resid_dropout.1
         && all.iter().any(|t| t.track_op())
         && !spec.mask.keep.is_some_and(|t| t.track_op())
         && !spec.mask.bias.is_some_and(|t| t.track_op())
@@ -180,7 +197,7 @@ struct BlockNode {
     slots: Slots,
     eps: f64,
     transposed: bool,
-    activation: Activation,
+    activation: BlockActivation,
     attention: BlockAttention,
     saved: Saved,
     out: Pending,
@@ -191,7 +208,7 @@ enum BlockAttention {
     /// Over the rows as they are (with a shared tail: over the concatenation).
     Rows(RecomputedAttention),
     /// With a shared tail, no mask and no dropout, on AVX-512: the tail's rows among themselves
-    /// once ([`crate::shared_tail_attention`]), with the tail's q|k|v projection.
+    /// once ([`crate::attention::shared_tail`]), with the tail's q|k|v projection.
     SharedTail(SharedTailAttention, Tensor),
 }
 
@@ -202,16 +219,16 @@ enum QkvGrad {
     Split(Tensor, Tensor),
 }
 
-fn residual_dropout(p: Option<f32>, t: &Tensor) -> Result<Option<Tensor>> {
-    match p.filter(|p| *p > 0.0) {
-        Some(p) => crate::dropout::mask(t.shape(), p, t.device()),
+fn residual_dropout(stream: Option<&DropoutStream>, p: f32, t: &Tensor) -> Result<Option<Tensor>> {
+    match stream.filter(|_| p > 0.0) {
+        Some(stream) => stream.mask(t.shape(), p, t.device()),
         None => Ok(None),
     }
 }
 
 /// `a + b` in one parallel pass (candle's `add` bits), for the activation-sized gradients.
 fn sum(a: &Tensor, b: &Tensor) -> Result<Tensor> {
-    Tensor::from_vec(crate::kernels::residual(a, b, None)?, a.shape(), a.device())
+    Tensor::from_vec(elementwise::residual(a, b, None)?, a.shape(), a.device())
 }
 
 fn times(t: Tensor, mask: &Option<Tensor>) -> Result<Tensor> {
@@ -222,15 +239,18 @@ fn times(t: Tensor, mask: &Option<Tensor>) -> Result<Tensor> {
 }
 
 fn layer_norm(x: &Tensor, (w, b): (&Tensor, &Tensor), eps: f64) -> Result<Tensor> {
-    crate::kernels::layer_norm(x, w, b, eps)
-        .ok_or_else(|| candle_core::Error::Msg("fused block: LayerNorm needs f32 CPU".into()))?
+    elementwise::layer_norm(x, w, b, eps)
 }
 
 /// The block applied to `x` `(b, n, dim)` as one node (see the module docs). The dropout masks
-/// are drawn in the per-layer path's order: attention probabilities, then the attention
-/// branch, then the MLP branch.
-pub(crate) fn forward(spec: &BlockSpec<'_>, x: &Tensor) -> Result<Tensor> {
-    match node(spec, x, None)? {
+/// are drawn from `stream` in the per-layer path's order: attention probabilities, then the
+/// attention branch, then the MLP branch.
+pub(crate) fn forward(
+    spec: &Block<'_>,
+    x: &Tensor,
+    stream: Option<&DropoutStream>,
+) -> Result<Tensor> {
+    match node(spec, x, None, stream)? {
         (node, Some(packed)) => x.apply_op2_arc(&packed, Arc::new(Box::new(node))),
         (node, None) => x.apply_op1_arc(Arc::new(Box::new(Sunk(node)))),
     }
@@ -243,11 +263,11 @@ pub(crate) fn forward(spec: &BlockSpec<'_>, x: &Tensor) -> Result<Tensor> {
 /// (to float rounding: the sums run in another order); the gradients of `head`, `tail` and the
 /// parameters likewise.
 pub(crate) fn forward_shared_tail(
-    spec: &BlockSpec<'_>,
+    spec: &Block<'_>,
     head: &Tensor,
     tail: &Tensor,
 ) -> Result<Tensor> {
-    match node(spec, head, Some(tail))? {
+    match node(spec, head, Some(tail), None)? {
         (node, Some(packed)) => head.apply_op3_arc(tail, &packed, Arc::new(Box::new(node))),
         (node, None) => head.apply_op2_arc(tail, Arc::new(Box::new(Sunk(node)))),
     }
@@ -263,25 +283,28 @@ fn with_tail(head: &Tensor, tail: &Tensor) -> Result<Tensor> {
 /// The forward pass on detached tensors: the node and the packed parameters it goes over, or
 /// None where the node hands its parameters' gradients over ([`crate::param_grads`]).
 fn node(
-    spec: &BlockSpec<'_>,
+    spec: &Block<'_>,
     x: &Tensor,
     tail: Option<&Tensor>,
+    stream: Option<&DropoutStream>,
 ) -> Result<(BlockNode, Option<Tensor>)> {
-    #[cfg(test)]
-    tests::CALLS.with(|c| c.set(c.get() + 1));
+    APPLIED.with(|c| c.set(c.get() + 1));
     let originals = spec.params();
     let params: Vec<Tensor> = originals.iter().map(|t| t.detach()).collect();
     let slots = Slots::new(spec.has_bias());
     let linear = |x: &Tensor, (w, b): (usize, Option<usize>)| {
         linear_forward(x, &params[w], b.map(|b| &params[b]), spec.transposed)
     };
-    let norm =
-        |x: &Tensor, (w, b): (usize, usize)| layer_norm(x, (&params[w], &params[b]), spec.eps);
+    let eps = spec.ln_1.eps;
+    let norm = |x: &Tensor, (w, b): (usize, usize)| layer_norm(x, (&params[w], &params[b]), eps);
+    let attn_dropout = stream
+        .filter(|_| spec.attn_dropout > 0.0)
+        .map(|s| Dropout::new(spec.attn_dropout, s));
 
-    let shared_tail = crate::shared_tail_attention::available()
+    let shared_tail = shared_tail::available()
         && spec.mask.keep.is_none()
         && spec.mask.bias.is_none()
-        && spec.attn_dropout.is_none_or(|p| p <= 0.0);
+        && attn_dropout.is_none();
     let (xd, a, qkv, qkv_tail, tail_a) = match tail {
         None => {
             let xd = x.detach();
@@ -313,27 +336,30 @@ fn node(
                 spec.heads,
                 spec.scale,
                 spec.mask,
-                spec.attn_dropout,
+                attn_dropout,
             )?;
             (BlockAttention::Rows(att), o)
         }
     };
     let p = linear(&o, slots.proj)?;
-    let drop_attn = residual_dropout(spec.resid_dropout, &p)?;
+    let drop_attn = residual_dropout(stream, spec.resid_dropout.0, &p)?;
     let x1 = Tensor::from_vec(
-        crate::kernels::residual(&xd, &p, drop_attn.as_ref())?,
+        elementwise::residual(&xd, &p, drop_attn.as_ref())?,
         xd.shape(),
         xd.device(),
     )?;
     let c = norm(&x1, slots.ln_2)?;
     let h = linear(&c, slots.fc1)?;
-    let g = match spec.activation {
-        Activation::Relu => crate::kernels::relu(&h)?,
-        _ => crate::kernels::gelu(&h)?,
+    let activation = spec.activation.ok_or_else(|| {
+        candle_core::Error::Msg("fused block: no activation it differentiates".into())
+    })?;
+    let g = match activation {
+        BlockActivation::Relu => elementwise::relu(&h)?,
+        BlockActivation::Gelu => elementwise::gelu(&h)?,
     };
     let f = linear(&g, slots.fc2)?;
-    let drop_mlp = residual_dropout(spec.resid_dropout, &f)?;
-    let y = crate::kernels::residual(&x1, &f, drop_mlp.as_ref())?;
+    let drop_mlp = residual_dropout(stream, spec.resid_dropout.1, &f)?;
+    let y = elementwise::residual(&x1, &f, drop_mlp.as_ref())?;
     let shape = x1.shape().clone();
 
     // Handing over needs the node in the graph through its other inputs.
@@ -355,9 +381,9 @@ fn node(
             .then(|| originals.iter().map(|&t| t.clone()).collect()),
         params,
         slots,
-        eps: spec.eps,
+        eps,
         transposed: spec.transposed,
-        activation: spec.activation,
+        activation,
         attention,
         saved: Saved {
             a,
@@ -381,9 +407,9 @@ fn node(
 fn sum_over_batch(t: &Tensor) -> Result<Tensor> {
     let (b, m, c) = t.dims3()?;
     let t = t.contiguous()?;
-    let (ts, ta, tb) = crate::kernels::gemm::f32_data(&t)
+    let (ts, ta, tb) = crate::gemm::f32_data(&t)
         .ok_or_else(|| candle_core::Error::Msg("fused block: f32 CPU gradient expected".into()))?;
-    let data = crate::kernels::gemm::slice(&ts, ta, tb);
+    let data = crate::gemm::slice(&ts, ta, tb);
     let mut out = vec![0f32; m * c];
     {
         use rayon::prelude::*;
@@ -435,12 +461,12 @@ impl BlockNode {
         let df = times(dy.clone(), &s.drop_mlp)?;
         let dg = linear(&s.g, fc2, &df)?;
         let dh = match self.activation {
-            Activation::Relu => crate::kernels::relu_backward(&s.h, &dg)?,
-            _ => crate::kernels::gelu_backward(&s.h, &dg)?,
+            BlockActivation::Relu => elementwise::relu_backward(&s.h, &dg)?,
+            BlockActivation::Gelu => elementwise::gelu_backward(&s.h, &dg)?,
         };
         let dc = linear(&s.c, fc1, &dh)?;
         let (dx1_ln, dw2, db2) =
-            crate::kernels::layer_norm_backward(&s.x1, &self.params[ln_2.0], self.eps, &dc)?;
+            elementwise::layer_norm_backward(&s.x1, &self.params[ln_2.0], self.eps, &dc)?;
         let dx1 = sum(dy, &dx1_ln)?;
         // Attention branch: x1 = x + drop(proj(attn(qkv(ln_1(x))))).
         let dp = times(dx1.clone(), &s.drop_attn)?;
@@ -453,7 +479,7 @@ impl BlockNode {
             BlockAttention::Rows(att) => QkvGrad::Whole(att.packed_grads(&s.qkv, &d_o)?),
         };
         let ln_1_backward = |x: &Tensor, da: &Tensor| {
-            crate::kernels::layer_norm_backward(x, &self.params[ln_1.0], self.eps, da)
+            elementwise::layer_norm_backward(x, &self.params[ln_1.0], self.eps, da)
         };
         let (dx, dtail, dw1, db1) = match (tail, &s.tail_a) {
             (Some(tail), Some(tail_a)) => {
@@ -665,332 +691,5 @@ impl CustomOp3 for BlockNode {
             dt.filter(|_| tail.track_op()),
             dpacked,
         ))
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use std::cell::Cell;
-
-    use candle_core::{DType, Device, Module, Tensor, Var};
-    use candle_nn::{VarBuilder, VarMap};
-
-    use crate::kernels::{set_kernel_set, KernelSet};
-    use crate::{VitBlock, VitBlockConfig};
-
-    thread_local! {
-        /// Fused blocks applied on this thread.
-        pub(super) static CALLS: Cell<usize> = const { Cell::new(0) };
-        /// Set: every block runs layer by layer.
-        pub(super) static LAYERS_ONLY: Cell<bool> = const { Cell::new(false) };
-    }
-
-    fn calls() -> usize {
-        CALLS.with(|c| c.get())
-    }
-
-    fn values(t: &Tensor) -> Vec<f32> {
-        t.flatten_all().unwrap().to_vec1().unwrap()
-    }
-
-    /// `h`, and the gradients of `sum(h * r)` for `x` and every variable of `varmap` but the
-    /// trunk's unused `wte` (GR-1 passes `inputs_embeds`).
-    fn outputs_and_grads(
-        h: &Tensor,
-        r: &Tensor,
-        x: &Var,
-        varmap: &VarMap,
-    ) -> Vec<(String, Vec<f32>)> {
-        let grads = h.mul(r).unwrap().sum_all().unwrap().backward().unwrap();
-        let mut out = vec![("output".to_string(), values(h))];
-        out.push(("x".into(), values(grads.get(x.as_tensor()).unwrap())));
-        for (name, var) in varmap.data().lock().unwrap().iter() {
-            if name.ends_with("wte.weight") {
-                continue;
-            }
-            let g = grads
-                .get(var.as_tensor())
-                .unwrap_or_else(|| panic!("{name}"));
-            out.push((name.clone(), values(g)));
-        }
-        out
-    }
-
-    /// `count` ViT blocks (`blocks.{i}`) of fresh variables, their norms and biases moved off
-    /// the default 1 and 0 so that their gradients matter.
-    fn vit_blocks(cfg: &VitBlockConfig, count: usize) -> (VarMap, Vec<VitBlock>) {
-        let dev = Device::Cpu;
-        let varmap = VarMap::new();
-        let vb = VarBuilder::from_varmap(&varmap, DType::F32, &dev);
-        let blocks = (0..count)
-            .map(|i| VitBlock::new(cfg, vb.pp(format!("blocks.{i}"))).unwrap())
-            .collect();
-        for (name, var) in varmap.data().lock().unwrap().iter() {
-            if name.contains("norm") || name.ends_with("bias") {
-                let t = Tensor::randn(0f32, 0.5, var.dims(), &dev).unwrap();
-                var.set(&(var.as_tensor() + t).unwrap()).unwrap();
-            }
-        }
-        (varmap, blocks)
-    }
-
-    /// The same values bit for bit, none of them all zero.
-    fn assert_same(a: &[(String, Vec<f32>)], b: &[(String, Vec<f32>)]) {
-        assert_eq!(a.len(), b.len());
-        for ((name, a), (_, b)) in a.iter().zip(b) {
-            assert_eq!(a, b, "{name}");
-            assert!(a.iter().any(|v| *v != 0.0), "{name} is all zero");
-        }
-    }
-
-    /// Two blocks in a row, fused and layer by layer: the same outputs, input gradient and
-    /// parameter gradients, bit for bit.
-    #[test]
-    fn fused_vit_blocks_equal_the_per_layer_nodes_bit_for_bit() {
-        set_kernel_set(KernelSet::Fast);
-        let dev = Device::Cpu;
-        let cfg = VitBlockConfig {
-            dim: 32,
-            num_heads: 4,
-            mlp_ratio: 4.0,
-            qkv_bias: true,
-            layer_norm_eps: 1e-5,
-        };
-        let (varmap, blocks) = vit_blocks(&cfg, 2);
-        let x = Var::from_tensor(&Tensor::randn(0f32, 1.0, (3, 13, 32), &dev).unwrap()).unwrap();
-        let r = Tensor::randn(0f32, 1.0, (3, 13, 32), &dev).unwrap();
-        let run = |fused: bool| {
-            let mut h = x.as_tensor().clone();
-            for b in &blocks {
-                h = if fused {
-                    b.forward(&h).unwrap()
-                } else {
-                    b.forward_layers(&h).unwrap()
-                };
-            }
-            outputs_and_grads(&h, &r, &x, &varmap)
-        };
-        let before = calls();
-        let fused = run(true);
-        assert_eq!(calls(), before + 2, "both blocks ran fused");
-        let layers = run(false);
-        assert_eq!(calls(), before + 2, "forward_layers runs no fused block");
-        assert_eq!(fused.len(), 2 + 2 * 12);
-        assert_same(&fused, &layers);
-    }
-
-    /// A shared tail (the decoders' mask tokens): the node's output and the gradients of the
-    /// head, the tail and every parameter agree with the block layer by layer on the
-    /// concatenation, to float rounding; none of them is all zero.
-    #[test]
-    fn shared_tail_equals_the_block_on_the_concatenation() {
-        set_kernel_set(KernelSet::Fast);
-        let dev = Device::Cpu;
-        let cfg = VitBlockConfig {
-            dim: 24,
-            num_heads: 3,
-            mlp_ratio: 2.0,
-            qkv_bias: true,
-            layer_norm_eps: 1e-5,
-        };
-        let (varmap, mut blocks) = vit_blocks(&cfg, 1);
-        let block = blocks.remove(0);
-        let head = Var::from_tensor(&Tensor::randn(0f32, 1.0, (5, 3, 24), &dev).unwrap()).unwrap();
-        let tail = Var::from_tensor(&Tensor::randn(0f32, 1.0, (17, 24), &dev).unwrap()).unwrap();
-        let r = Tensor::randn(0f32, 1.0, (5, 20, 24), &dev).unwrap();
-        let run = |shared: bool| {
-            let y = if shared {
-                block
-                    .forward_with_shared_tail(head.as_tensor(), tail.as_tensor())
-                    .unwrap()
-            } else {
-                let t = tail
-                    .as_tensor()
-                    .unsqueeze(0)
-                    .unwrap()
-                    .broadcast_as((5, 17, 24))
-                    .unwrap();
-                block
-                    .forward_layers(&Tensor::cat(&[head.as_tensor(), &t], 1).unwrap())
-                    .unwrap()
-            };
-            let grads = y.mul(&r).unwrap().sum_all().unwrap().backward().unwrap();
-            let mut out = vec![("output".to_string(), values(&y))];
-            out.push(("head".into(), values(grads.get(head.as_tensor()).unwrap())));
-            out.push(("tail".into(), values(grads.get(tail.as_tensor()).unwrap())));
-            for (name, var) in varmap.data().lock().unwrap().iter() {
-                out.push((name.clone(), values(grads.get(var.as_tensor()).unwrap())));
-            }
-            out
-        };
-        let before = calls();
-        let shared = run(true);
-        assert_eq!(calls(), before + 1, "the shared-tail node ran");
-        let layers = run(false);
-        assert_eq!(shared.len(), 3 + 12);
-        for ((name, a), (_, b)) in shared.iter().zip(&layers) {
-            assert_eq!(a.len(), b.len(), "{name}");
-            let scale = b.iter().fold(1f32, |m, v| m.max(v.abs()));
-            let diff = a.iter().zip(b).fold(0f32, |m, (x, y)| m.max((x - y).abs()));
-            assert!(diff <= 2e-6 * scale, "{name}: {diff} (scale {scale})");
-            assert!(a.iter().any(|v| *v != 0.0), "{name} is all zero");
-        }
-    }
-
-    /// Inside `param_grads::collect`, the blocks (plain and with a shared tail) hand their
-    /// parameters' gradients over: the same values bit for bit as through the packed input,
-    /// none of them left in candle's store; differentiated outside `collect`, a clear error.
-    #[test]
-    fn handed_over_gradients_equal_the_packed_ones_bit_for_bit() {
-        use crate::param_grads;
-        set_kernel_set(KernelSet::Fast);
-        let dev = Device::Cpu;
-        let cfg = VitBlockConfig {
-            dim: 24,
-            num_heads: 3,
-            mlp_ratio: 2.0,
-            qkv_bias: true,
-            layer_norm_eps: 1e-5,
-        };
-        let (varmap, blocks) = vit_blocks(&cfg, 2);
-        let head = Var::from_tensor(&Tensor::randn(0f32, 1.0, (5, 3, 24), &dev).unwrap()).unwrap();
-        let tail = Var::from_tensor(&Tensor::randn(0f32, 1.0, (17, 24), &dev).unwrap()).unwrap();
-        let r = Tensor::randn(0f32, 1.0, (5, 20, 24), &dev).unwrap();
-        let forward = || {
-            let y = blocks[0]
-                .forward_with_shared_tail(head.as_tensor(), tail.as_tensor())
-                .unwrap();
-            blocks[1].forward(&y).unwrap()
-        };
-        let named = |y: &Tensor, grad: &dyn Fn(&Tensor) -> Option<Tensor>| {
-            let mut out = vec![("output".to_string(), values(y))];
-            for (name, t) in [("head", head.as_tensor()), ("tail", tail.as_tensor())] {
-                out.push((name.into(), values(&grad(t).unwrap())));
-            }
-            for (name, var) in varmap.data().lock().unwrap().iter() {
-                let g = grad(var.as_tensor()).unwrap_or_else(|| panic!("{name}"));
-                out.push((name.clone(), values(&g)));
-            }
-            out
-        };
-        let before = calls();
-        let y = forward();
-        let store = y.mul(&r).unwrap().sum_all().unwrap().backward().unwrap();
-        let packed = named(&y, &|t| store.get(t).cloned());
-
-        let ((y, store), sunk) = param_grads::collect(|| {
-            let y = forward();
-            let store = y.mul(&r)?.sum_all()?.backward()?;
-            candle_core::Result::Ok((y, store))
-        })
-        .unwrap();
-        assert_eq!(calls(), before + 4, "all four blocks ran fused");
-        assert_eq!(sunk.len(), 2 * 12, "every parameter handed over");
-        for var in varmap.all_vars() {
-            assert!(store.get(var.as_tensor()).is_none(), "left in the store");
-        }
-        let handed = named(&y, &|t| param_grads::gradient(t, &store, &sunk).unwrap());
-        assert_eq!(handed.len(), 3 + 2 * 12);
-        assert_same(&handed, &packed);
-
-        let (y, _) = param_grads::collect(|| candle_core::Result::Ok(forward())).unwrap();
-        let err = y.sum_all().unwrap().backward().unwrap_err().to_string();
-        assert!(err.contains("differentiated outside it"), "{err}");
-    }
-
-    /// With frozen parameters only the input's gradient is made, and it is the same.
-    #[test]
-    fn frozen_parameters_get_no_gradient() {
-        set_kernel_set(KernelSet::Fast);
-        let dev = Device::Cpu;
-        let cfg = VitBlockConfig {
-            dim: 16,
-            num_heads: 2,
-            mlp_ratio: 2.0,
-            qkv_bias: false,
-            layer_norm_eps: 1e-6,
-        };
-        let varmap = VarMap::new();
-        VitBlock::new(&cfg, VarBuilder::from_varmap(&varmap, DType::F32, &dev)).unwrap();
-        let frozen: std::collections::HashMap<String, Tensor> = varmap
-            .data()
-            .lock()
-            .unwrap()
-            .iter()
-            .map(|(k, v)| (k.clone(), (v.as_tensor().detach() + 0.1).unwrap()))
-            .collect();
-        let block =
-            VitBlock::new(&cfg, VarBuilder::from_tensors(frozen, DType::F32, &dev)).unwrap();
-        let x = Var::from_tensor(&Tensor::randn(0f32, 1.0, (2, 5, 16), &dev).unwrap()).unwrap();
-        let grad_of = |fused: bool| {
-            let y = if fused {
-                block.forward(x.as_tensor()).unwrap()
-            } else {
-                block.forward_layers(x.as_tensor()).unwrap()
-            };
-            let g = y.sqr().unwrap().sum_all().unwrap().backward().unwrap();
-            values(g.get(x.as_tensor()).unwrap())
-        };
-        let before = calls();
-        let fused = grad_of(true);
-        assert_eq!(calls(), before + 1);
-        let layers = grad_of(false);
-        assert_eq!(fused, layers);
-        let y = block.forward(x.as_tensor()).unwrap();
-        assert_ne!(
-            values(&y),
-            values(x.as_tensor()),
-            "the block does something"
-        );
-    }
-
-    /// The GPT-2 trunk in training (dropout on, causal and padding masks): fused and layer by
-    /// layer give the same outputs and gradients bit for bit, and draw the same masks.
-    #[test]
-    fn fused_gpt2_trunk_equals_the_per_layer_nodes_bit_for_bit() {
-        use crate::{CausalTransformer, Gpt2Config, TokenLayout};
-        set_kernel_set(KernelSet::Fast);
-        let dev = Device::Cpu;
-        let cfg = Gpt2Config {
-            n_embd: 32,
-            n_layer: 2,
-            n_head: 4,
-            n_inner: 64,
-            ..Gpt2Config::gr1_calvin()
-        };
-        let varmap = VarMap::new();
-        let vb = VarBuilder::from_varmap(&varmap, DType::F32, &dev);
-        let trunk = CausalTransformer::new(&cfg, vb.pp("transformer")).unwrap();
-        for (name, var) in varmap.data().lock().unwrap().iter() {
-            if name.contains("ln_") || name.ends_with("bias") {
-                let t = Tensor::randn(0f32, 0.5, var.dims(), &dev).unwrap();
-                var.set(&(var.as_tensor() + t).unwrap()).unwrap();
-            }
-        }
-        let layout = TokenLayout::evaluation(9, true);
-        let key_mask = layout
-            .key_mask(&Tensor::new(&[[1u8, 1], [1, 0]], &dev).unwrap(), DType::F32)
-            .unwrap();
-        let s = 2 * layout.tokens_per_step();
-        let x = Var::from_tensor(&Tensor::randn(0f32, 1.0, (2, s, 32), &dev).unwrap()).unwrap();
-        let r = Tensor::randn(0f32, 1.0, (2, s, 32), &dev).unwrap();
-        let run = |layers_only: bool| {
-            LAYERS_ONLY.with(|c| c.set(layers_only));
-            crate::dropout::set_seed(17);
-            let h = trunk.forward(x.as_tensor(), &key_mask, true).unwrap();
-            LAYERS_ONLY.with(|c| c.set(false));
-            outputs_and_grads(&h, &r, &x, &varmap)
-        };
-        let before = calls();
-        let fused = run(false);
-        assert_eq!(calls(), before + 2, "both blocks ran fused");
-        let layers = run(true);
-        assert_eq!(calls(), before + 2);
-        assert_eq!(fused.len(), 2 + 2 * 12 + 2, "blocks and ln_f");
-        assert_same(&fused, &layers);
-        // Dropout is on: another mask stream gives another result.
-        crate::dropout::set_seed(18);
-        let other = trunk.forward(x.as_tensor(), &key_mask, true).unwrap();
-        assert_ne!(values(&other), fused[0].1);
     }
 }

@@ -3,9 +3,9 @@
 //!
 //! One task per (batch, head), run in parallel: `S = q k^T * scale` from that head's q and k
 //! columns where they lie (strided operands, no copy) with a single-threaded GEMM (the `gemm` crate candle itself uses), the mask
-//! (`S * keep + bias`, GPT-2's -1e4 replacement), a row softmax ([`super::math::softmax_rows`]),
+//! (`S * keep + bias`, GPT-2's -1e4 replacement), a row softmax ([`crate::math::softmax_rows`]),
 //! and `S v` written straight into the head's columns of the output. On AVX-512 CPUs, heads of up
-//! to 64 channels take the register-blocked products of [`super::head_products`] instead, on
+//! to 64 channels take the register-blocked products of [`crate::head_products`] instead, on
 //! operands packed once per head (`k^T` and `v^T` as rows of keys, `k`, `q`, `v` and the
 //! gradient as rows padded to 16 lanes); there a causal keep mask stops each tile of 16 query
 //! rows at the keys its rows can see, skipping only probabilities that are exactly 0
@@ -16,9 +16,9 @@ use std::cell::RefCell;
 use candle_core::{CpuStorage, Layout, Result, Storage, Tensor};
 use rayon::prelude::*;
 
-use super::causal_tiles::{self as ct, CausalTiles, TILE};
-use super::head_products::{self as hp, Rows, Scalars};
-use super::SyncPtr;
+use crate::causal_tiles::{self as ct, CausalTiles, TILE};
+use crate::head_products::{self as hp, Rows, Scalars};
+use crate::util::SyncPtr;
 
 /// A read-only f32 view of a 3-D tensor `(b, n, c)` whose last dimension is contiguous.
 pub(crate) struct View<'a> {
@@ -95,7 +95,7 @@ unsafe fn product(
     (b_cs, b_rs): (usize, usize),
     s: f32,
 ) {
-    super::flops::count(m, n, k);
+    crate::flops::count(m, n, k);
     // SAFETY: the caller's contract.
     unsafe {
         gemm::gemm(
@@ -326,7 +326,7 @@ impl Parsed<'_> {
             );
         }
         self.mask_rows(bi, &mut scores, nk, 0, nk);
-        super::filled(nq * nk, |p| super::math::softmax_rows(&scores, p, nk))
+        crate::util::filled(nq * nk, |p| crate::math::softmax_rows(&scores, p, nk))
     }
 
     /// `S * keep + bias` on the first `width` scores of rows `r0..` of batch element `bi`
@@ -553,7 +553,7 @@ pub fn attention_with_dropout(
             )
         }
         let d = p.d;
-        let mut out = super::unwritten(b * nq * c);
+        let mut out = crate::util::unwritten(b * nq * c);
         let out_ptr = SyncPtr(out.as_mut_ptr() as *mut f32);
         let packed = p.packed_heads();
         (0..b * p.heads).into_par_iter().for_each(move |task| {
@@ -613,7 +613,11 @@ pub fn attention_with_dropout(
             }
         });
         // SAFETY: the tasks (batch element, head) cover every row and column.
-        Tensor::from_vec(unsafe { super::assume_written(out) }, (b, nq, c), &dev)
+        Tensor::from_vec(
+            unsafe { crate::util::assume_written(out) },
+            (b, nq, c),
+            &dev,
+        )
     })
 }
 
@@ -707,7 +711,7 @@ fn backward<const N: usize>(
             GradLayout::Qkv => ((3 * c, 3 * c), vec![b * nq * 3 * c]),
             GradLayout::Kv => ((c, 2 * c), vec![b * nq * c, b * nk * 2 * c]),
         };
-        let mut bufs: Vec<_> = sizes.into_iter().map(super::unwritten).collect();
+        let mut bufs: Vec<_> = sizes.into_iter().map(crate::util::unwritten).collect();
         let base: Vec<*mut f32> = bufs
             .iter_mut()
             .map(|b| b.as_mut_ptr() as *mut f32)
@@ -823,7 +827,7 @@ fn backward<const N: usize>(
             .zip(shapes)
             // SAFETY: the tasks (batch element, head) cover every row and column of each.
             .map(|(buf, shape)| {
-                Tensor::from_vec(unsafe { super::assume_written(buf) }, shape, &dev)
+                Tensor::from_vec(unsafe { crate::util::assume_written(buf) }, shape, &dev)
             })
             .collect::<Result<Vec<_>>>()?;
         grads.try_into().map_err(|t: Vec<Tensor>| {

@@ -1,11 +1,11 @@
 //! Where a causal `keep` mask lets attention stop early: GPT-2's scores past the diagonal are
 //! replaced by -1e4 (`S * keep + bias`, keep 0 and the bias -1e4 there), so their probabilities
 //! are exactly 0 in f32 and every product that reads them adds nothing. The packed-head path of
-//! [`super::attention`] computes each tile of [`TILE`] query rows only up to the keys its rows
+//! [`crate::attention`] computes each tile of [`TILE`] query rows only up to the keys its rows
 //! can see ([`CausalTiles::widths`]), which halves the trunk's attention work, and checks per
 //! row that what it skips really is 0: a skipped score (the bias alone, as keep is 0) at least
 //! 87.34 below the row's maximum has an exponential of exactly 0 (see
-//! [`super::head_products::EXP_ZERO_BELOW`]). A row that fails the check (a bias that does not
+//! [`crate::head_products::EXP_ZERO_BELOW`]). A row that fails the check (a bias that does not
 //! mask, as in a plain keep mask) takes its tile's whole width, so the results are those of the
 //! full computation in every case.
 
@@ -91,7 +91,7 @@ impl CausalTiles {
     /// exactly 0, given the maximum `max` of the scores it computed.
     pub(crate) fn skips_only_zeros(&self, bi: usize, r: usize, max: f32) -> bool {
         let block = if self.per_batch { bi } else { 0 };
-        self.beyond[block * self.nq + r] - max < super::head_products::EXP_ZERO_BELOW
+        self.beyond[block * self.nq + r] - max < crate::head_products::EXP_ZERO_BELOW
     }
 }
 

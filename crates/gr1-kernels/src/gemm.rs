@@ -6,6 +6,8 @@
 
 use candle_core::{CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
 
+use crate::bf16::Precision;
+
 #[cfg(feature = "mkl")]
 mod ffi {
     extern "C" {
@@ -70,7 +72,7 @@ unsafe fn sgemm(
         a.data.len() >= m * k && b.data.len() >= n * k,
         "sgemm: buffer sizes"
     );
-    super::flops::count(m, n, k);
+    crate::flops::count(m, n, k);
     #[cfg(feature = "mkl")]
     let _ = threads;
     #[cfg(feature = "mkl")]
@@ -113,35 +115,36 @@ unsafe fn sgemm(
         };
         let big = m * n * k > 1 << 20 && threads > 1;
         // One call of the gemm crate over the rows `rows` of `op(a)` and `c`, on `par`.
-        let rows_on = |rows: std::ops::Range<usize>, c: super::SyncPtr, par: gemm::Parallelism| {
-            // SAFETY: operand sizes checked above, c's by the caller; row `r` of `op(a)` starts
-            // `r * lhs_rs` elements in, of c `r * n`; strides describe row-major buffers. With
-            // read_dst false, gemm does not read c.
-            unsafe {
-                gemm::gemm(
-                    rows.len(),
-                    n,
-                    k,
-                    c.at(rows.start * n),
-                    1,
-                    n as isize,
-                    accumulate,
-                    a.data.as_ptr().offset(rows.start as isize * lhs_rs),
-                    lhs_cs,
-                    lhs_rs,
-                    b.data.as_ptr(),
-                    rhs_cs,
-                    rhs_rs,
-                    1.0,
-                    1.0,
-                    false,
-                    false,
-                    false,
-                    par,
-                );
-            }
-        };
-        let c = super::SyncPtr(c);
+        let rows_on =
+            |rows: std::ops::Range<usize>, c: crate::util::SyncPtr, par: gemm::Parallelism| {
+                // SAFETY: operand sizes checked above, c's by the caller; row `r` of `op(a)` starts
+                // `r * lhs_rs` elements in, of c `r * n`; strides describe row-major buffers. With
+                // read_dst false, gemm does not read c.
+                unsafe {
+                    gemm::gemm(
+                        rows.len(),
+                        n,
+                        k,
+                        c.at(rows.start * n),
+                        1,
+                        n as isize,
+                        accumulate,
+                        a.data.as_ptr().offset(rows.start as isize * lhs_rs),
+                        lhs_cs,
+                        lhs_rs,
+                        b.data.as_ptr(),
+                        rhs_cs,
+                        rhs_rs,
+                        1.0,
+                        1.0,
+                        false,
+                        false,
+                        false,
+                        par,
+                    );
+                }
+            };
+        let c = crate::util::SyncPtr(c);
         if big && m >= SPLIT_MIN_ROWS * threads {
             // Each thread its own block of rows: on GR-1's shapes 5-7% faster (sums over all
             // its shapes, interleaved) than the gemm crate's own split. Each output is the same
@@ -184,7 +187,7 @@ pub(crate) fn product_on(
     if k == 0 {
         return vec![0.0; m * n];
     }
-    super::filled(m * n, |c| {
+    crate::util::filled(m * n, |c| {
         // SAFETY: c holds m * n elements; sgemm with accumulate = false writes every one of
         // them and reads none.
         unsafe { sgemm(a, b, c.as_mut_ptr() as *mut f32, (m, n, k), false, threads) }
@@ -218,8 +221,8 @@ pub(crate) fn row_sum_product(a: &[f32], b: &[f32], (m, n, k): (usize, usize, us
         },
     );
     first
-        .par_chunks_mut(super::PAR_MIN)
-        .zip(second.par_chunks(super::PAR_MIN))
+        .par_chunks_mut(crate::util::PAR_MIN)
+        .zip(second.par_chunks(crate::util::PAR_MIN))
         .for_each(|(f, s)| f.iter_mut().zip(s).for_each(|(f, s)| *f += s));
     first
 }
@@ -245,11 +248,11 @@ pub(crate) fn slice<'a>(s: &'a candle_core::StorageRef<'_>, start: usize, end: u
 /// core idle before its product).
 fn bias_rows(bias: &[f32], rows: usize) -> Vec<f32> {
     use rayon::prelude::*;
-    super::filled(rows * bias.len(), |y| {
+    crate::util::filled(rows * bias.len(), |y| {
         if bias.is_empty() {
             return;
         }
-        let rows_per_task = (super::PAR_MIN / bias.len()).max(1);
+        let rows_per_task = (crate::util::PAR_MIN / bias.len()).max(1);
         y.par_chunks_mut(rows_per_task * bias.len())
             .for_each(|block| {
                 for row in block.chunks_exact_mut(bias.len()) {
@@ -305,21 +308,20 @@ fn linear_f32(
 /// that keeps only its inputs; candle's `matmul` + `broadcast_add` composition also keeps the
 /// product before the bias, and its backward pass makes several passes of the output's size.
 ///
-/// With the bf16 precision selected ([`super::bf16`]), the inference product runs as bf16 x
-/// bf16 -> f32 on AMX; `bf16_weight` caches the rounded weight between calls.
+/// With [`Precision::Bf16`] (the `mkl` build), the inference product runs as bf16 x bf16 ->
+/// f32 on AMX; `bf16_weight` caches the rounded weight between calls. The caller has checked
+/// that the tensors are f32 on the CPU ([`crate::linear`]).
 #[cfg_attr(not(feature = "mkl"), allow(unused_variables))]
-pub fn linear(
+pub(crate) fn linear(
     x: &Tensor,
     weight: &Tensor,
     bias: Option<&Tensor>,
     transposed: bool,
+    precision: Precision,
     bf16_weight: &std::sync::OnceLock<Vec<u16>>,
 ) -> Option<Result<Tensor>> {
     let mut inputs = vec![x, weight];
     inputs.extend(bias);
-    if !super::fast_f32_cpu(&inputs) {
-        return None;
-    }
     let (wd0, wd1) = weight.dims2().ok()?;
     let (out_dim, in_dim) = if transposed { (wd0, wd1) } else { (wd1, wd0) };
     if x.dims().last() != Some(&in_dim) || bias.is_some_and(|b| b.dims() != [out_dim]) {
@@ -344,22 +346,22 @@ pub fn linear(
     let mut shape = x.dims().to_vec();
     *shape.last_mut().expect("rank >= 1") = out_dim;
     #[cfg(feature = "mkl")]
-    if super::bf16::precision() == super::bf16::Precision::Bf16 {
+    if precision == Precision::Bf16 {
         use rayon::prelude::*;
-        let w16 = bf16_weight.get_or_init(|| super::bf16::to_bf16_vec(wd));
+        let w16 = bf16_weight.get_or_init(|| crate::bf16::to_bf16_vec(wd));
         let mut x16 = vec![0u16; xd.len()];
         x16.par_chunks_mut(1 << 14)
             .zip(xd.par_chunks(1 << 14))
             .for_each(|(o, i)| {
                 o.iter_mut()
                     .zip(i)
-                    .for_each(|(o, &v)| *o = super::bf16::to_bf16(v))
+                    .for_each(|(o, &v)| *o = crate::bf16::to_bf16(v))
             });
         let mut y = match bias {
             Some(b) => bias_rows(b, rows),
             None => vec![0f32; rows * out_dim],
         };
-        super::bf16::gemm_bf16_acc(&x16, w16, &mut y, rows, out_dim, in_dim, transposed);
+        crate::bf16::gemm_bf16_acc(&x16, w16, &mut y, rows, out_dim, in_dim, transposed);
         return Some(Tensor::from_vec(y, shape, x.device()));
     }
     let y = linear_f32(xd, wd, bias, rows, in_dim, out_dim, transposed);
@@ -421,10 +423,10 @@ impl LinearOp {
         w: (&CpuStorage, &Layout),
         b: Option<(&CpuStorage, &Layout)>,
     ) -> Result<(CpuStorage, Shape)> {
-        let xd = super::contiguous_f32(x.0, x.1, "linear input")?;
-        let wd = super::contiguous_f32(w.0, w.1, "linear weight")?;
+        let xd = crate::util::contiguous_f32(x.0, x.1, "linear input")?;
+        let wd = crate::util::contiguous_f32(w.0, w.1, "linear weight")?;
         let bd = match b {
-            Some((s, l)) => Some(super::contiguous_f32(s, l, "linear bias")?),
+            Some((s, l)) => Some(crate::util::contiguous_f32(s, l, "linear bias")?),
             None => None,
         };
         let (out_dim, in_dim) = self.dims(w.1)?;

@@ -2,7 +2,7 @@
 //! gradient store.
 //!
 //! A candle custom op has at most three inputs, so a whole transformer block in training
-//! ([`crate::vit_block`], [`crate::gpt2`]) goes over its parameters packed into one vector, and
+//! ([`crate::block`]) goes over its parameters packed into one vector, and
 //! candle's backward pass then takes that vector's gradient apart again: a zero-filled tensor
 //! and an addition for the pack, for each of its pieces and for each parameter, three passes
 //! over every parameter value, plus the pack's copy forward. Inside [`collect`], a block whose
@@ -12,20 +12,35 @@
 //! Use it where the parameters' gradients are read, around the forward and backward passes:
 //!
 //! ```
-//! use candle_core::{DType, Device, Module, Tensor};
-//! use candle_nn::{VarBuilder, VarMap};
-//! use gr1_transformer::{param_grads, VitBlock, VitBlockConfig};
+//! use candle_core::{DType, Device, Tensor, Var};
+//! use gr1_kernels::{param_grads, Block, BlockActivation, Kernels, LinearRef, Norm, ScoreMask};
 //!
 //! # fn main() -> candle_core::Result<()> {
 //! let dev = Device::Cpu;
-//! let varmap = VarMap::new();
-//! let cfg = VitBlockConfig { dim: 16, num_heads: 2, mlp_ratio: 2.0, qkv_bias: true, layer_norm_eps: 1e-5 };
-//! let block = VitBlock::new(&cfg, VarBuilder::from_varmap(&varmap, DType::F32, &dev))?;
-//! let x = candle_core::Var::randn(0f32, 1., (2, 5, 16), &dev)?;
-//! let (store, sunk) = param_grads::collect(|| block.forward(&x)?.sqr()?.sum_all()?.backward())?;
+//! let (dim, hidden) = (16, 32);
+//! let var = |shape: &[usize]| Var::randn(0f32, 0.2, shape, &dev);
+//! let (ln_w, ln_b) = (Var::ones(dim, DType::F32, &dev)?, Var::zeros(dim, DType::F32, &dev)?);
+//! let (qkv, proj) = (var(&[3 * dim, dim])?, var(&[dim, dim])?);
+//! let (fc1, fc2) = (var(&[hidden, dim])?, var(&[dim, hidden])?);
+//! let norm = Norm { weight: ln_w.as_tensor(), bias: ln_b.as_tensor(), eps: 1e-5 };
+//! fn linear(w: &Var) -> LinearRef<'_> {
+//!     LinearRef { weight: w.as_tensor(), bias: None }
+//! }
+//! let block = Block {
+//!     ln_1: norm, ln_2: norm,
+//!     qkv: linear(&qkv), proj: linear(&proj), fc1: linear(&fc1), fc2: linear(&fc2),
+//!     transposed: true, activation: Some(BlockActivation::Gelu),
+//!     heads: 2, scale: 0.25, mask: ScoreMask::default(),
+//!     attn_dropout: 0.0, resid_dropout: (0.0, 0.0),
+//! };
+//! let x = Var::randn(0f32, 1., (2, 5, dim), &dev)?;
+//! let (store, sunk) = param_grads::collect(|| {
+//!     let y = gr1_kernels::block(Kernels::FAST, &block, x.as_tensor(), None).expect("training")?;
+//!     y.sqr()?.sum_all()?.backward()
+//! })?;
 //! assert!(store.get(x.as_tensor()).is_some()); // the input's gradient stays in the store
-//! assert_eq!(sunk.len(), 12); // the block's LayerNorms and linear layers, weights and biases
-//! for var in varmap.all_vars() {
+//! assert_eq!(sunk.len(), 6); // one LayerNorm's weight and bias (shared) and four weights
+//! for var in [&ln_w, &ln_b, &qkv, &proj, &fc1, &fc2] {
 //!     assert!(store.get(var.as_tensor()).is_none());
 //!     assert!(param_grads::gradient(var.as_tensor(), &store, &sunk)?.is_some());
 //! }
@@ -40,6 +55,8 @@ use candle_core::backprop::GradStore;
 use candle_core::{Result, Tensor, TensorId};
 
 thread_local! {
+    // A thread-local because candle's backward pass has no channel for it: the nodes built
+    // inside `collect` reach the gradients' destination only through this.
     static SINK: RefCell<Option<ParamGrads>> = const { RefCell::new(None) };
 }
 
@@ -108,7 +125,7 @@ pub(crate) fn deposit(var: &Tensor, grad: Tensor) -> Result<()> {
         let mut s = s.borrow_mut();
         let Some(sink) = s.as_mut() else {
             candle_core::bail!(
-                "a fused block built inside gr1_transformer::param_grads::collect was \
+                "a fused block built inside gr1_kernels::param_grads::collect was \
                  differentiated outside it: its parameters' gradients have nowhere to go"
             )
         };

@@ -14,13 +14,13 @@
 //!
 //! The results are the attention's on the concatenation to float rounding (the sums run in
 //! another order; tested). It runs on the AVX-512 head products
-//! ([`crate::kernels::head_products`]), one task per head, each going over the frames in order,
+//! ([`crate::head_products`]), one task per head, each going over the frames in order,
 //! so the values do not depend on the threads.
 
 use candle_core::{Result, Tensor};
 use rayon::prelude::*;
 
-use crate::kernels::head_products::{self as hp, Rows, Scalars};
+use crate::head_products::{self as hp, Rows, Scalars};
 
 /// Whether [`SharedTailAttention`] runs on this CPU.
 pub(crate) fn available() -> bool {
@@ -232,7 +232,7 @@ impl SharedTailAttention {
         let (hv, tv) = (values(head)?, values(tail)?);
         let dm = heads * d;
         let mut out = vec![0f32; b * (q + n) * dm];
-        let ptr = crate::kernels::SyncPtr(out.as_mut_ptr());
+        let ptr = crate::util::SyncPtr(out.as_mut_ptr());
         op.states = (0..heads)
             .into_par_iter()
             .map(|h| {
@@ -253,7 +253,7 @@ impl SharedTailAttention {
         h: usize,
         head: &[f32],
         tail: &[f32],
-        out: crate::kernels::SyncPtr,
+        out: crate::util::SyncPtr,
     ) -> HeadState {
         let Self { b, q, n, d, .. } = *self;
         let s = self.scale;
@@ -391,8 +391,8 @@ impl SharedTailAttention {
         let mut d_head = vec![0f32; b * q * 3 * dm];
         let mut d_tail = vec![0f32; n * 3 * dm];
         let (hp_, tp_) = (
-            crate::kernels::SyncPtr(d_head.as_mut_ptr()),
-            crate::kernels::SyncPtr(d_tail.as_mut_ptr()),
+            crate::util::SyncPtr(d_head.as_mut_ptr()),
+            crate::util::SyncPtr(d_tail.as_mut_ptr()),
         );
         (0..self.heads).into_par_iter().for_each(|h| {
             // SAFETY: head h writes only its own columns of the two gradients.
@@ -414,8 +414,8 @@ impl SharedTailAttention {
         &self,
         h: usize,
         (head, tail, out, grad): (&[f32], &[f32], &[f32], &[f32]),
-        d_head: crate::kernels::SyncPtr,
-        d_tail: crate::kernels::SyncPtr,
+        d_head: crate::util::SyncPtr,
+        d_tail: crate::util::SyncPtr,
     ) {
         let Self { b, q, n, d, .. } = *self;
         let s = self.scale;
@@ -567,7 +567,7 @@ impl SharedTailAttention {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::attention::{multi_head_self_attention, ScoreMask};
+    use crate::attention::ScoreMask;
     use candle_core::{Device, Var};
 
     /// Output and gradients against the attention on the concatenation `[head_f; tail]`, on odd
@@ -593,7 +593,8 @@ mod tests {
             keep: None,
             bias: None,
         };
-        let reference = multi_head_self_attention(&qkv, heads, scale, mask, None)?;
+        let reference = crate::self_attention(crate::Kernels::FAST, &qkv, heads, scale, mask, None)
+            .expect("the attention node")?;
         let grads = (reference.clone() * &grad)?.sum_all()?.backward()?;
         let (d_head, d_tail) = (
             grads.get(hv.as_tensor()).unwrap().clone(),

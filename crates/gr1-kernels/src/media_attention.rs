@@ -27,107 +27,79 @@
 //! `dp = Σ_r rstd_r (γ ⊙ dy_r - mean(γ ⊙ dy_r) - x̂_r mean(γ ⊙ dy_r ⊙ x̂_r))` (`dY` of the
 //! latent rows is the latents' gradient). The rows `Y` are the ones the layers project, from
 //! the same kernel; the products run in another order, so the output and gradients agree with
-//! the layers' to float rounding (tests below). Inference keeps the layers.
+//! the layers' to float rounding (tested in gr1-encoders). Inference keeps the layers.
 
 use std::sync::Arc;
 
-use candle_core::{CpuStorage, CustomOp3, Layout, Module, Result, Shape, Tensor};
+use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
-use crate::attention::{multi_head_attention_kv, ScoreMask};
-use crate::kernels::gemm::{f32_data, product, product_on, slice, Operand};
-use crate::kernels::{filled, math, Pending};
-use crate::{LayerNorm, Linear};
+use crate::block::Norm;
+use crate::gemm::{f32_data, product, product_on, slice, Operand};
+use crate::math;
+use crate::util::{filled, Pending};
+use crate::Kernels;
 
 mod frames;
 
-/// `attention(q, to_kv([norm_media(features + pos); latents]))` before `to_out`,
-/// `(b, m, inner)`: `features` `(b, n, d)`, `pos` one `d` vector added to every media row (or
-/// None when `features` already holds it), `latents` `(b, m, d)` already normalised, `q`
-/// `(b, m, inner)` the unscaled queries (`to_q` of `latents`), `heads` heads, `to_kv`
-/// `(2 inner, d)` without bias, scores scaled by `scale`. In training on the CPU in f32, with
-/// frozen features and one `pos` vector, one node with the backward pass above; otherwise the
-/// layers.
-#[allow(clippy::too_many_arguments)]
-pub fn media_latent_attention(
-    features: &Tensor,
-    pos: Option<&Tensor>,
-    norm_media: &LayerNorm,
-    latents: &Tensor,
-    q: &Tensor,
-    to_kv: &Linear,
-    heads: usize,
-    scale: f64,
-) -> Result<Tensor> {
-    if let Some(pos) = pos.filter(|p| node_fits(features, p, norm_media, latents, q, to_kv, heads))
-    {
-        return apply_node(
-            features,
-            pos,
-            norm_media,
-            latents,
-            q,
-            to_kv,
-            heads,
-            scale as f32,
-        );
-    }
-    media_latent_attention_layers(features, pos, norm_media, latents, q, to_kv, heads, scale)
+/// The arguments of [`crate::media_attention`]: `attention(q, to_kv([norm(features + pos);
+/// latents]))` before `to_out`, `(b, m, inner)`.
+#[derive(Debug, Clone, Copy)]
+pub struct MediaAttention<'a> {
+    /// The frozen media features `(b, n, d)`, without the media embedding.
+    pub features: &'a Tensor,
+    /// The media embedding: one `d` vector added to every media row.
+    pub pos: &'a Tensor,
+    /// `norm_media`.
+    pub norm: Norm<'a>,
+    /// The latents `(b, m, d)`, already normalised (`norm_latents`).
+    pub latents: &'a Tensor,
+    /// The unscaled queries `(b, m, inner)` (`to_q` of the latents).
+    pub q: &'a Tensor,
+    /// `to_kv`'s weight `(2 inner, d)` (no bias).
+    pub to_kv: &'a Tensor,
+    /// Attention heads.
+    pub heads: usize,
+    /// Score scale.
+    pub scale: f64,
 }
 
-/// [`media_latent_attention`] from its layers, what inference runs: the media rows
-/// normalised, concatenated with the latents, projected to keys and values, then attention
-/// (public for comparisons: benchmarks, or a model that keeps the layers).
-#[allow(clippy::too_many_arguments)]
-pub fn media_latent_attention_layers(
-    features: &Tensor,
-    pos: Option<&Tensor>,
-    norm_media: &LayerNorm,
-    latents: &Tensor,
-    q: &Tensor,
-    to_kv: &Linear,
-    heads: usize,
-    scale: f64,
-) -> Result<Tensor> {
-    let media = match pos {
-        Some(p) => features.broadcast_add(p)?,
-        None => features.clone(),
-    };
-    let media = norm_media.forward(&media)?;
-    let kv = to_kv.forward(&Tensor::cat(&[&media, latents], 1)?)?;
-    multi_head_attention_kv(q, &kv, heads, scale, ScoreMask::default(), None)
+/// [`crate::media_attention`]: the node where it fits (gr1's kernels on f32 CPU tensors, frozen
+/// features and something tracking a gradient), None otherwise.
+pub(crate) fn media_attention(k: Kernels, a: &MediaAttention<'_>) -> Option<Result<Tensor>> {
+    node_fits(k, a).then(|| apply_node(a))
 }
 
 /// Whether the node applies: gr1's kernels on f32 CPU tensors, frozen features, something
-/// that tracks a gradient, one `pos` vector, `to_kv` `(2 inner, d)` without bias, `q`
-/// `(b, m, inner)` and whole heads.
-fn node_fits(
-    features: &Tensor,
-    pos: &Tensor,
-    norm: &LayerNorm,
-    latents: &Tensor,
-    q: &Tensor,
-    to_kv: &Linear,
-    heads: usize,
-) -> bool {
-    let w = to_kv.weight();
+/// that tracks a gradient, one `pos` vector, `to_kv` `(2 inner, d)`, `q` `(b, m, inner)` and
+/// whole heads.
+fn node_fits(k: Kernels, a: &MediaAttention<'_>) -> bool {
+    let MediaAttention {
+        features,
+        pos,
+        norm,
+        latents,
+        q,
+        to_kv: w,
+        heads,
+        ..
+    } = *a;
     let (Ok((b, n, d)), Ok((lb, m, ld)), Ok((o, wd))) =
         (features.dims3(), latents.dims3(), w.dims2())
     else {
         return false;
     };
-    let params = [pos, norm.weight(), norm.bias(), w, latents];
-    crate::kernels::fast_f32_cpu(&[features, pos, norm.weight(), norm.bias(), w, latents, q])
+    let params = [pos, norm.weight, norm.bias, w, latents];
+    k.apply_to(&[features, pos, norm.weight, norm.bias, w, latents, q])
         && !features.track_op()
         && params.iter().any(|t| t.track_op())
-        && to_kv.bias().is_none()
         && lb == b
         && n > 0
         && ld == d
         && wd == d
         && pos.elem_count() == d
-        && norm.weight().dims() == [d]
-        && norm.bias().dims() == [d]
+        && norm.weight.dims() == [d]
+        && norm.bias.dims() == [d]
         && q.dims() == [b, m, o / 2]
         && o % 2 == 0
         && heads > 0
@@ -146,8 +118,8 @@ fn normalise_media(
     (b, n, m, d): (usize, usize, usize, usize),
 ) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
     let rows = n + m;
-    let mut rstd = crate::kernels::unwritten(b * n);
-    let mut xhat = crate::kernels::unwritten(b * n * d);
+    let mut rstd = crate::util::unwritten(b * n);
+    let mut xhat = crate::util::unwritten(b * n * d);
     let y = filled(b * rows * d, |y| {
         y.par_chunks_mut(rows * d)
             .zip(xhat.par_chunks_mut((n * d).max(1)))
@@ -173,8 +145,8 @@ fn normalise_media(
     unsafe {
         (
             y,
-            crate::kernels::assume_written(xhat),
-            crate::kernels::assume_written(rstd),
+            crate::util::assume_written(xhat),
+            crate::util::assume_written(rstd),
         )
     }
 }
@@ -268,23 +240,24 @@ fn softmax_rows(s: &mut [f32], cols: usize) {
     }
 }
 
-#[allow(clippy::too_many_arguments)]
-fn apply_node(
-    features: &Tensor,
-    pos: &Tensor,
-    norm: &LayerNorm,
-    latents: &Tensor,
-    q: &Tensor,
-    to_kv: &Linear,
-    heads: usize,
-    scale: f32,
-) -> Result<Tensor> {
+fn apply_node(a: &MediaAttention<'_>) -> Result<Tensor> {
+    let MediaAttention {
+        features,
+        pos,
+        norm,
+        latents,
+        q,
+        to_kv,
+        heads,
+        scale,
+    } = *a;
+    let scale = scale as f32;
     let features = features.detach().contiguous()?;
     let latents_in = latents.contiguous()?;
     let q_in = q.contiguous()?;
     let (b, n, d) = features.dims3()?;
     let m = latents_in.dims3()?.1;
-    let o = to_kv.weight().dims2()?.0;
+    let o = to_kv.dims2()?.0;
     let dims = Dims {
         b,
         n,
@@ -293,8 +266,8 @@ fn apply_node(
         heads,
         dh: o / 2 / heads,
     };
-    let (gamma, beta) = (values(norm.weight())?, values(norm.bias())?);
-    let (pos_v, w) = (values(pos)?, values(to_kv.weight())?);
+    let (gamma, beta) = (values(norm.weight)?, values(norm.bias)?);
+    let (pos_v, w) = (values(pos)?, values(to_kv)?);
     let (fs, fa, fb) = f32_data(&features).ok_or_else(|| msg("features"))?;
     let lat = latents_in.detach();
     let (ls, la, lb) = f32_data(&lat).ok_or_else(|| msg("latents"))?;
@@ -306,7 +279,7 @@ fn apply_node(
         ld,
         &pos_v,
         (&gamma, &beta),
-        norm.eps() as f32,
+        norm.eps as f32,
         (b, n, m, d),
     );
     let fast = frames::applies(d);
@@ -320,9 +293,9 @@ fn apply_node(
     let packed = Tensor::cat(
         &[
             pos.flatten_all()?,
-            norm.weight().flatten_all()?,
-            norm.bias().flatten_all()?,
-            to_kv.weight().flatten_all()?,
+            norm.weight.flatten_all()?,
+            norm.bias.flatten_all()?,
+            to_kv.flatten_all()?,
         ],
         0,
     )?;
@@ -637,192 +610,13 @@ impl CustomOp3 for MediaAttentionNode {
 
 #[cfg(test)]
 mod tests {
-    use candle_core::{Device, Tensor, Var};
-
     use super::*;
-    use crate::kernels::{set_kernel_set, KernelSet};
-    use crate::test_util::{assert_grads_agree, ramp as data};
 
-    /// Frozen features, trainable `pos`, LayerNorm, `to_kv` `(o, d)` and latents with values
-    /// spread out, for `(b, n, m, d, o)`.
-    struct MediaCase {
-        features: Tensor,
-        pos: Var,
-        gamma: Var,
-        beta: Var,
-        w: Var,
-        lat: Var,
-        norm: LayerNorm,
-        to_kv: Linear,
-    }
-
-    impl MediaCase {
-        fn new((b, n, m, d, o): (usize, usize, usize, usize, usize)) -> Result<Self> {
-            let dev = Device::Cpu;
-            let gamma = data(d, 3, 0.4).iter().map(|v| v + 1.0).collect();
-            let gamma = Var::from_vec(gamma, d, &dev)?;
-            let beta = Var::from_vec(data(d, 4, 0.3), d, &dev)?;
-            let w = Var::from_vec(data(o * d, 5, 0.3), (o, d), &dev)?;
-            Ok(Self {
-                features: Tensor::from_vec(data(b * n * d, 1, 2.0), (b, n, d), &dev)?,
-                pos: Var::from_vec(data(d, 2, 0.5), (1, 1, d), &dev)?,
-                norm: LayerNorm::from_tensors(
-                    gamma.as_tensor().clone(),
-                    beta.as_tensor().clone(),
-                    1e-5,
-                ),
-                to_kv: Linear::from_tensors(w.as_tensor().clone(), None),
-                lat: Var::from_vec(data(b * m * d, 6, 1.0), (b, m, d), &dev)?,
-                gamma,
-                beta,
-                w,
-            })
-        }
-    }
-
-    /// The node's output and its gradients of `pos`, the LayerNorm, `W`, the latents and the
-    /// queries agree with the layers' (LayerNorm, concatenation, key/value projection,
-    /// attention) to float rounding: with the `gemm` crate's products (a width that is not a
-    /// multiple of 16) and, on AVX-512 CPUs, with the per-frame head products (widths of whole
-    /// vectors, heads of 7 and of 16 channels).
+    /// The per-frame head products take widths of whole vectors on AVX-512 CPUs only; the
+    /// node's agreement with the layers is tested in gr1-encoders (`perceiver`).
     #[test]
-    fn node_matches_the_layers() -> Result<()> {
+    fn frames_take_whole_vectors_on_avx512() {
         assert!(!frames::applies(37));
-        assert_eq!(
-            frames::applies(48),
-            crate::kernels::head_products::available()
-        );
-        for sizes in [
-            (3, 23, 5, 37, 3, 7),
-            (3, 23, 5, 48, 3, 7),
-            (2, 30, 9, 64, 4, 16),
-        ] {
-            node_matches_the_layers_at(sizes)?;
-        }
-        Ok(())
-    }
-
-    fn node_matches_the_layers_at(
-        (b, n, m, d, heads, dh): (usize, usize, usize, usize, usize, usize),
-    ) -> Result<()> {
-        set_kernel_set(KernelSet::Fast);
-        let dev = Device::Cpu;
-        let (inner, scale) = (heads * dh, (dh as f64).powf(-0.5));
-        let MediaCase {
-            features,
-            pos,
-            gamma,
-            beta,
-            w,
-            lat,
-            norm,
-            to_kv,
-        } = MediaCase::new((b, n, m, d, 2 * inner))?;
-        let q = Var::from_vec(data(b * m * inner, 8, 1.5), (b, m, inner), &dev)?;
-        // A weighting of the output, so that every element's gradient differs.
-        let r = Tensor::from_vec(data(b * m * inner, 7, 1.0), (b, m, inner), &dev)?;
-
-        let (pos_t, lat_t, q_t) = (pos.as_tensor(), lat.as_tensor(), q.as_tensor());
-        assert!(node_fits(
-            &features, pos_t, &norm, lat_t, q_t, &to_kv, heads
-        ));
-        let fused = media_latent_attention(
-            &features,
-            Some(pos_t),
-            &norm,
-            lat_t,
-            q_t,
-            &to_kv,
-            heads,
-            scale,
-        )?;
-        let layers = media_latent_attention_layers(
-            &features,
-            Some(pos_t),
-            &norm,
-            lat_t,
-            q_t,
-            &to_kv,
-            heads,
-            scale,
-        )?;
-        assert_eq!(fused.dims(), layers.dims());
-        let out_diff = crate::test_util::max_abs_diff(&fused, &layers);
-        let out_scale = layers.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()?;
-        assert!(
-            out_diff <= 1e-6 * out_scale.max(1.0),
-            "output at d = {d}: {out_diff} of {out_scale}"
-        );
-
-        let gf = fused.mul(&r)?.sum_all()?.backward()?;
-        let gl = layers.mul(&r)?.sum_all()?.backward()?;
-        assert_grads_agree(
-            &gf,
-            &gl,
-            &[
-                ("pos", &pos),
-                ("gamma", &gamma),
-                ("beta", &beta),
-                ("W", &w),
-                ("latents", &lat),
-                ("q", &q),
-            ],
-            2e-5,
-        );
-        Ok(())
-    }
-
-    /// Without a gradient to record, or with features that track one, the layers run.
-    #[test]
-    fn the_layers_run_where_the_node_does_not_fit() -> Result<()> {
-        set_kernel_set(KernelSet::Fast);
-        let (b, n, m, d, heads, dh) = (2usize, 4usize, 3usize, 8usize, 2usize, 3usize);
-        let inner = heads * dh;
-        let case = MediaCase::new((b, n, m, d, 2 * inner))?;
-        let q = Tensor::from_vec(data(b * m * inner, 8, 1.5), (b, m, inner), &Device::Cpu)?;
-        let frozen = |t: &Var| t.as_tensor().detach();
-        let (pos, lat) = (frozen(&case.pos), frozen(&case.lat));
-        let norm = LayerNorm::from_tensors(frozen(&case.gamma), frozen(&case.beta), 1e-5);
-        let to_kv = Linear::from_tensors(frozen(&case.w), None);
-        assert!(
-            !node_fits(&case.features, &pos, &norm, &lat, &q, &to_kv, heads),
-            "inference"
-        );
-        let out = media_latent_attention(
-            &case.features,
-            Some(&pos),
-            &norm,
-            &lat,
-            &q,
-            &to_kv,
-            heads,
-            0.5,
-        )?;
-        let expected = media_latent_attention_layers(
-            &case.features,
-            Some(&pos),
-            &norm,
-            &lat,
-            &q,
-            &to_kv,
-            heads,
-            0.5,
-        )?;
-        assert_eq!(out.dims(), &[b, m, inner]);
-        assert_eq!(crate::test_util::max_abs_diff(&out, &expected), 0.0);
-        let tracked = Var::from_tensor(&case.features)?;
-        assert!(
-            !node_fits(
-                tracked.as_tensor(),
-                case.pos.as_tensor(),
-                &case.norm,
-                case.lat.as_tensor(),
-                &q,
-                &case.to_kv,
-                heads
-            ),
-            "trainable features"
-        );
-        Ok(())
+        assert_eq!(frames::applies(48), crate::head_products::available());
     }
 }

@@ -9,8 +9,8 @@
 use rayon::prelude::*;
 
 use super::{softmax_rows, Dims, Forward, NormSums};
-use crate::kernels::head_products::{self as hp, Rows, Scalars};
-use crate::kernels::SyncPtr;
+use crate::head_products::{self as hp, Rows, Scalars};
+use crate::util::SyncPtr;
 
 /// Whether this path applies: AVX-512 and rows of whole vectors.
 pub(super) fn applies(d: usize) -> bool {

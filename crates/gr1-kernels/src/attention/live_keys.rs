@@ -1,5 +1,5 @@
 //! Keys that no query can see, dropped before attention. GR-1 masks the keys of its query
-//! tokens ([ACT], [OBS], [OBS_HAND]) for every row with a bias of -1e4: 21 of every 43 keys
+//! tokens (\[ACT\], \[OBS\], \[OBS_HAND\]) for every row with a bias of -1e4: 21 of every 43 keys
 //! in the trunk, whose probabilities are exactly 0 in f32, yet the attention computes their
 //! scores, softmax and products. [`LiveKeys::find`] names the columns whose bias is at most
 //! [`DEAD_BIAS`] in every row of every batch element, and proves per row that dropping them
@@ -14,7 +14,7 @@ use std::mem::MaybeUninit;
 use candle_core::{Result, Tensor};
 use rayon::prelude::*;
 
-use crate::kernels::attention::{with_view, View};
+use super::fused::{with_view, View};
 
 /// A bias at or below this masks a key (GR-1's masks are -1e4).
 pub(crate) const DEAD_BIAS: f32 = -1e3;
@@ -218,7 +218,7 @@ impl LiveKeys {
         let gathered = with_view(t, |v| {
             let (b, _, c) = v.dims();
             let n = self.live.len();
-            let out = crate::kernels::filled(b * n * c, |out| {
+            let out = crate::util::filled(b * n * c, |out| {
                 out.par_chunks_mut(c.max(1))
                     .enumerate()
                     .for_each(|(i, row)| {
@@ -258,7 +258,7 @@ impl LiveKeys {
         let packed = with_view(dq, |q| {
             with_view(dk, |k| {
                 with_view(dv, |v| {
-                    crate::kernels::filled(b * nk * 3 * c, |out| {
+                    crate::util::filled(b * nk * 3 * c, |out| {
                         out.par_chunks_mut((3 * c).max(1))
                             .enumerate()
                             .for_each(|(i, row)| {
@@ -306,9 +306,8 @@ mod tests {
     use candle_core::{Device, Tensor, Var};
 
     use super::*;
-    use crate::attention::{multi_head_self_attention, ScoreMask};
-    use crate::kernels::{set_kernel_set, KernelSet};
-    use crate::test_util::{max_abs_diff, ramp};
+    use crate::attention::ScoreMask;
+    use gr1_testkit::{max_abs_diff, ramp};
 
     /// GR-1's trunk mask for `b` sequences of `steps` timesteps of `tokens`, the last `queries`
     /// of each step key-masked for every row (-1e4 added), the causal part replaced: `(keep,
@@ -335,7 +334,6 @@ mod tests {
     /// the dropped keys' gradients exactly 0.
     #[test]
     fn dropping_dead_keys_changes_nothing_but_rounding() {
-        set_kernel_set(KernelSet::Fast);
         let (b, steps, tokens, queries, heads, d) = (2, 3, 11, 5, 2, 16);
         let (n, c) = (steps * tokens, heads * d);
         let (keep, bias) = trunk_mask(b, steps, tokens, queries);
@@ -357,7 +355,16 @@ mod tests {
                 keep: Some(&keep),
                 bias: Some(&bias),
             };
-            let out = multi_head_self_attention(qkv.as_tensor(), heads, scale, mask, None).unwrap();
+            let out = crate::self_attention(
+                crate::Kernels::FAST,
+                qkv.as_tensor(),
+                heads,
+                scale,
+                mask,
+                None,
+            )
+            .expect("the attention node")
+            .unwrap();
             crate::attention::tests::KEEP_ALL_KEYS.with(|f| f.set(false));
             let grads = out
                 .mul(&weights)
@@ -370,7 +377,7 @@ mod tests {
         };
         let ((out, grad), (out_all, grad_all)) = (run(false), run(true));
         assert!(max_abs_diff(&out, &out_all) < 1e-5, "output");
-        let g_max = crate::test_util::max_abs_diff(&grad_all, &grad_all.zeros_like().unwrap());
+        let g_max = max_abs_diff(&grad_all, &grad_all.zeros_like().unwrap());
         let g_diff = max_abs_diff(&grad, &grad_all);
         assert!(
             g_diff < 1e-5 * g_max.max(1.0),

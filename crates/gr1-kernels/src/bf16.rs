@@ -1,45 +1,22 @@
 //! The bf16 inference path: linear layers as bf16 x bf16 -> f32 matrix products, which MKL runs
 //! on AMX / AVX512-BF16 tiles (`cblas_gemm_bf16bf16f32`, f32 accumulation). Activations are
 //! rounded to bf16 (round to nearest even) on the way in; outputs, biases, norms, softmax and
-//! attention stay f32. Selected at run time with [`set_precision`]; available when gr1 is built
-//! with the `mkl` feature ([`available`]).
-
-use std::sync::atomic::{AtomicU8, Ordering};
+//! attention stay f32. Chosen with [`crate::Kernels::with_precision`]; available when gr1 is
+//! built with the `mkl` feature ([`available`]).
 
 /// Numeric precision of the linear layers at inference.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub enum Precision {
     /// f32 everywhere.
+    #[default]
     F32,
     /// bf16 operands, f32 accumulation (MKL + AMX).
     Bf16,
 }
 
-static PRECISION: AtomicU8 = AtomicU8::new(0);
-
 /// Whether this build has the bf16 path (the `mkl` feature).
 pub fn available() -> bool {
     cfg!(feature = "mkl")
-}
-
-/// Selects the precision of inference linear layers; `Bf16` fails without the `mkl` feature.
-pub fn set_precision(p: Precision) -> Result<(), String> {
-    if p == Precision::Bf16 && !available() {
-        return Err(
-            "the bf16 path needs gr1 built with the `mkl` feature (see docs/PERFORMANCE.md)".into(),
-        );
-    }
-    PRECISION.store((p == Precision::Bf16) as u8, Ordering::Relaxed);
-    Ok(())
-}
-
-/// The precision in use.
-pub fn precision() -> Precision {
-    if PRECISION.load(Ordering::Relaxed) == 1 {
-        Precision::Bf16
-    } else {
-        Precision::F32
-    }
 }
 
 /// f32 -> bf16 bits, round to nearest even (NaN stays NaN).
@@ -97,7 +74,7 @@ pub fn gemm_bf16_acc(
         a.len() >= m * k && b.len() >= n * k && c.len() >= m * n,
         "gemm_bf16: buffer sizes"
     );
-    super::flops::count(m, n, k);
+    crate::flops::count(m, n, k);
     const ROW_MAJOR: i32 = 101;
     const NO_TRANS: i32 = 111;
     const TRANS: i32 = 112;
@@ -140,7 +117,9 @@ mod tests {
         assert_eq!(to_bf16(-2.5), 0xc020);
         assert!(f32::from_bits((to_bf16(f32::NAN) as u32) << 16).is_nan());
         if !available() {
-            assert!(set_precision(Precision::Bf16).is_err());
+            assert!(crate::Kernels::FAST
+                .with_precision(Precision::Bf16)
+                .is_err());
         }
     }
 }

@@ -22,7 +22,7 @@ pub(crate) const WIDE: (usize, usize) = (4, 4);
 
 /// Whether this CPU runs [`product`].
 pub(crate) fn available() -> bool {
-    super::math::simd_level() == super::math::SimdLevel::Avx512
+    crate::math::simd_level() == crate::math::SimdLevel::Avx512
 }
 
 /// `a(r, t)` at `ptr + r * rs + t * cs`.
@@ -71,7 +71,7 @@ pub(crate) unsafe fn product(
     alpha: f32,
     block: (usize, usize),
 ) {
-    super::flops::count(rows, width, k);
+    crate::flops::count(rows, width, k);
     #[cfg(target_arch = "x86_64")]
     // SAFETY: the caller's contract.
     unsafe {
@@ -145,7 +145,7 @@ mod avx512 {
     /// `BLOCKS[r - 1][v - 1]` computes `r` rows by `v` vectors.
     static BLOCKS: [[Block; 4]; 8] = table!(1, 2, 3, 4, 5, 6, 7, 8);
 
-    /// `exp(x)` per lane as `super::super::math::exp_lane` computes it, with fused
+    /// `exp(x)` per lane as `crate::math::exp_lane` computes it, with fused
     /// multiply-adds; exactly 0 below -87.34.
     #[target_feature(enable = "avx512f")]
     #[inline]
@@ -267,7 +267,7 @@ mod avx512 {
 
 /// Softmax of the first `valid` values of the row `x` (whole 16-lane vectors) into `out`, whole
 /// vectors at a time: `x`'s padding is first set to minus infinity, so `out`'s padding comes
-/// out 0. The exponential is [`super::math`]'s polynomial (the same clamp, the same
+/// out 0. The exponential is [`crate::math`]'s polynomial (the same clamp, the same
 /// coefficients, the same exact 0 below [`EXP_ZERO_BELOW`]) evaluated with fused multiply-adds;
 /// the row maximum and sum take four accumulators each. Returns the maximum of the scores.
 ///

@@ -4,7 +4,7 @@
 //! instruction set the CPU has ([`simd_level`]).
 //!
 //! Accuracy (tested against f64 references in `tests`):
-//! * [`exp`]: relative error below 4e-7 for x in [-87, 88]; exactly 0 below -87.3, as f32
+//! * `exp`: relative error below 4e-7 for x in [-87, 88]; exactly 0 below -87.3, as f32
 //!   underflow gives (masked attention scores of -1e4 must contribute exactly nothing).
 //! * GELU via Abramowitz & Stegun 7.1.26 for erfc (absolute error 1.5e-7 in erf, no
 //!   cancellation for negative inputs): absolute error below 2e-6 for |x| <= 10.
