@@ -6,7 +6,7 @@
 //! with pad 10 for the static and 4 for the gripper camera (about 5% of the side), and one
 //! offset per camera per sample, so a window moves as a whole and motion between frames is kept.
 
-use gr1_encoders::preprocess::Image;
+use gr1_preprocess::Image;
 
 use crate::rng::Rng;
 

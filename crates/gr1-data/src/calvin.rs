@@ -11,7 +11,7 @@
 
 use std::path::{Path, PathBuf};
 
-use gr1_encoders::preprocess::Image;
+use gr1_preprocess::Image;
 
 use crate::error::{DataError, Result};
 use crate::lang_ann::{read_lang_annotations, Segment};

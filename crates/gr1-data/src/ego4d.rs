@@ -11,7 +11,7 @@
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-use gr1_encoders::preprocess::{preprocess_u8_hwc, Image};
+use gr1_preprocess::{image::preprocess_u8_hwc, Image};
 use serde::{Deserialize, Serialize};
 
 use crate::error::{DataError, Result};

@@ -23,7 +23,7 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use base64::Engine as _;
-use gr1_encoders::preprocess::Image;
+use gr1_preprocess::Image;
 use serde_json::{json, Value};
 
 use crate::calvin::RawFrame;

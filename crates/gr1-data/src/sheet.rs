@@ -2,7 +2,7 @@
 //! and demo reports. Captions use a built-in 5 x 7 pixel font (upper-case letters, digits and
 //! common punctuation; lower-case text is drawn in capitals).
 
-use gr1_encoders::preprocess::Image;
+use gr1_preprocess::Image;
 
 const GLYPHS: &[(char, [u8; 7])] = &[
     ('A', [0x0e, 0x11, 0x11, 0x1f, 0x11, 0x11, 0x11]),

@@ -5,8 +5,8 @@
 //! which those past `end` are right padding (attention mask 0), plus `delta_t` more frames for
 //! the video targets, which must lie in the same episode (else their target is masked).
 
-use gr1_encoders::gripper_one_hot;
-use gr1_encoders::preprocess::{preprocess_u8_hwc, Image};
+use gr1_preprocess::gripper_one_hot;
+use gr1_preprocess::{image::preprocess_u8_hwc, Image};
 
 use crate::augment::{draw_shift, shift, ShiftAugment};
 use crate::error::{DataError, Result};

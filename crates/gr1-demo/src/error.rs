@@ -26,12 +26,12 @@ pub enum DemoError {
         source: std::io::Error,
     },
     /// The served policy failed during evaluation.
-    #[error("evaluating `{policy}`: {message}")]
+    #[error("evaluating `{policy}`: {source}")]
     Eval {
         /// Which policy.
         policy: String,
         /// What happened.
-        message: String,
+        source: gr1_sim::SimError,
     },
 }
 

@@ -10,6 +10,7 @@ use gr1_policy::client::{actions, observation, PolicyClient};
 use gr1_policy::server::{PolicyServer, ServerConfig};
 use gr1_sim::chain::Chain;
 use gr1_sim::rollout::{run_chain, ChainResult, Controller, EvalConfig, Observation};
+use gr1_sim::ControllerError;
 
 use crate::error::{DemoError, Result};
 use crate::Ui;
@@ -39,13 +40,13 @@ impl ServedPolicy {
 }
 
 impl Controller for ServedPolicy {
-    fn reset(&mut self, instruction: &str) -> std::result::Result<(), String> {
+    fn reset(&mut self, instruction: &str) -> std::result::Result<(), ControllerError> {
         self.prompt = instruction.to_string();
         self.reset = true;
         Ok(())
     }
 
-    fn act(&mut self, obs: &Observation) -> std::result::Result<[f32; 7], String> {
+    fn act(&mut self, obs: &Observation) -> std::result::Result<[f32; 7], ControllerError> {
         let msg = observation(
             &obs.rgb_static,
             Some(&obs.rgb_gripper),
@@ -54,13 +55,13 @@ impl Controller for ServedPolicy {
             self.reset,
         );
         self.reset = false;
-        let reply = self.client.infer(&msg).map_err(|e| e.to_string())?;
-        actions(&reply).map_err(|e| e.to_string())
+        let reply = self.client.infer(&msg)?;
+        Ok(actions(&reply)?)
     }
 }
 
 /// The static-camera frames of one chain, tagged with their subtask.
-pub type ChainFrames = Vec<(usize, gr1_encoders::preprocess::Image)>;
+pub type ChainFrames = Vec<(usize, gr1_preprocess::Image)>;
 
 /// Evaluates `policy` on every chain; `keep_frames` chains keep their static-camera frames
 /// (for the rollout strips).
@@ -83,9 +84,9 @@ pub fn evaluate(
                 kept.push((k, o.rgb_static.clone()));
             }
         })
-        .map_err(|message| DemoError::Eval {
+        .map_err(|source| DemoError::Eval {
             policy: name.to_string(),
-            message,
+            source,
         })?;
         done += r.completed;
         results.push(r);

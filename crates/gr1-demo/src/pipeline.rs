@@ -2,7 +2,7 @@
 //! evaluate in closed loop through the policy server, write the report.
 
 use std::collections::BTreeMap;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::sync::Arc;
 use std::time::Instant;
 
@@ -10,59 +10,18 @@ use candle_core::Device;
 use gr1_data::loader::SampleSource;
 use gr1_encoders::ClipTokenizer;
 use gr1_model::weights::WeightStore;
-use gr1_model::{Gr1, Gr1Config, Kernels};
+use gr1_model::{Gr1, Kernels};
 use gr1_sim::chain::draw_chains;
 use gr1_sim::rollout::{summarize, EvalConfig, EvalSummary, ZeroPolicy};
 use gr1_train::sources::{open_source, validation_batches};
 use gr1_train::{run, Stage, TrainConfig, Trainer};
-use serde::{Deserialize, Serialize};
 
 use crate::config::DemoConfig;
 use crate::error::{io, Result};
 use crate::eval::{evaluate, ServedPolicy};
-use crate::generate::{generate, DataSummary};
-use crate::report::{write_markdown, write_rollout_strips};
+use crate::generate::generate;
+use crate::report::{write_markdown, write_rollout_strips, DemoReport, StageSummary};
 use crate::Ui;
-
-/// How a training stage went.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct StageSummary {
-    /// Optimiser steps.
-    pub steps: u64,
-    /// Mean loss of the first 10 steps.
-    pub first_loss: f64,
-    /// Mean loss of the last 10 steps.
-    pub last_loss: f64,
-    /// Last validation loss, if computed.
-    pub val_loss: Option<f64>,
-    /// Wall time, seconds.
-    pub seconds: f64,
-    /// Samples per second.
-    pub samples_per_s: f64,
-}
-
-/// `report.json`.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct DemoReport {
-    /// Per policy, evaluated on the same chains.
-    pub policies: BTreeMap<String, EvalSummary>,
-    /// Wall time of the whole demo, seconds.
-    pub wall_s: f64,
-    /// Wall time per stage, seconds.
-    pub stage_seconds: BTreeMap<String, f64>,
-    /// Training stages (pretrain, finetune, and the ablations').
-    pub training: BTreeMap<String, StageSummary>,
-    /// The generated data.
-    pub data: DataSummary,
-    /// The demo settings.
-    pub config: DemoConfig,
-    /// The model configuration.
-    pub model: Gr1Config,
-    /// Where the trained checkpoint is (a model folder `gr1 serve --model` loads).
-    pub model_dir: PathBuf,
-    /// What differs from the paper's setting.
-    pub notes: Vec<String>,
-}
 
 fn train_config(cfg: &DemoConfig, stage: Stage, steps: u64, items: usize) -> TrainConfig {
     let base = match stage {

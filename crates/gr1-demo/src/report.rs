@@ -1,18 +1,62 @@
 //! The report folder: `report.json` (written by the pipeline), `report.md` with the paper's
 //! Table 1 row per policy and per-task success, rollout strips, the model card.
 
+use std::collections::BTreeMap;
 use std::fmt::Write as _;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use gr1_data::sheet::contact_sheet;
-use gr1_encoders::preprocess::Image;
+use gr1_model::Gr1Config;
+use gr1_preprocess::Image;
 use gr1_sim::chain::Chain;
 use gr1_sim::rollout::ChainResult;
+use gr1_sim::rollout::EvalSummary;
 use gr1_sim::TaskSet;
+use serde::{Deserialize, Serialize};
 
 use crate::config::DemoConfig;
 use crate::error::{io, Result};
-use crate::pipeline::DemoReport;
+use crate::generate::DataSummary;
+
+/// How a training stage went.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct StageSummary {
+    /// Optimiser steps.
+    pub steps: u64,
+    /// Mean loss of the first 10 steps.
+    pub first_loss: f64,
+    /// Mean loss of the last 10 steps.
+    pub last_loss: f64,
+    /// Last validation loss, if computed.
+    pub val_loss: Option<f64>,
+    /// Wall time, seconds.
+    pub seconds: f64,
+    /// Samples per second.
+    pub samples_per_s: f64,
+}
+
+/// `report.json`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DemoReport {
+    /// Per policy, evaluated on the same chains.
+    pub policies: BTreeMap<String, EvalSummary>,
+    /// Wall time of the whole demo, seconds.
+    pub wall_s: f64,
+    /// Wall time per stage, seconds.
+    pub stage_seconds: BTreeMap<String, f64>,
+    /// Training stages (pretrain, finetune, and the ablations').
+    pub training: BTreeMap<String, StageSummary>,
+    /// The generated data.
+    pub data: DataSummary,
+    /// The demo settings.
+    pub config: DemoConfig,
+    /// The model configuration.
+    pub model: Gr1Config,
+    /// Where the trained checkpoint is (a model folder `gr1 serve --model` loads).
+    pub model_dir: PathBuf,
+    /// What differs from the paper's setting.
+    pub notes: Vec<String>,
+}
 
 /// What the demo's setting changes against the paper's, recorded in the report.
 pub fn notes(cfg: &DemoConfig) -> Vec<String> {

@@ -9,7 +9,8 @@
 //!   patch tokens after the final norm;
 //! * [`PerceiverResampler`]: flamingo-pytorch's resampler, 196 patch tokens -> 9 latents;
 //! * [`StateEncoder`]: arm pose + one-hot gripper -> one token;
-//! * [`ClipTokenizer`]: OpenAI's `clip.tokenize` (77 ids), with the vocabulary embedded.
+//! * [`ClipTokenizer`]: OpenAI's `clip.tokenize` (77 ids), with the vocabulary embedded;
+//! * [`preprocess`]: the image pre-processing the MAE expects (the `gr1-preprocess` crate).
 //!
 //! Each takes a `candle_nn::VarBuilder` positioned at its checkpoint prefix and the
 //! [`gr1_transformer::Kernels`] it runs with. A tiny MAE encoder with zero weights, to show the
@@ -42,12 +43,14 @@ pub mod clip_text;
 pub mod clip_tokenizer;
 pub mod mae;
 pub mod perceiver;
-pub mod preprocess;
 pub mod state;
+
+/// The input pre-processing these encoders expect (the `gr1-preprocess` crate).
+pub use gr1_preprocess as preprocess;
 
 pub use bag_of_words::bag_of_words_init;
 pub use clip_text::{normalize_text_features, ClipTextConfig, ClipTextEncoder};
 pub use clip_tokenizer::{ClipTokenizer, TokenizerError};
 pub use mae::{MaeConfig, MaeFeatures, MaeImageEncoder};
 pub use perceiver::{PerceiverResampler, PerceiverResamplerConfig};
-pub use state::{gripper_one_hot, StateEncoder, StateEncoderConfig};
+pub use state::{StateEncoder, StateEncoderConfig};

@@ -60,13 +60,3 @@ impl StateEncoder {
             .forward(&Tensor::cat(&[&arm, &gripper], rank - 1)?)
     }
 }
-
-/// The one-hot gripper state of a CALVIN `robot_obs[14]` value (-1 closed, +1 open):
-/// `(g + 1) / 2` truncated to a class, as the official evaluation computes it.
-pub fn gripper_one_hot(gripper_action: f32) -> [f32; 2] {
-    if ((gripper_action + 1.0) / 2.0) as i64 >= 1 {
-        [0.0, 1.0]
-    } else {
-        [1.0, 0.0]
-    }
-}

@@ -5,10 +5,7 @@ use gr1_encoders::ClipTokenizer;
 
 #[test]
 fn recorded_cases_give_exactly_the_openai_ids() {
-    let path = concat!(
-        env!("CARGO_MANIFEST_DIR"),
-        "/../../tests/fixtures/gr1-tiny/tokenizer_cases.json"
-    );
+    let path = gr1_testkit::tiny("tokenizer_cases.json");
     let cases: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
     let tok = ClipTokenizer::embedded();

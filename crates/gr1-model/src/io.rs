@@ -5,7 +5,7 @@ use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
 
 use candle_core::{DType, Device, Tensor};
-use gr1_encoders::preprocess::normalize_u8_images;
+use gr1_preprocess::image::normalize_u8_images;
 
 use crate::config::Gr1Config;
 use crate::error::{Error, Result};

@@ -22,9 +22,10 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use candle_core::{DType, Device, Tensor};
-use gr1_encoders::preprocess::preprocess_u8_hwc;
-use gr1_encoders::{gripper_one_hot, ClipTokenizer};
+use gr1_encoders::ClipTokenizer;
 use gr1_model::{Camera, FrameTokens, Gr1, Gr1Inputs, RobotState, TokenInputs, TrainingTargets};
+use gr1_preprocess::gripper_one_hot;
+use gr1_preprocess::image::preprocess_u8_hwc;
 
 /// Errors of a policy step; each says which input was wrong.
 #[derive(Debug, thiserror::Error)]
@@ -48,7 +49,7 @@ pub enum PolicyError {
     Model(#[from] candle_core::Error),
 }
 
-pub use gr1_encoders::preprocess::Image;
+pub use gr1_preprocess::Image;
 
 /// What the robot observes at one control step.
 #[derive(Debug, Clone)]

@@ -3,7 +3,7 @@
 //! desks with jittered colours; short clips with an Ego4D-style narration and no robot state
 //! or actions, frames 3 world steps apart (the world steps at 10 Hz, so 0.3 s: Ego4D's 1/3 s).
 
-use gr1_encoders::preprocess::Image;
+use gr1_preprocess::Image;
 
 use crate::chain::{draw_task, run_expert};
 use crate::expert::ExpertConfig;

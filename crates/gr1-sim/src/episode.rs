@@ -3,7 +3,7 @@
 //! a language annotation over the frames of every task it completed (CALVIN's structure: long
 //! episodes, annotated segments).
 
-use gr1_encoders::preprocess::Image;
+use gr1_preprocess::Image;
 
 use crate::chain::{draw_task, run_expert};
 use crate::expert::ExpertConfig;

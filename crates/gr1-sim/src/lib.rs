@@ -26,6 +26,7 @@
 pub mod chain;
 pub mod clips;
 pub mod episode;
+pub mod error;
 pub mod expert;
 pub mod lang;
 pub mod render;
@@ -35,6 +36,7 @@ pub mod scene;
 pub mod task;
 pub mod world;
 
+pub use error::{ControllerError, SimError};
 pub use rng::SimRng;
 pub use scene::Scene;
 pub use task::{Task, TaskSet};

@@ -4,7 +4,7 @@
 //! flat shapes: no floating-point order dependence, so the same state gives the same pixels on
 //! every run and platform.
 
-use gr1_encoders::preprocess::Image;
+use gr1_preprocess::Image;
 
 use crate::scene::{
     BLOCK_SIDE, BULB_X, DESK_X, DESK_Y, DRAWER_WIDTH, SLIDER_HANDLE_Y, SLIDER_TRAVEL, SLIDER_WIDTH,

@@ -6,10 +6,11 @@
 
 use std::collections::BTreeMap;
 
-use gr1_encoders::preprocess::Image;
+use gr1_preprocess::Image;
 use serde::{Deserialize, Serialize};
 
 use crate::chain::{Chain, CHAIN_LEN};
+use crate::error::{ControllerError, SimError};
 use crate::lang::{instruction, Phrasing};
 use crate::render::{render_gripper, render_static};
 use crate::world::World;
@@ -28,9 +29,9 @@ pub struct Observation {
 /// A policy driving the world.
 pub trait Controller {
     /// A new subtask starts with `instruction` (the history is cleared, as in CALVIN).
-    fn reset(&mut self, instruction: &str) -> Result<(), String>;
+    fn reset(&mut self, instruction: &str) -> Result<(), ControllerError>;
     /// The 7-D relative action for `obs`.
-    fn act(&mut self, obs: &Observation) -> Result<[f32; 7], String>;
+    fn act(&mut self, obs: &Observation) -> Result<[f32; 7], ControllerError>;
 }
 
 /// The baseline that never moves (gripper kept open).
@@ -38,10 +39,10 @@ pub trait Controller {
 pub struct ZeroPolicy;
 
 impl Controller for ZeroPolicy {
-    fn reset(&mut self, _: &str) -> Result<(), String> {
+    fn reset(&mut self, _: &str) -> Result<(), ControllerError> {
         Ok(())
     }
-    fn act(&mut self, _: &Observation) -> Result<[f32; 7], String> {
+    fn act(&mut self, _: &Observation) -> Result<[f32; 7], ControllerError> {
         Ok([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0])
     }
 }
@@ -85,19 +86,29 @@ pub fn run_chain(
     policy: &mut dyn Controller,
     cfg: &EvalConfig,
     mut on_frame: impl FnMut(usize, &Observation),
-) -> Result<ChainResult, String> {
+) -> Result<ChainResult, SimError> {
     let mut w = chain.start.clone();
     let mut steps = Vec::new();
     let mut completed = 0;
     for (k, &task) in chain.tasks.iter().enumerate() {
-        policy.reset(&instruction(task, cfg.phrasing))?;
+        let failed = |step: usize| {
+            move |source| SimError::Policy {
+                subtask: k,
+                task: task.name(),
+                step,
+                source,
+            }
+        };
+        policy
+            .reset(&instruction(task, cfg.phrasing))
+            .map_err(failed(0))?;
         let start = w.clone();
         let mut done = false;
         let mut n = 0;
         while n < cfg.max_steps {
             let obs = observe(&w, cfg);
             on_frame(k, &obs);
-            let a = policy.act(&obs)?;
+            let a = policy.act(&obs).map_err(failed(n))?;
             w.step(&a);
             n += 1;
             if task.succeeded(&start, &w) {

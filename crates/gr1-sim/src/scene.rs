@@ -84,11 +84,11 @@ impl Scene {
     }
 
     /// Parses a set of scenes such as `ABC` or `D`.
-    pub fn parse_set(s: &str) -> Result<Vec<Self>, String> {
+    pub fn parse_set(s: &str) -> Result<Vec<Self>, crate::SimError> {
         let v: Option<Vec<Scene>> = s.chars().map(Scene::from_letter).collect();
         match v {
             Some(v) if !v.is_empty() => Ok(v),
-            _ => Err(format!("`{s}` is not a set of scenes (letters A, B, C, D)")),
+            _ => Err(crate::SimError::SceneSet(s.to_string())),
         }
     }
 

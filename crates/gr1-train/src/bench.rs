@@ -9,7 +9,8 @@ use gr1_data::Batch;
 use gr1_model::{Gr1Config, Kernels};
 
 use crate::config::TrainConfig;
-use crate::trainer::{Result, Trainer};
+use crate::error::Result;
+use crate::trainer::Trainer;
 
 /// A fine-tuning batch of `b` samples with random frames and actions, shaped for `cfg`.
 pub fn synthetic_batch(cfg: &Gr1Config, b: usize) -> Result<Batch> {
@@ -90,7 +91,7 @@ fn cache_batch(trainer: &mut Trainer, batch: &mut Batch, dir: &std::path::Path) 
     let px = |t: &Tensor| t.flatten_all()?.to_vec1::<f32>();
     let hand = batch.hand_rgb.as_ref().map(px).transpose()?;
     std::fs::create_dir_all(dir)
-        .map_err(|e| crate::trainer::TrainError::Checkpoint(e.to_string()))?;
+        .map_err(|e| crate::error::TrainError::Checkpoint(e.to_string()))?;
     let shard = "frames-00000.safetensors".to_string();
     write_shard(
         &dir.join(&shard),

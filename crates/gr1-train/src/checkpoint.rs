@@ -14,7 +14,8 @@ use candle_core::{Device, Tensor};
 use gr1_model::Gr1Config;
 
 use crate::config::TrainConfig;
-use crate::trainer::{Result, TrainError, TrainState, Trainer};
+use crate::error::{Result, TrainError};
+use crate::trainer::{TrainState, Trainer};
 
 fn err(path: &Path, e: impl std::fmt::Display) -> TrainError {
     TrainError::Checkpoint(format!("{}: {e}", path.display()))

@@ -13,7 +13,7 @@
 //! * `extra.safetensors`: `pad.cls` / `pad.patches`, the features of an all-zero (padding) frame,
 //!   and `language` `(m, d)`, the normalised CLIP feature of every annotated instruction.
 //!
-//! Training with a cache ([`Trainer::use_feature_cache`]) gives the same losses as without it
+//! Training with a cache ([`crate::Trainer::use_feature_cache`]) gives the same losses as without it
 //! (a test checks it); it needs frozen encoders and no augmentation (a shifted frame has other
 //! features), and refuses a cache built for other encoder weights or another data folder.
 
@@ -30,7 +30,8 @@ use gr1_model::{EncodedInputs, Gr1};
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
-use crate::trainer::{Result, TrainError, Trainer};
+use crate::config::TrainConfig;
+use crate::error::{Result, TrainError};
 
 /// The manifest's format tag.
 pub const FORMAT: &str = "gr1-feature-cache/1";
@@ -369,58 +370,58 @@ impl FeatureCache {
     }
 }
 
-impl Trainer {
-    /// Trains from `cache` instead of running the frozen encoders: refused when an encoder is
-    /// trained, when augmentation is on, or when the cache was built with other encoder
-    /// weights or another image size.
-    pub fn use_feature_cache(&mut self, cache: std::sync::Arc<FeatureCache>) -> Result<()> {
-        let m = &cache.manifest;
-        let why = if self.cfg.train_image_encoder || self.cfg.train_text_encoder {
+impl FeatureCache {
+    /// Why a run with `cfg`, a model taking `image_size` px frames and frozen encoders of
+    /// `fingerprint` cannot train from this cache; None when it can.
+    pub(crate) fn unusable(
+        &self,
+        cfg: &TrainConfig,
+        image_size: usize,
+        fingerprint: &str,
+    ) -> Option<String> {
+        let m = &self.manifest;
+        if cfg.train_image_encoder || cfg.train_text_encoder {
             Some("an encoder is being trained, so its features change every step".to_string())
-        } else if self.cfg.augment {
+        } else if cfg.augment {
             Some("augmentation is on, and a shifted frame has other features (turn it off)".into())
-        } else if m.image_size != self.model.config().mae.img_size {
+        } else if m.image_size != image_size {
             Some(format!(
-                "the cache has {} px frames, the model takes {} px",
-                m.image_size,
-                self.model.config().mae.img_size
+                "the cache has {} px frames, the model takes {image_size} px",
+                m.image_size
             ))
-        } else if m.encoders != encoder_fingerprint(&self.frozen_tensors())? {
+        } else if m.encoders != fingerprint {
             Some("it was built with other encoder weights than this model's".into())
         } else {
             None
-        };
-        if let Some(why) = why {
-            return Err(err(
-                &cache.dir,
-                format!("cannot train from this feature cache: {why}"),
-            ));
         }
-        self.cache = Some(cache);
-        Ok(())
     }
 
-    /// The encoder outputs of `batch`: from the feature cache when one is in use.
+    /// The encoder outputs of `batch` from the cache (the language from `model` when the
+    /// cache lacks an instruction); with `hand`, the gripper camera's too.
     pub(crate) fn encoded(
         &self,
         batch: &Batch,
         inputs: &gr1_model::Gr1Inputs,
+        model: &Gr1,
+        hand: bool,
     ) -> Result<EncodedInputs> {
-        let layout = self.layout();
-        match &self.cache {
-            None => Ok(self.model.encode_inputs(inputs, &layout, None)?),
-            Some(c) => {
-                let (rgb, hand, lang) = c.lookup(batch, layout.hand)?;
-                let language = match lang {
-                    Some(l) => l,
-                    None => self.model.encoders.encode_language(&inputs.language)?,
-                };
-                Ok(EncodedInputs {
-                    language,
-                    rgb,
-                    hand,
-                })
-            }
-        }
+        let (rgb, hand, lang) = self.lookup(batch, hand)?;
+        let language = match lang {
+            Some(l) => l,
+            None => model.encoders.encode_language(&inputs.language)?,
+        };
+        Ok(EncodedInputs {
+            language,
+            rgb,
+            hand,
+        })
+    }
+
+    /// The error of a cache that cannot be used, naming its folder.
+    pub(crate) fn refused(&self, why: &str) -> TrainError {
+        err(
+            &self.dir,
+            format!("cannot train from this feature cache: {why}"),
+        )
     }
 }

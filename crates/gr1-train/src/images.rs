@@ -5,8 +5,8 @@
 
 use candle_core::{Result, Tensor};
 use gr1_data::sheet::contact_sheet;
-use gr1_encoders::preprocess::{Image, IMAGENET_MEAN, IMAGENET_STD};
 use gr1_heads::targets::{denormalize_patches, patchify, unpatchify};
+use gr1_preprocess::image::{Image, IMAGENET_MEAN, IMAGENET_STD};
 
 fn to_image(chw: &Tensor) -> Result<Image> {
     let (_, h, w) = chw.dims3()?;

@@ -23,6 +23,7 @@
 pub mod bench;
 pub mod checkpoint;
 pub mod config;
+pub mod error;
 pub mod feature_cache;
 pub mod images;
 pub mod losses;
@@ -34,5 +35,6 @@ pub mod standardise;
 pub mod trainer;
 
 pub use config::{LossWeights, Stage, TextEncoderInit, TrainConfig};
+pub use error::{Result, TrainError};
 pub use losses::LossParts;
-pub use trainer::{StepReport, TrainError, TrainState, Trainer};
+pub use trainer::{StepReport, TrainState, Trainer};

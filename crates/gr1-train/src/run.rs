@@ -12,7 +12,8 @@ use gr1_data::loader::{spawn_epoch, LoaderConfig, SampleSource};
 use gr1_data::Batch;
 
 use crate::checkpoint;
-use crate::trainer::{Result, StepReport, TrainError, TrainState, Trainer};
+use crate::error::{Result, TrainError};
+use crate::trainer::{StepReport, TrainState, Trainer};
 
 /// What the loop reports after every step.
 #[derive(Debug, Clone, Copy)]

@@ -12,7 +12,7 @@ use gr1_data::{DataError, Sample};
 use gr1_model::Gr1Config;
 
 use crate::config::{Stage, TrainConfig};
-use crate::trainer::Result;
+use crate::error::Result;
 
 /// One window per clip of a clip folder.
 pub struct Clips {

@@ -24,7 +24,8 @@ use candle_core::{Device, Tensor};
 use gr1_data::Sample;
 use serde::{Deserialize, Serialize};
 
-use crate::trainer::{Result, TrainError, Trainer};
+use crate::error::{Result, TrainError};
+use crate::trainer::Trainer;
 
 /// The spread a fresh timestep embedding is given (PyTorch's `nn.Embedding` starts it at
 /// N(0, 1)): it tags the step without drowning the state and language tokens, whose spread
@@ -190,53 +191,48 @@ fn unit_output(trainer: &Trainer, layer: &str, out: &Tensor) -> Result<f32> {
     Ok(1.0 / std)
 }
 
-impl Trainer {
-    /// Folds the inputs' statistics over `samples` into `embed_arm_state` and `embed_lang`,
-    /// where those layers start fresh in this run, then scales `embed_state` and `embed_lang`
-    /// so that the state and language tokens vary across the data by about 1 per dimension
-    /// (the timestep embedding's scale); returns what was measured and done.
-    pub fn standardise_inputs(&mut self, samples: &[Sample]) -> Result<InputStats> {
-        let inputs = Inputs::of(self, samples)?;
-        let mut stats = inputs.stats()?;
-        let fresh = |t: &Self, layer: &str| t.starts_fresh(&format!("{layer}.weight"));
-        if let Some(m) = stats.arm_state.clone() {
-            if fresh(self, "embed_arm_state") {
-                fold(self, "embed_arm_state", &m)?;
-                stats.folded.push("embed_arm_state".into());
-            }
-            if fresh(self, "embed_state") {
-                let k = inputs.arm.len() / 6;
-                let state = gr1_model::RobotState {
-                    arm: Tensor::from_vec(inputs.arm.clone(), (k, 1, 6), &Device::Cpu)?,
-                    gripper: Tensor::from_vec(inputs.gripper.clone(), (k, 1, 2), &Device::Cpu)?,
-                };
-                let out = self.model.core.embed_state(&state)?.squeeze(1)?;
-                stats.state_token_scale = Some(unit_output(self, "embed_state", &out)?);
-            }
+/// [`Trainer::standardise_inputs`].
+pub(crate) fn standardise(trainer: &mut Trainer, samples: &[Sample]) -> Result<InputStats> {
+    let inputs = Inputs::of(trainer, samples)?;
+    let mut stats = inputs.stats()?;
+    let fresh = |t: &Trainer, layer: &str| t.starts_fresh(&format!("{layer}.weight"));
+    if let Some(m) = stats.arm_state.clone() {
+        if fresh(trainer, "embed_arm_state") {
+            fold(trainer, "embed_arm_state", &m)?;
+            stats.folded.push("embed_arm_state".into());
         }
-        if let (Some(m), Some(f)) = (stats.language.clone(), &inputs.language) {
-            if fresh(self, "embed_lang") {
-                fold(self, "embed_lang", &m)?;
-                stats.folded.push("embed_lang".into());
-                let out = self.model.core.embed_language(f)?;
-                stats.language_token_scale = Some(unit_output(self, "embed_lang", &out)?);
-            }
+        if fresh(trainer, "embed_state") {
+            let k = inputs.arm.len() / 6;
+            let state = gr1_model::RobotState {
+                arm: Tensor::from_vec(inputs.arm.clone(), (k, 1, 6), &Device::Cpu)?,
+                gripper: Tensor::from_vec(inputs.gripper.clone(), (k, 1, 2), &Device::Cpu)?,
+            };
+            let out = trainer.model.core.embed_state(&state)?.squeeze(1)?;
+            stats.state_token_scale = Some(unit_output(trainer, "embed_state", &out)?);
         }
-        if fresh(self, "embed_timestep") {
-            let t = &self.opt.vars["embed_timestep.weight"];
-            let std = t
-                .as_tensor()
-                .sqr()?
-                .mean_all()?
-                .sqrt()?
-                .to_scalar::<f32>()?;
-            if std > MIN_STD {
-                t.set(&(t.as_tensor() * (TIMESTEP_STD / std) as f64)?)?;
-                stats.timestep_scale = Some(TIMESTEP_STD / std);
-            }
-        }
-        Ok(stats)
     }
+    if let (Some(m), Some(f)) = (stats.language.clone(), &inputs.language) {
+        if fresh(trainer, "embed_lang") {
+            fold(trainer, "embed_lang", &m)?;
+            stats.folded.push("embed_lang".into());
+            let out = trainer.model.core.embed_language(f)?;
+            stats.language_token_scale = Some(unit_output(trainer, "embed_lang", &out)?);
+        }
+    }
+    if fresh(trainer, "embed_timestep") {
+        let t = &trainer.opt.vars["embed_timestep.weight"];
+        let std = t
+            .as_tensor()
+            .sqr()?
+            .mean_all()?
+            .sqrt()?
+            .to_scalar::<f32>()?;
+        if std > MIN_STD {
+            t.set(&(t.as_tensor() * (TIMESTEP_STD / std) as f64)?)?;
+            stats.timestep_scale = Some(TIMESTEP_STD / std);
+        }
+    }
+    Ok(stats)
 }
 
 /// The arm `(k*6)` and gripper `(k*2)` states of the valid steps of `samples`.

@@ -14,42 +14,12 @@ use gr1_model::{Gr1, Gr1Config, Gr1Inputs, RobotState, TrainingTargets};
 use gr1_transformer::{DropoutStream, KernelSet, TokenLayout};
 
 use crate::config::{Stage, TextEncoderInit, TrainConfig};
+use crate::error::{Result, TrainError};
+use crate::feature_cache::FeatureCache;
 use crate::losses::{gr1_loss, LossParts};
 use crate::optim::{Accumulated, AdamW};
 use crate::schedule::lr_at;
-
-/// Errors of training.
-#[derive(Debug, thiserror::Error)]
-pub enum TrainError {
-    /// The loss is not finite: training stops, the last checkpoint is kept.
-    #[error("non-finite loss {loss} at step {step} (batch from {origins}); the last good checkpoint is kept")]
-    NonFinite {
-        /// The step.
-        step: u64,
-        /// The loss value.
-        loss: f64,
-        /// Where the batch's samples came from.
-        origins: String,
-    },
-    /// A model or tensor error.
-    #[error(transparent)]
-    Candle(#[from] candle_core::Error),
-    /// A weights or config problem.
-    #[error(transparent)]
-    Model(#[from] gr1_model::Error),
-    /// A data problem.
-    #[error(transparent)]
-    Data(#[from] gr1_data::DataError),
-    /// A tokenizer problem.
-    #[error(transparent)]
-    Tokenizer(#[from] gr1_encoders::TokenizerError),
-    /// A checkpoint cannot be read or written.
-    #[error("{0}")]
-    Checkpoint(String),
-}
-
-/// Result alias.
-pub type Result<T> = std::result::Result<T, TrainError>;
+use crate::standardise::InputStats;
 
 /// Where the run is.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
@@ -124,10 +94,45 @@ pub struct Trainer {
     /// Trainable tensors that were initialised fresh in this run (not loaded).
     fresh: BTreeSet<String>,
     /// Frozen-encoder outputs read instead of computed ([`Trainer::use_feature_cache`]).
-    pub(crate) cache: Option<std::sync::Arc<crate::feature_cache::FeatureCache>>,
+    cache: Option<std::sync::Arc<FeatureCache>>,
 }
 
 impl Trainer {
+    /// Trains from `cache` instead of running the frozen encoders: refused when an encoder is
+    /// trained, when augmentation is on, or when the cache was built with other encoder
+    /// weights or another image size.
+    pub fn use_feature_cache(&mut self, cache: std::sync::Arc<FeatureCache>) -> Result<()> {
+        let fingerprint = crate::feature_cache::encoder_fingerprint(&self.frozen_tensors())?;
+        let size = self.model.config().mae.img_size;
+        if let Some(why) = cache.unusable(&self.cfg, size, &fingerprint) {
+            return Err(cache.refused(&why));
+        }
+        self.cache = Some(cache);
+        Ok(())
+    }
+
+    /// The encoder outputs of `batch`: from the feature cache when one is in use.
+    pub(crate) fn encoded(
+        &self,
+        batch: &Batch,
+        inputs: &Gr1Inputs,
+    ) -> Result<gr1_model::EncodedInputs> {
+        let layout = self.layout();
+        match &self.cache {
+            None => Ok(self.model.encode_inputs(inputs, &layout, None)?),
+            Some(c) => c.encoded(batch, inputs, &self.model, layout.hand),
+        }
+    }
+
+    /// Folds the inputs' statistics over `samples` into `embed_arm_state` and `embed_lang`,
+    /// where those layers start fresh in this run, then scales `embed_state` and `embed_lang`
+    /// so that the state and language tokens vary across the data by about 1 per dimension
+    /// (the timestep embedding's scale); returns what was measured and done
+    /// ([`crate::standardise`]).
+    pub fn standardise_inputs(&mut self, samples: &[gr1_data::Sample]) -> Result<InputStats> {
+        crate::standardise::standardise(self, samples)
+    }
+
     fn build(
         model_cfg: &Gr1Config,
         store: &WeightStore,

@@ -3,7 +3,6 @@
 //! autograd agrees with finite differences, and bad runs stop clearly.
 
 use std::collections::BTreeMap;
-use std::path::PathBuf;
 use std::sync::Arc;
 
 use candle_core::{Device, Tensor};
@@ -16,10 +15,7 @@ use gr1_model::{DropoutStream, Gr1Config, Kernels};
 use gr1_train::{checkpoint, run, Stage, TrainConfig, Trainer};
 
 fn calvin() -> CalvinSplit {
-    CalvinSplit::open(
-        &PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../tests/fixtures/calvin/training"),
-    )
-    .unwrap()
+    CalvinSplit::open(&gr1_testkit::fixture("calvin/training")).unwrap()
 }
 
 fn window_cfg() -> WindowConfig {
@@ -148,11 +144,8 @@ fn finetuning_learns_the_training_actions() {
 
 #[test]
 fn pretraining_lowers_the_video_loss_and_trains_no_action_head() {
-    let (ds, _) = gr1_data::ego4d::ClipDataset::open(
-        &PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../tests/fixtures/ego4d"),
-        false,
-    )
-    .unwrap();
+    let (ds, _) =
+        gr1_data::ego4d::ClipDataset::open(&gr1_testkit::fixture("ego4d"), false).unwrap();
     let samples: Vec<Sample> = (0..2)
         .map(|c| ds.load_window(c, 0, 3, 1, 224).unwrap())
         .collect();
@@ -405,14 +398,10 @@ fn non_finite_losses_stop_with_the_step_and_the_batch_named() {
 
 #[test]
 fn a_config_that_does_not_fit_the_checkpoint_is_refused() {
-    let tensors: BTreeMap<String, Tensor> = candle_core::safetensors::load(
-        PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-            .join("../../tests/fixtures/gr1-tiny/model.safetensors"),
-        &Device::Cpu,
-    )
-    .unwrap()
-    .into_iter()
-    .collect();
+    let tensors: BTreeMap<String, Tensor> =
+        gr1_testkit::load_tensors(&gr1_testkit::tiny("model.safetensors"))
+            .into_iter()
+            .collect();
     let mut wrong = Gr1Config::tiny();
     wrong.transformer.n_inner = 128;
     let e = Trainer::from_tensors(

@@ -1,14 +1,9 @@
 //! The `gr1` command end to end on the tiny parity fixture: convert, predict, compare; and the
 //! errors a user sees for bad files.
 
-use std::path::PathBuf;
 use std::process::Command;
 
-fn fixture(name: &str) -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-        .join("../../tests/fixtures/gr1-tiny")
-        .join(name)
-}
+use gr1_testkit::tiny as fixture;
 
 fn gr1(args: &[&str]) -> (bool, String) {
     let out = Command::new(env!("CARGO_BIN_EXE_gr1"))
@@ -145,8 +140,7 @@ fn gr1_env(args: &[&str], env: &[(&str, &std::path::Path)]) -> (bool, String) {
 }
 
 fn fixture_tensors() -> std::collections::BTreeMap<String, candle_core::Tensor> {
-    candle_core::safetensors::load(fixture("model.safetensors"), &candle_core::Device::Cpu)
-        .unwrap()
+    gr1_testkit::load_tensors(&fixture("model.safetensors"))
         .into_iter()
         .collect()
 }
@@ -336,7 +330,7 @@ fn export_and_import_round_trip_bit_for_bit() {
 
 #[test]
 fn data_inspect_prints_the_dataset_as_json() {
-    let calvin = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../tests/fixtures/calvin");
+    let calvin = gr1_testkit::fixture("calvin");
     let dir = tempfile::tempdir().unwrap();
     let sheet = dir.path().join("sheet.png");
     let (ok, text) = gr1(&[
@@ -376,9 +370,8 @@ fn data_inspect_prints_the_dataset_as_json() {
 #[test]
 fn cache_features_then_finetune_from_the_cache() {
     let dir = tempfile::tempdir().unwrap();
-    let data =
-        PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../tests/fixtures/calvin/training");
-    let tiny = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../models/gr1-tiny.json");
+    let data = gr1_testkit::fixture("calvin/training");
+    let tiny = gr1_testkit::repo_root().join("models/gr1-tiny.json");
     let cache = dir.path().join("cache");
     let (ok, text) = gr1(&[
         "cache-features",

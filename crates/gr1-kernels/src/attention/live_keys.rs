@@ -148,6 +148,8 @@ impl DeadColumns {
 type MaskIds = (Option<candle_core::TensorId>, candle_core::TensorId);
 
 thread_local! {
+    // A cache, not a switch: keyed by the masks' tensor ids, it saves the trunk's 12 layers from
+    // finding the same dead columns 12 times, and no result depends on it.
     /// The dead columns of the masks seen last (the layers of one forward pass share them).
     static LAST: std::cell::RefCell<Option<(MaskIds, std::sync::Arc<Option<DeadColumns>>)>> =
         const { std::cell::RefCell::new(None) };

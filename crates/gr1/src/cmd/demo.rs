@@ -139,7 +139,7 @@ pub fn run(args: Args) -> Result<ExitCode> {
         cfg.seed = v
     }
     if let Some(s) = &args.scenes {
-        cfg.train_scenes = Scene::parse_set(s).map_err(anyhow::Error::msg)?;
+        cfg.train_scenes = Scene::parse_set(s)?;
     }
     if let Some(c) = args.eval_scene {
         cfg.eval_scene = Scene::from_letter(c)

@@ -1,5 +1,4 @@
 //! The tiny fixture model and deterministic observations shared by the policy tests.
-#![allow(dead_code)]
 
 use std::sync::Arc;
 

@@ -1,13 +1,11 @@
 //! Parameter counts of the official configuration, gradient flow through every trainable
 //! tensor, and the errors bad files produce.
 
-mod common;
-
 use std::collections::HashMap;
 
+use crate::common::*;
 use candle_core::{DType, Device, Tensor};
 use candle_nn::VarMap;
-use common::*;
 use gr1_model::io::{inputs_from_tensors, read_inputs};
 use gr1_model::weights::is_trainable;
 use gr1_model::DropoutStream;
@@ -241,7 +239,7 @@ fn bad_inputs_name_the_tensor_and_what_was_expected() {
 
 #[test]
 fn model_configs_in_the_repository_match_the_presets() {
-    let dir = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../models");
+    let dir = gr1_testkit::repo_root().join("models");
     for (file, preset) in [
         ("gr1-calvin.json", Gr1Config::gr1_calvin()),
         ("gr1-tiny.json", Gr1Config::tiny()),

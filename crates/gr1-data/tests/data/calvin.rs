@@ -12,9 +12,7 @@ use gr1_data::window::{load_window, windows, WindowConfig, WindowRef, WindowSour
 use gr1_data::{Batch, DataError};
 
 fn fixture(split: &str) -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-        .join("../../tests/fixtures/calvin")
-        .join(split)
+    gr1_testkit::fixture("calvin").join(split)
 }
 
 fn small_cfg() -> WindowConfig {

@@ -1,5 +1,4 @@
 //! Shared helpers of the gr1-model integration tests: the tiny fixture and tensor comparisons.
-#![allow(dead_code)]
 
 use std::collections::HashMap;
 

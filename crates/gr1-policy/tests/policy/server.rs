@@ -1,13 +1,11 @@
 //! `gr1 serve` over loopback: two clients interleaved, robustness to bad requests, /healthz,
 //! the Python (openpi-style) client, and a bounded load test.
 
-mod common;
-
 use std::io::{Read as _, Write as _};
 use std::process::Command;
 use std::sync::Arc;
 
-use common::*;
+use crate::common::*;
 use gr1_policy::client::{actions, observation as obs_value};
 use gr1_policy::{InferenceMode, PolicyClient, PolicyServer, ServerConfig};
 use tungstenite::Message;
@@ -162,10 +160,10 @@ fn the_python_openpi_style_client_gets_the_library_actions() {
         return;
     }
     let (url, _server) = start(ServerConfig::default());
-    let script = concat!(env!("CARGO_MANIFEST_DIR"), "/../../scripts/gr1_client.py");
+    let script = gr1_testkit::repo_root().join("scripts/gr1_client.py");
     let out = Command::new(&python)
+        .arg(script)
         .args([
-            script,
             "--url",
             &url,
             "--check",

@@ -1,12 +1,10 @@
 //! Official weight files: the GR-1 `.pt` snapshot and its variants, MAE and CLIP from separate
 //! files and from a local Hugging Face cache, and the errors of bad files.
 
-mod common;
-
 use std::collections::BTreeMap;
 
+use crate::common::*;
 use candle_core::{DType, Device, Tensor};
-use common::*;
 use gr1_model::hub::{write_cache_entry, HubOptions};
 use gr1_model::sources::{
     assemble, load_snapshot, read_tensors, EncoderSource, CLIP_HUB_REPO, MAE_HUB_REPO,
@@ -234,7 +232,7 @@ fn encoders_from_a_local_hub_cache_equal_the_openai_and_timm_files() {
         b"{}",
     )
     .unwrap();
-    let tok = include_bytes!("../../gr1-encoders/assets/clip-tokenizer/tokenizer.json");
+    let tok = include_bytes!("../../../gr1-encoders/assets/clip-tokenizer/tokenizer.json");
     write_cache_entry(
         cache.path(),
         CLIP_HUB_REPO,

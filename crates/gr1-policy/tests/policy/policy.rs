@@ -1,8 +1,6 @@
 //! The policy's history rules and the equality of cached and uncached steps.
 
-mod common;
-
-use common::*;
+use crate::common::*;
 use gr1_policy::{InferenceMode, PolicyError};
 
 #[test]

@@ -1,10 +1,8 @@
 //! Properties of GR-1's token layout and attention mask (spec section 1.5), checked on the
 //! whole model with the tiny fixture weights.
 
-mod common;
-
+use crate::common::*;
 use candle_core::{IndexOp, Tensor};
-use common::*;
 use gr1_model::{Gr1Inputs, Gr1Outputs, RobotState, TrainingTargets};
 
 fn run(inputs: &Gr1Inputs, targets: TrainingTargets) -> Gr1Outputs {

@@ -1,19 +1,12 @@
 //! MCAP robot logs (written by the CALVIN converter, read back as a frame source) and
 //! Ego4D-style clip folders.
 
-use std::path::PathBuf;
-
 use gr1_data::calvin::CalvinSplit;
 use gr1_data::ego4d::{clips_from_narrations, find_ffmpeg, ClipDataset};
 use gr1_data::mcap_log::{convert_calvin, RobotLogs};
 use gr1_data::source::FrameSource;
 use gr1_data::window::{load_window, windows, WindowConfig};
-
-fn fixture(p: &str) -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-        .join("../../tests/fixtures")
-        .join(p)
-}
+use gr1_testkit::fixture;
 
 #[test]
 fn calvin_converted_to_mcap_reads_back_the_same_frames_and_annotations() {

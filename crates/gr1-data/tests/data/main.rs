@@ -1,0 +1,6 @@
+//! gr1-data's integration tests, one binary: the CALVIN reader on the committed fixture, the
+//! CALVIN writer, MCAP logs and Ego4D-style clips.
+
+mod calvin;
+mod calvin_writer;
+mod logs_and_clips;

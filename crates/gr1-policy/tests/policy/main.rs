@@ -1,0 +1,6 @@
+//! gr1-policy's integration tests, one binary: the policy's history rules and the openpi
+//! server.
+
+mod common;
+mod policy;
+mod server;
