@@ -44,13 +44,19 @@ pub struct CalvinSplit {
 }
 
 fn image(arr: &crate::npy::Array, path: &Path, field: &str, side: Option<usize>) -> Result<Image> {
-    if !arr.is_u8() || arr.shape.len() != 3 || arr.shape[2] != 3 {
+    if !arr.is_u8() || arr.shape.len() != 3 || arr.shape[2] != 3 || arr.shape[..2].contains(&0) {
         return Err(DataError::field(
             path,
             field,
             format!(
-                "expected a uint8 H x W x 3 image, found {} of shape {:?}",
-                arr.descr, arr.shape
+                "expected a uint8 H x W x 3 image, found {} of shape {:?}{}",
+                arr.descr,
+                arr.shape,
+                if arr.shape.len() == 3 && arr.shape[..2].contains(&0) {
+                    " (a side of 0)"
+                } else {
+                    ""
+                }
             ),
         ));
     }
@@ -119,13 +125,87 @@ impl CalvinSplit {
             }
             episodes.push((p[0] as u64, p[1] as u64));
         }
-        let ann_path = dir.join("lang_annotations").join("auto_lang_ann.npy");
-        let segments = read_lang_annotations(&ann_path)?;
-        Ok(Self {
+        let split = Self {
             dir: dir.to_path_buf(),
             episodes,
-            segments,
-        })
+            segments: Vec::new(),
+        };
+        split.check_episodes(&ids_path)?;
+        let ann_path = dir.join("lang_annotations").join("auto_lang_ann.npy");
+        let segments = read_lang_annotations(&ann_path)?;
+        for (i, s) in segments.iter().enumerate() {
+            let inside = split
+                .episode_of(s.start)
+                .is_some_and(|(_, end)| s.end <= end);
+            if !inside {
+                return Err(DataError::field(
+                    &ann_path,
+                    format!("info.indx[{i}]"),
+                    format!(
+                        "frames {}..={} do not lie within one episode of ep_start_end_ids.npy",
+                        s.start, s.end
+                    ),
+                ));
+            }
+        }
+        Ok(Self { segments, ..split })
+    }
+
+    /// The episode table against the files that back it: episodes in order without overlap,
+    /// each one's first and last frame file present, and no more frames in all than
+    /// `episode_*.npz` files in the folder (so that a table claiming 10^12 frames over a few
+    /// files is refused before anything is sized by it).
+    fn check_episodes(&self, ids_path: &Path) -> Result<()> {
+        let bad = |i: usize, m: String| DataError::field(ids_path, format!("[{i}]"), m);
+        for (i, w) in self.episodes.windows(2).enumerate() {
+            if w[1].0 <= w[0].1 {
+                return Err(bad(
+                    i + 1,
+                    format!(
+                        "episode ({}, {}) starts before the previous one ends at {}",
+                        w[1].0, w[1].1, w[0].1
+                    ),
+                ));
+            }
+        }
+        for (i, &(start, end)) in self.episodes.iter().enumerate() {
+            for f in [start, end] {
+                if !self.frame_path(f).is_file() {
+                    return Err(bad(
+                        i,
+                        format!(
+                            "episode ({start}, {end}) needs {}, which is not in the folder",
+                            self.frame_path(f).display()
+                        ),
+                    ));
+                }
+            }
+        }
+        let files = std::fs::read_dir(&self.dir)
+            .map_err(|e| DataError::io(&self.dir, e))?
+            .filter_map(|e| e.ok())
+            .filter(|e| {
+                let name = e.file_name();
+                let name = name.to_string_lossy();
+                name.starts_with("episode_") && name.ends_with(".npz")
+            })
+            .count() as u64;
+        let frames = self
+            .episodes
+            .iter()
+            .try_fold(0u64, |n, (s, e)| n.checked_add(e - s + 1))
+            .unwrap_or(u64::MAX);
+        if frames > files {
+            return Err(DataError::field(
+                ids_path,
+                "<file>",
+                format!(
+                    "the episodes hold {frames} frames, but the folder has only {files} \
+                     episode_*.npz files"
+                ),
+            ));
+        }
+        Ok(())
     }
 
     /// `episode_%07d.npz` of frame `index`.
@@ -135,10 +215,12 @@ impl CalvinSplit {
 
     /// The episode `(start, end)` holding frame `index`.
     pub fn episode_of(&self, index: u64) -> Option<(u64, u64)> {
+        // The episodes are in order without overlap (checked when the split was opened).
+        let i = self.episodes.partition_point(|&(_, e)| e < index);
         self.episodes
-            .iter()
+            .get(i)
             .copied()
-            .find(|&(s, e)| s <= index && index <= e)
+            .filter(|&(s, e)| s <= index && index <= e)
     }
 
     /// Frames in all episodes.

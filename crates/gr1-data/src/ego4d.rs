@@ -68,7 +68,18 @@ impl ClipDataset {
                     format!("not a clip record: {e}"),
                 )
             })?;
-            let dir = root.join(&clip.frames_dir);
+            let rel = gr1_io::relative_path(&clip.frames_dir).ok_or_else(|| {
+                DataError::field(
+                    &path,
+                    format!("line {}: frames_dir", i + 1),
+                    format!(
+                        "`{}` leaves the dataset folder: frames_dir must be a relative path \
+                         without `..`",
+                        clip.frames_dir
+                    ),
+                )
+            })?;
+            let dir = root.join(rel);
             let mut frames: Vec<PathBuf> = match std::fs::read_dir(&dir) {
                 Ok(rd) => rd
                     .filter_map(|e| e.ok().map(|e| e.path()))
@@ -161,16 +172,9 @@ impl ClipDataset {
     }
 }
 
-/// Decodes a JPEG or PNG frame.
+/// Decodes a JPEG or PNG frame (within [`crate::image_file`]'s limits).
 pub fn read_image(path: &Path) -> Result<Image> {
-    let img = image::open(path)
-        .map_err(|e| DataError::field(path, "<image>", format!("cannot decode: {e}")))?
-        .to_rgb8();
-    Ok(Image {
-        height: img.height() as usize,
-        width: img.width() as usize,
-        pixels: img.into_raw(),
-    })
+    crate::image_file::read(path)
 }
 
 /// Writes a manifest (one JSON line per clip), atomically.
@@ -204,6 +208,13 @@ pub fn clips_from_narrations(
         .ok_or_else(|| DataError::field(narrations, "<root>", "expected {video_uid: {...}}"))?;
     let mut clips = Vec::new();
     for (uid, passes) in videos {
+        if !gr1_io::plain_name(uid) {
+            return Err(DataError::field(
+                narrations,
+                format!("video uid `{uid}`"),
+                "is not a plain name (it would place clips outside --out)",
+            ));
+        }
         let pass = passes
             .get("narration_pass_1")
             .or_else(|| passes.get("narration_pass_2"));
@@ -264,7 +275,14 @@ pub fn extract_clip(
     root: &Path,
     short_side: u32,
 ) -> Result<()> {
-    let dir = root.join(&clip.frames_dir);
+    let rel = gr1_io::relative_path(&clip.frames_dir).ok_or_else(|| {
+        DataError::field(
+            root,
+            format!("clip {}: frames_dir", clip.clip_id),
+            format!("`{}` leaves the output folder", clip.frames_dir),
+        )
+    })?;
+    let dir = root.join(rel);
     std::fs::create_dir_all(&dir).map_err(|e| DataError::io(&dir, e))?;
     let out = Command::new(ffmpeg)
         .args(["-loglevel", "error", "-nostdin", "-y", "-ss"])

@@ -23,6 +23,16 @@ pub enum DataError {
         /// What was expected and found.
         message: String,
     },
+    /// The background loader failed (a panic while loading a batch) or stopped early.
+    #[error("the data loader failed at batch {batch} of epoch {epoch}: {message}")]
+    Loader {
+        /// The epoch.
+        epoch: u64,
+        /// The batch within the epoch.
+        batch: usize,
+        /// What happened.
+        message: String,
+    },
     /// A dataset-level problem (no annotated windows, a bad split...).
     #[error("{}: {message}", path.display())]
     Dataset {

@@ -5,7 +5,8 @@
 //! `{'info': {'episodes': [], 'indx': [(start, end), ...]}, 'language': {'ann': [str],
 //! 'task': [str], 'emb': ndarray (N, 1, 384)}}`, `start`/`end` inclusive global frame indices
 //! (numpy int64 scalars). It is read in Rust with serde-pickle (numpy's reconstruction calls
-//! are kept as raw tuples; an int64 scalar is a tuple ending in its 8 little-endian bytes).
+//! are kept as raw tuples; an int64 scalar is a tuple ending in its 8 little-endian bytes),
+//! after [`gr1_io::pickle::check`] has bounded its nesting and its memo reuse.
 
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -83,6 +84,9 @@ fn strings(v: Option<&Value>, path: &Path, field: &str) -> Result<Vec<String>> {
 /// Reads the annotated segments of `auto_lang_ann.npy`.
 pub fn read_lang_annotations(path: &Path) -> Result<Vec<Segment>> {
     let payload = object_payload(path)?;
+    // Nesting and memo reuse are bounded before serde-pickle builds (and recurses over) it.
+    gr1_io::pickle::check(&payload, &gr1_io::Limits::default())
+        .map_err(|e| DataError::field(path, "<pickle>", e.to_string()))?;
     let opts = serde_pickle::DeOptions::new()
         .replace_unresolved_globals()
         .keep_restore_state();

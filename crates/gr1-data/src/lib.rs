@@ -34,6 +34,7 @@ pub mod calvin;
 pub mod calvin_writer;
 pub mod ego4d;
 pub mod error;
+pub mod image_file;
 pub mod inspect;
 pub mod lang_ann;
 pub mod loader;

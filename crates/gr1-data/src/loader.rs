@@ -50,8 +50,23 @@ pub fn epoch_order(n: usize, cfg: &LoaderConfig, epoch: u64) -> Vec<usize> {
     order
 }
 
+/// The batches of an epoch of `items` items, `batch_size` at a time.
+pub fn batches_in_epoch(items: usize, batch_size: usize) -> usize {
+    items.div_ceil(batch_size.max(1))
+}
+
+/// The text of a panic's payload.
+fn panic_text(p: &(dyn std::any::Any + Send)) -> String {
+    p.downcast_ref::<&str>()
+        .map(|s| s.to_string())
+        .or_else(|| p.downcast_ref::<String>().cloned())
+        .unwrap_or_else(|| "a panic without a message".into())
+}
+
 /// Starts producing the batches of `epoch`, beginning at batch `first_batch` (to resume);
-/// each received item is `(samples, skipped_so_far)`.
+/// each received item is `(samples, skipped_so_far)`. A panic while loading a batch is sent as
+/// a [`DataError::Loader`], never taken for the end of the epoch; the receiver should also
+/// count the batches it gets against [`batches_in_epoch`].
 pub fn spawn_epoch(
     source: Arc<dyn SampleSource>,
     cfg: LoaderConfig,
@@ -67,10 +82,24 @@ pub fn spawn_epoch(
             .enumerate()
             .skip(first_batch)
         {
-            let results: Vec<Result<Sample>> = chunk
-                .par_iter()
-                .map(|&i| source.load(i, cfg.seed ^ (epoch << 32) ^ i as u64))
-                .collect();
+            let loaded = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+                chunk
+                    .par_iter()
+                    .map(|&i| source.load(i, cfg.seed ^ (epoch << 32) ^ i as u64))
+                    .collect::<Vec<Result<Sample>>>()
+            }));
+            let results = match loaded {
+                Ok(r) => r,
+                Err(p) => {
+                    let e = DataError::Loader {
+                        epoch,
+                        batch: b,
+                        message: format!("loading a sample panicked: {}", panic_text(p.as_ref())),
+                    };
+                    tx.send(Err(e)).ok();
+                    return;
+                }
+            };
             let mut samples = Vec::with_capacity(chunk.len());
             let mut failure = None;
             for r in results {

@@ -265,7 +265,29 @@ impl RobotLogs {
         Ok(out)
     }
 
+    /// [`Self::read_file_checked`], with any panic of the `mcap` crate on a damaged file
+    /// turned into an error naming the file (the offsets gr1 knows of are checked before).
     fn read_file(&mut self, path: &Path, tol: u64) -> Result<()> {
+        let before = (self.frames.len(), self.episodes.len(), self.segments.len());
+        let run = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+            self.read_file_checked(path, tol)
+        }));
+        match run {
+            Ok(r) => r,
+            Err(_) => {
+                self.frames.truncate(before.0);
+                self.episodes.truncate(before.1);
+                self.segments.truncate(before.2);
+                Err(DataError::field(
+                    path,
+                    "<mcap>",
+                    "damaged MCAP file: the MCAP reader gave up on its records",
+                ))
+            }
+        }
+    }
+
+    fn read_file_checked(&mut self, path: &Path, tol: u64) -> Result<()> {
         let bytes = std::fs::read(path).map_err(|e| DataError::io(path, e))?;
         let file = Arc::new(path.to_path_buf());
         let (mut stat, mut grip, mut state, mut action, mut ann) =
@@ -351,8 +373,29 @@ impl RobotLogs {
                 _ => {}
             }
         }
-        if let Some(summary) = mcap::Summary::read(&bytes).ok().flatten() {
+        let summary = match summary_offsets_fit(&bytes) {
+            Ok(()) => mcap::Summary::read(&bytes).ok().flatten(),
+            Err(m) => return Err(DataError::field(path, "<mcap summary>", m)),
+        };
+        if let Some(summary) = summary {
             for idx in &summary.metadata_indexes {
+                let fits = idx
+                    .offset
+                    .checked_add(idx.length)
+                    .is_some_and(|end| end <= bytes.len() as u64);
+                if !fits {
+                    return Err(DataError::field(
+                        path,
+                        "<mcap summary>",
+                        format!(
+                            "metadata index `{}` points at bytes {}..+{} of a {}-byte file",
+                            idx.name,
+                            idx.offset,
+                            idx.length,
+                            bytes.len()
+                        ),
+                    ));
+                }
                 if idx.name == "gr1.episode" {
                     if let Ok(meta) = mcap::read::metadata(&bytes, idx) {
                         if let Some(instruction) = meta.metadata.get("instruction") {
@@ -424,21 +467,30 @@ impl RobotLogs {
     }
 }
 
+/// The footer's summary offsets lie inside the file, before the footer (MCAP's footer: opcode
+/// 0x02, length, `summary_start`, `summary_offset_start`, `summary_crc`, then the 8-byte magic).
+fn summary_offsets_fit(bytes: &[u8]) -> std::result::Result<(), String> {
+    const FOOTER: usize = 1 + 8 + 8 + 8 + 4;
+    let Some(at) = bytes.len().checked_sub(8 + FOOTER) else {
+        return Err("too short for an MCAP footer".into());
+    };
+    let u64_at = |i: usize| u64::from_le_bytes(bytes[i..i + 8].try_into().expect("8 bytes"));
+    if bytes[at] != 0x02 {
+        return Err("no footer record before the closing magic".into());
+    }
+    let (start, offsets) = (u64_at(at + 9), u64_at(at + 17));
+    let footer = at as u64;
+    if start > footer || offsets > footer || (offsets != 0 && offsets < start) {
+        return Err(format!(
+            "the footer places the summary at {start} and its offsets at {offsets}, outside the \
+             {footer} bytes before it"
+        ));
+    }
+    Ok(())
+}
+
 fn decode(bytes: &[u8], path: &Path, topic: &str, t: u64) -> Result<Image> {
-    let img = image::load_from_memory(bytes)
-        .map_err(|e| {
-            DataError::field(
-                path,
-                topic,
-                format!("image at {t} ns cannot be decoded: {e}"),
-            )
-        })?
-        .to_rgb8();
-    Ok(Image {
-        height: img.height() as usize,
-        width: img.width() as usize,
-        pixels: img.into_raw(),
-    })
+    crate::image_file::decode(bytes, path, &format!("{topic} at {t} ns"))
 }
 
 impl FrameSource for RobotLogs {

@@ -1,11 +1,13 @@
 //! NumPy files: `.npy` arrays and `.npz` archives (plain `np.savez` and `np.savez_compressed`),
 //! and the pickle payload of a 0-d object array (`np.save` of a dict).
 //!
-//! Numeric arrays are read with their stored dtype and converted by the caller's request
-//! ([`Array::to_f32`], [`Array::to_i64`]); object arrays are refused except
-//! through [`object_payload`].
+//! Numeric arrays are read with their stored dtype (every little-endian integer, float and bool
+//! type) and converted by the caller's request ([`Array::to_f32`], [`Array::to_i64`]); object
+//! arrays are refused except through [`object_payload`]. A header's shape is checked for
+//! overflow and against the bytes that follow it, and an npz member's declared size against
+//! [`gr1_io::Limits::max_bytes`], before anything is allocated; an npz member's CRC-32 is
+//! verified.
 
-use std::io::Read as _;
 use std::path::Path;
 
 use crate::error::{DataError, Result};
@@ -108,9 +110,16 @@ pub fn parse_npy(bytes: &[u8], path: &Path, field: &str) -> Result<Array> {
             "Fortran-ordered arrays are not supported",
         ));
     }
-    let n: usize = shape.iter().product();
-    let data = bytes
-        .get(offset..offset + n * size)
+    let total = gr1_io::bytes_of(&shape, size).ok_or_else(|| {
+        DataError::field(
+            path,
+            field,
+            format!("shape {shape:?} of {descr} overflows the address space"),
+        )
+    })?;
+    let data = offset
+        .checked_add(total)
+        .and_then(|end| bytes.get(offset..end))
         .ok_or_else(|| {
             DataError::field(
                 path,
@@ -130,52 +139,59 @@ impl Array {
         self.descr.trim_start_matches(['<', '|', '='])
     }
 
-    /// The values as f32 (from any float or integer dtype).
-    pub fn to_f32(&self) -> Vec<f32> {
+    /// The values as f64, each read as its stored type.
+    fn to_f64(&self) -> Vec<f64> {
+        fn each<const N: usize>(d: &[u8], f: impl Fn([u8; N]) -> f64) -> Vec<f64> {
+            d.chunks_exact(N)
+                .map(|c| f(c.try_into().expect("chunks of N")))
+                .collect()
+        }
         let d = &self.data;
         match self.kind() {
-            "f4" => d
-                .chunks_exact(4)
-                .map(|c| f32::from_le_bytes(c.try_into().expect("4")))
-                .collect(),
-            "f8" => d
-                .chunks_exact(8)
-                .map(|c| f64::from_le_bytes(c.try_into().expect("8")) as f32)
-                .collect(),
-            "f2" => d
-                .chunks_exact(2)
-                .map(|c| half_to_f32(u16::from_le_bytes([c[0], c[1]])))
-                .collect(),
-            "i8" => d
-                .chunks_exact(8)
-                .map(|c| i64::from_le_bytes(c.try_into().expect("8")) as f32)
-                .collect(),
-            "i4" => d
-                .chunks_exact(4)
-                .map(|c| i32::from_le_bytes(c.try_into().expect("4")) as f32)
-                .collect(),
-            "u1" | "b1" => d.iter().map(|&v| v as f32).collect(),
-            _ => d.iter().map(|&v| v as f32).collect(),
+            "f8" => each(d, |b: [u8; 8]| f64::from_le_bytes(b)),
+            "f4" => each(d, |b: [u8; 4]| f32::from_le_bytes(b) as f64),
+            "f2" => each(d, |b: [u8; 2]| half_to_f32(u16::from_le_bytes(b)) as f64),
+            "i8" => each(d, |b: [u8; 8]| i64::from_le_bytes(b) as f64),
+            "u8" => each(d, |b: [u8; 8]| u64::from_le_bytes(b) as f64),
+            "i4" => each(d, |b: [u8; 4]| i32::from_le_bytes(b) as f64),
+            "u4" => each(d, |b: [u8; 4]| u32::from_le_bytes(b) as f64),
+            "i2" => each(d, |b: [u8; 2]| i16::from_le_bytes(b) as f64),
+            "u2" => each(d, |b: [u8; 2]| u16::from_le_bytes(b) as f64),
+            "i1" => d.iter().map(|&v| v as i8 as f64).collect(),
+            // u1 and b1 (numpy stores a bool as one byte, 0 or 1).
+            _ => d.iter().map(|&v| v as f64).collect(),
         }
     }
 
-    /// The values as i64 (integer dtypes; floats are truncated).
+    /// The values as f32 (from any float, integer or bool dtype, each read as its type).
+    pub fn to_f32(&self) -> Vec<f32> {
+        match self.kind() {
+            "f4" => self
+                .data
+                .chunks_exact(4)
+                .map(|c| f32::from_le_bytes(c.try_into().expect("4")))
+                .collect(),
+            _ => self.to_f64().into_iter().map(|v| v as f32).collect(),
+        }
+    }
+
+    /// The values as i64: integer dtypes exactly (uint64 values above `i64::MAX` saturate),
+    /// floats truncated.
     pub fn to_i64(&self) -> Vec<i64> {
         let d = &self.data;
         match self.kind() {
-            "i8" | "u8" => d
+            "i8" => d
                 .chunks_exact(8)
                 .map(|c| i64::from_le_bytes(c.try_into().expect("8")))
                 .collect(),
-            "i4" => d
-                .chunks_exact(4)
-                .map(|c| i32::from_le_bytes(c.try_into().expect("4")) as i64)
+            "u8" => d
+                .chunks_exact(8)
+                .map(|c| {
+                    let v = u64::from_le_bytes(c.try_into().expect("8"));
+                    i64::try_from(v).unwrap_or(i64::MAX)
+                })
                 .collect(),
-            "u4" => d
-                .chunks_exact(4)
-                .map(|c| u32::from_le_bytes(c.try_into().expect("4")) as i64)
-                .collect(),
-            _ => self.to_f32().iter().map(|&v| v as i64).collect(),
+            _ => self.to_f64().into_iter().map(|v| v as i64).collect(),
         }
     }
 
@@ -217,16 +233,12 @@ pub fn read_npz(path: &Path, names: &[&str]) -> Result<Vec<Array>> {
             format!("not a readable .npz (zip) archive: {e}"),
         )
     })?;
+    let limit = gr1_io::Limits::default().max_bytes;
     names
         .iter()
         .map(|name| {
-            let mut entry = zip
-                .by_name(&format!("{name}.npy"))
-                .map_err(|_| DataError::field(path, *name, "missing from the archive"))?;
-            let mut bytes = Vec::with_capacity(entry.size() as usize);
-            entry
-                .read_to_end(&mut bytes)
-                .map_err(|e| DataError::field(path, *name, format!("cannot decompress: {e}")))?;
+            let bytes = gr1_io::read_member(&mut zip, &format!("{name}.npy"), limit)
+                .map_err(|e| DataError::field(path, *name, e.to_string()))?;
             parse_npy(&bytes, path, name)
         })
         .collect()

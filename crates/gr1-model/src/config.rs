@@ -170,6 +170,80 @@ impl Gr1Config {
             field: field.to_string(),
             message,
         };
+        // Sizes read from a file: none may be 0 (a division by zero later) or absurd (an
+        // allocation without bound); the official configuration is far inside these limits.
+        let sizes = [
+            ("hidden_size", self.hidden_size, 1, 1 << 14),
+            ("seq_len", self.seq_len, 1, 1 << 10),
+            ("mae.img_size", self.mae.img_size, 1, 4096),
+            ("mae.patch_size", self.mae.patch_size, 1, 4096),
+            ("mae.in_chans", self.mae.in_chans, 1, 16),
+            ("mae.embed_dim", self.mae.embed_dim, 1, 1 << 14),
+            ("mae.depth", self.mae.depth, 0, 256),
+            ("clip.embed_dim", self.clip.embed_dim, 1, 1 << 14),
+            ("clip.context_length", self.clip.context_length, 1, 1 << 12),
+            ("clip.vocab_size", self.clip.vocab_size, 1, 1 << 20),
+            (
+                "clip.transformer_width",
+                self.clip.transformer_width,
+                1,
+                1 << 14,
+            ),
+            (
+                "clip.transformer_layers",
+                self.clip.transformer_layers,
+                0,
+                256,
+            ),
+            ("resampler.depth", self.resampler.depth, 0, 256),
+            ("resampler.dim_head", self.resampler.dim_head, 1, 1 << 12),
+            ("resampler.heads", self.resampler.heads, 1, 256),
+            ("resampler.num_latents", self.resampler.num_latents, 1, 1024),
+            (
+                "resampler.num_media_embeds",
+                self.resampler.num_media_embeds,
+                1,
+                1024,
+            ),
+            ("resampler.ff_mult", self.resampler.ff_mult, 1, 64),
+            ("transformer.n_layer", self.transformer.n_layer, 0, 256),
+            ("transformer.n_inner", self.transformer.n_inner, 1, 1 << 16),
+            ("transformer.n_ctx", self.transformer.n_ctx, 1, 1 << 16),
+            (
+                "transformer.vocab_size",
+                self.transformer.vocab_size,
+                1,
+                1 << 20,
+            ),
+            ("state.arm_dim", self.state.arm_dim, 1, 1024),
+            ("state.gripper_dim", self.state.gripper_dim, 1, 1024),
+            ("action_head.arm_dim", self.action_head.arm_dim, 1, 1024),
+            (
+                "action_head.mlp_hidden",
+                self.action_head.mlp_hidden,
+                1,
+                1 << 14,
+            ),
+            ("decoder.depth", self.decoder.depth, 0, 256),
+            ("decoder.patch_size", self.decoder.patch_size, 1, 4096),
+            ("decoder.image_size", self.decoder.image_size, 1, 4096),
+            ("decoder.channels", self.decoder.channels, 1, 16),
+        ];
+        for (field, v, lo, hi) in sizes {
+            if v < lo || v > hi {
+                return Err(err(field, format!("{v}, expected {lo} to {hi}")));
+            }
+        }
+        if !self
+            .decoder
+            .image_size
+            .is_multiple_of(self.decoder.patch_size)
+        {
+            return Err(err(
+                "decoder.patch_size",
+                "does not divide decoder.image_size".into(),
+            ));
+        }
         let h = self.hidden_size;
         let same = [
             ("transformer.n_embd", self.transformer.n_embd),

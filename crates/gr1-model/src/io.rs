@@ -123,6 +123,16 @@ pub fn read_input_tensors(path: &Path, dev: &Device) -> Result<BTreeMap<String, 
     Ok(tensors.into_iter().collect())
 }
 
+/// How many values of `t` are NaN or infinite, and the first of them (by flat index).
+pub fn non_finite(t: &Tensor) -> Result<Option<(usize, usize, f32)>> {
+    if !t.dtype().is_float() {
+        return Ok(None);
+    }
+    let v = t.flatten_all()?.to_dtype(DType::F32)?.to_vec1::<f32>()?;
+    let mut bad = v.iter().enumerate().filter(|(_, x)| !x.is_finite());
+    Ok(bad.next().map(|(i, &x)| (1 + bad.count(), i, x)))
+}
+
 /// Checks named input tensors against `cfg` (see [`read_inputs`]); `file` names them in errors.
 pub fn inputs_from_tensors(
     file: &str,
@@ -152,6 +162,9 @@ pub fn inputs_from_tensors(
         ));
     }
     let (b, l) = (dims[0], dims[1]);
+    if b == 0 {
+        return Err(bad("rgb", "an empty batch (b = 0)".into()));
+    }
     let image = |name: &str, t: Tensor| -> Result<Tensor> {
         if t.dims() != dims.as_slice() {
             return Err(bad(

@@ -122,11 +122,14 @@ pub fn read_torch(path: &Path, entries: &[&str]) -> Result<TorchEntry> {
         })?
         .clone();
     let dir = Path::new(pkl.strip_suffix(".pkl").expect("ends with .pkl")).to_path_buf();
+    let limits = gr1_io::Limits::default();
     let object = {
-        let reader = zip
-            .by_name(&pkl)
-            .map_err(|e| format_err(path, format!("cannot read {pkl}: {e}")))?;
-        let mut reader = std::io::BufReader::new(reader);
+        let bytes = gr1_io::read_member(&mut zip, &pkl, limits.max_bytes)
+            .map_err(|e| format_err(path, format!("{pkl}: {e}")))?;
+        // candle's pickle VM recurses over nesting and copies memo references: bound both first.
+        gr1_io::pickle::check(&bytes, &limits)
+            .map_err(|e| format_err(path, format!("{pkl}: {e}")))?;
+        let mut reader = std::io::Cursor::new(bytes);
         let mut stack = Stack::empty();
         stack
             .read_loop(&mut reader)
@@ -214,24 +217,29 @@ fn read_storage<R: std::io::Read + std::io::Seek>(
             layout.stride()
         ));
     }
-    let mut reader = zip
-        .by_name(&info.path)
-        .map_err(|e| format!("storage {} missing: {e}", info.path))?;
+    // The tensor's bytes, checked against the storage before anything is allocated for them.
+    let need = gr1_io::bytes_of(&dims, info.dtype.size_in_bytes())
+        .ok_or_else(|| format!("shape {dims:?} overflows the address space"))?;
+    let storage = gr1_io::read_member(zip, &info.path, gr1_io::Limits::default().max_bytes)
+        .map_err(|e| format!("storage {}: {e}", info.path))?;
     // candle's pickle reader stores the storage offset already scaled to bytes.
-    let skip = layout.start_offset() as u64;
-    std::io::copy(&mut reader.by_ref().take(skip), &mut std::io::sink())
-        .map_err(|e| e.to_string())?;
-    let count: usize = dims.iter().product();
-    let mut bytes = vec![0u8; count * info.dtype.size_in_bytes()];
-    reader
-        .read_exact(&mut bytes)
-        .map_err(|e| format!("storage {} is shorter than the tensor ({e})", info.path))?;
+    let skip = layout.start_offset();
+    let bytes = skip
+        .checked_add(need)
+        .and_then(|end| storage.get(skip..end))
+        .ok_or_else(|| {
+            format!(
+                "storage {} holds {} bytes, the tensor needs {need} from byte {skip}",
+                info.path,
+                storage.len()
+            )
+        })?;
     let stored: Vec<usize> = if fortran {
         dims.iter().rev().copied().collect()
     } else {
         dims.clone()
     };
-    let t = Tensor::from_raw_buffer(&bytes, info.dtype, &stored, &Device::Cpu)
+    let t = Tensor::from_raw_buffer(bytes, info.dtype, &stored, &Device::Cpu)
         .map_err(|e| e.to_string())?;
     if fortran {
         let perm: Vec<usize> = (0..dims.len()).rev().collect();

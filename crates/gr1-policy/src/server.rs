@@ -26,7 +26,7 @@ use std::io::{Read as _, Write as _};
 use std::net::{TcpListener, TcpStream};
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Arc;
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use gr1_encoders::ClipTokenizer;
 use gr1_model::Gr1;
@@ -35,7 +35,7 @@ use tungstenite::protocol::WebSocketConfig;
 use tungstenite::Message;
 
 use crate::policy::{Gr1Policy, Image, InferenceMode, Observation};
-use crate::wire::{self, get, ndarray, WireError};
+use crate::wire::{self, get, ndarray, WireError, WireLimits};
 
 /// Server settings.
 #[derive(Debug, Clone)]
@@ -46,6 +46,15 @@ pub struct ServerConfig {
     pub max_message_bytes: usize,
     /// Sessions served at once; further connections get an error frame and are closed.
     pub max_sessions: usize,
+    /// Connections handled at once (sessions, handshakes in progress, health checks), each on
+    /// its own thread; beyond it a connection is answered `503` at once, with no thread.
+    pub max_connections: usize,
+    /// How long a client may take to send its HTTP request head (the handshake).
+    pub handshake_timeout: Duration,
+    /// How long a session may stay silent before the server closes it.
+    pub idle_timeout: Duration,
+    /// What one message may hold, checked before it is decoded.
+    pub limits: WireLimits,
 }
 
 impl Default for ServerConfig {
@@ -54,6 +63,10 @@ impl Default for ServerConfig {
             mode: InferenceMode::Cached,
             max_message_bytes: 16 << 20,
             max_sessions: 64,
+            max_connections: 96,
+            handshake_timeout: Duration::from_secs(10),
+            idle_timeout: Duration::from_secs(60),
+            limits: WireLimits::default(),
         }
     }
 }
@@ -64,6 +77,7 @@ pub struct PolicyServer {
     tokenizer: Arc<ClipTokenizer>,
     config: ServerConfig,
     sessions: AtomicUsize,
+    connections: AtomicUsize,
 }
 
 /// One parsed request.
@@ -154,6 +168,7 @@ impl PolicyServer {
             tokenizer,
             config,
             sessions: AtomicUsize::new(0),
+            connections: AtomicUsize::new(0),
         })
     }
 
@@ -198,15 +213,33 @@ impl PolicyServer {
         self.sessions.load(Ordering::SeqCst)
     }
 
-    /// Accepts connections forever, one thread per connection.
+    /// Connections handled now (sessions, handshakes, health checks).
+    pub fn open_connections(&self) -> usize {
+        self.connections.load(Ordering::SeqCst)
+    }
+
+    /// Accepts connections forever, one thread per connection up to `max_connections`; a
+    /// connection beyond that is answered `503 Service Unavailable` on the accepting thread.
     pub fn serve(self: &Arc<Self>, listener: TcpListener) -> std::io::Result<()> {
         for stream in listener.incoming() {
-            let stream = match stream {
+            let mut stream = match stream {
                 Ok(s) => s,
                 Err(_) => continue,
             };
-            let server = Arc::clone(self);
-            std::thread::spawn(move || server.connection(stream));
+            let open = self.connections.fetch_add(1, Ordering::SeqCst) + 1;
+            let guard = CountGuard(Arc::clone(self), Counter::Connections);
+            if open > self.config.max_connections {
+                stream.set_write_timeout(Some(Duration::from_secs(1))).ok();
+                stream
+                    .write_all(&http_response("503 Service Unavailable", "server busy\n"))
+                    .ok();
+                drop(guard);
+                continue;
+            }
+            std::thread::spawn(move || {
+                guard.0.connection(stream);
+                drop(guard);
+            });
         }
         Ok(())
     }
@@ -222,21 +255,46 @@ impl PolicyServer {
 
     fn connection(&self, mut stream: TcpStream) {
         stream.set_nodelay(true).ok();
-        if is_health_check(&stream) {
-            // Consume the request head before answering, so the client sees a clean reply.
-            let mut head = Vec::new();
-            let mut byte = [0u8; 1];
-            while head.len() < 8192 && !head.ends_with(b"\r\n\r\n") {
-                match stream.read(&mut byte) {
-                    Ok(1) => head.push(byte[0]),
-                    _ => break,
-                }
+        let deadline = Instant::now() + self.config.handshake_timeout;
+        stream
+            .set_write_timeout(Some(self.config.handshake_timeout))
+            .ok();
+        let head = match request_head(&stream, deadline) {
+            Some(h) => h,
+            None => {
+                stream
+                    .write_all(&http_response(
+                        "408 Request Timeout",
+                        "no request head in time\n",
+                    ))
+                    .ok();
+                return;
             }
+        };
+        let lower = head.to_ascii_lowercase();
+        let upgrade = lower.contains("upgrade: websocket");
+        if lower.starts_with("get /healthz") && !upgrade {
+            // The request head has been peeked, not read: consume it before answering.
+            let mut sink = vec![0u8; head.len()];
+            stream.read_exact(&mut sink).ok();
+            stream.write_all(&http_response("200 OK", "OK")).ok();
+            return;
+        }
+        if !upgrade {
+            let mut sink = vec![0u8; head.len()];
+            stream.read_exact(&mut sink).ok();
+            let body = "gr1 serve speaks openpi's WebSocket protocol: connect with a WebSocket \
+                        client (GET /healthz answers 200)\n";
             stream
-                .write_all(b"HTTP/1.1 200 OK\r\nContent-Type: text/plain\r\nContent-Length: 2\r\nConnection: close\r\n\r\nOK")
+                .write_all(&http_response("426 Upgrade Required", body))
                 .ok();
             return;
         }
+        // The handshake itself within what is left of the deadline.
+        let left = deadline.saturating_duration_since(Instant::now());
+        stream
+            .set_read_timeout(Some(left.max(Duration::from_millis(1))))
+            .ok();
         let ws_config = WebSocketConfig::default()
             .max_message_size(Some(self.config.max_message_bytes))
             .max_frame_size(Some(self.config.max_message_bytes));
@@ -244,6 +302,9 @@ impl PolicyServer {
             Ok(ws) => ws,
             Err(_) => return,
         };
+        let idle = self.config.idle_timeout;
+        ws.get_ref().set_read_timeout(Some(idle)).ok();
+        ws.get_ref().set_write_timeout(Some(idle)).ok();
         let open = self.sessions.fetch_add(1, Ordering::SeqCst) + 1;
         let _guard = SessionGuard(&self.sessions);
         if open > self.config.max_sessions {
@@ -281,6 +342,20 @@ impl PolicyServer {
                     ws.flush().ok();
                     return;
                 }
+                Err(tungstenite::Error::Io(e))
+                    if matches!(
+                        e.kind(),
+                        std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
+                    ) =>
+                {
+                    let frame = tungstenite::protocol::CloseFrame {
+                        code: tungstenite::protocol::frame::coding::CloseCode::Away,
+                        reason: format!("idle for {} s", idle.as_secs()).into(),
+                    };
+                    ws.close(Some(frame)).ok();
+                    ws.flush().ok();
+                    return;
+                }
                 Err(_) => return, // closed or broken: the session ends here
             };
             let start = Instant::now();
@@ -308,7 +383,8 @@ impl PolicyServer {
         prev_total_ms: f64,
     ) -> Result<Value, String> {
         let start = Instant::now();
-        let value = wire::from_bytes(bytes).map_err(|e| e.to_string())?;
+        let value =
+            wire::from_bytes_within(bytes, &self.config.limits).map_err(|e| e.to_string())?;
         let req = parse_request(&value).map_err(|e| e.to_string())?;
         if req.reset || policy.instruction() != Some(req.prompt.as_str()) {
             policy.reset(&req.prompt).map_err(|e| e.to_string())?;
@@ -348,25 +424,52 @@ impl Drop for SessionGuard<'_> {
     }
 }
 
-/// Whether the request waiting on `stream` is a plain `GET /healthz` (not a WebSocket upgrade).
-fn is_health_check(stream: &TcpStream) -> bool {
-    let mut buf = [0u8; 1024];
-    stream
-        .set_read_timeout(Some(std::time::Duration::from_secs(5)))
-        .ok();
-    let mut seen = 0;
-    // Wait until the request line is in.
-    for _ in 0..50 {
-        match stream.peek(&mut buf) {
-            Ok(n) if n > seen => seen = n,
-            Ok(_) | Err(_) => {}
-        }
-        if buf[..seen].windows(2).any(|w| w == b"\r\n") || seen == buf.len() {
-            break;
-        }
-        std::thread::sleep(std::time::Duration::from_millis(2));
+enum Counter {
+    Connections,
+}
+
+/// Decrements a server counter when the connection it counts ends.
+struct CountGuard(Arc<PolicyServer>, Counter);
+
+impl Drop for CountGuard {
+    fn drop(&mut self) {
+        match self.1 {
+            Counter::Connections => self.0.connections.fetch_sub(1, Ordering::SeqCst),
+        };
     }
-    stream.set_read_timeout(None).ok();
-    let head = String::from_utf8_lossy(&buf[..seen]).to_ascii_lowercase();
-    head.starts_with("get /healthz") && !head.contains("upgrade: websocket")
+}
+
+/// A complete HTTP/1.1 response that closes the connection.
+fn http_response(status: &str, body: &str) -> Vec<u8> {
+    format!(
+        "HTTP/1.1 {status}\r\nContent-Type: text/plain\r\nContent-Length: {}\r\nConnection: close\r\n\r\n{body}",
+        body.len()
+    )
+    .into_bytes()
+}
+
+/// The HTTP request head waiting on `stream` (peeked, not consumed), once its blank line is in,
+/// or None when it is not complete by `deadline` or exceeds 8 KiB.
+fn request_head(stream: &TcpStream, deadline: Instant) -> Option<String> {
+    let mut buf = vec![0u8; 8192];
+    loop {
+        let left = deadline.saturating_duration_since(Instant::now());
+        if left.is_zero() {
+            return None;
+        }
+        stream.set_read_timeout(Some(left)).ok();
+        let n = match stream.peek(&mut buf) {
+            Ok(0) => return None,
+            Ok(n) => n,
+            Err(_) => return None,
+        };
+        if let Some(end) = buf[..n].windows(4).position(|w| w == b"\r\n\r\n") {
+            return Some(String::from_utf8_lossy(&buf[..end + 4]).into_owned());
+        }
+        if n == buf.len() {
+            return None;
+        }
+        // Part of the head is in: wait a little for the rest (peek returns at once now).
+        std::thread::sleep(Duration::from_millis(2));
+    }
 }

@@ -111,8 +111,11 @@ pub fn ndarray(v: &Value, field: &str) -> Result<NdArray, WireError> {
             ))
         }
     };
-    let count: usize = shape.iter().product();
-    if count * itemsize != data.len() {
+    let count = shape
+        .iter()
+        .try_fold(1usize, |n, &d| n.checked_mul(d))
+        .and_then(|n| n.checked_mul(itemsize));
+    if count != Some(data.len()) {
         return Err(wire_err(
             field,
             format!("{} data bytes for shape {shape:?} of {dtype}", data.len()),
@@ -160,8 +163,143 @@ pub fn to_bytes(v: &Value) -> Vec<u8> {
     out
 }
 
-/// Parses msgpack bytes; trailing bytes are an error.
+/// What one message may hold, checked before it is decoded ([`check_limits`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct WireLimits {
+    /// Values in all (a map entry counts its key and its value).
+    pub max_values: usize,
+    /// Nesting of maps and arrays.
+    pub max_depth: usize,
+    /// Bytes of one string.
+    pub max_string: usize,
+    /// Bytes of one binary blob (an array's data).
+    pub max_binary: usize,
+}
+
+impl Default for WireLimits {
+    fn default() -> Self {
+        Self {
+            max_values: 4096,
+            max_depth: 16,
+            max_string: 64 << 10,
+            max_binary: 64 << 20,
+        }
+    }
+}
+
+/// Walks the msgpack `bytes` without building anything and refuses more values, deeper
+/// nesting, or longer strings and blobs than `limits` allow, declared lengths past the end,
+/// a reserved marker, and bytes after the one top-level value. A message that passes decodes
+/// into about as many bytes as it has.
+pub fn check_limits(bytes: &[u8], limits: &WireLimits) -> Result<(), WireError> {
+    let bad = |m: String| wire_err("<message>", format!("not msgpack: {m}"));
+    let over = |m: String| wire_err("<message>", format!("over the message limits: {m}"));
+    let mut at = 0usize;
+    // Values still to read in each open container, outermost first.
+    let mut open: Vec<u64> = vec![1];
+    let mut values = 0usize;
+    let len = |at: &mut usize, n: usize| -> Result<u64, WireError> {
+        let b = bytes
+            .get(*at..*at + n)
+            .ok_or_else(|| bad("a truncated length".into()))?;
+        *at += n;
+        Ok(b.iter().fold(0u64, |v, &x| (v << 8) | x as u64))
+    };
+    while let Some(top) = open.last_mut() {
+        if *top == 0 {
+            open.pop();
+            continue;
+        }
+        *top -= 1;
+        let marker = *bytes
+            .get(at)
+            .ok_or_else(|| bad("the message ends inside a value".into()))?;
+        at += 1;
+        values += 1;
+        if values > limits.max_values {
+            return Err(over(format!("more than {} values", limits.max_values)));
+        }
+        let (skip, children, kind): (u64, u64, &str) = match marker {
+            0x00..=0x7f | 0xe0..=0xff | 0xc0 | 0xc2 | 0xc3 => (0, 0, ""),
+            0x80..=0x8f => (0, 2 * (marker & 0x0f) as u64, "map"),
+            0x90..=0x9f => (0, (marker & 0x0f) as u64, "array"),
+            0xa0..=0xbf => ((marker & 0x1f) as u64, 0, "string"),
+            0xc4 => (len(&mut at, 1)?, 0, "binary"),
+            0xc5 => (len(&mut at, 2)?, 0, "binary"),
+            0xc6 => (len(&mut at, 4)?, 0, "binary"),
+            0xc7 => (len(&mut at, 1)? + 1, 0, "ext"),
+            0xc8 => (len(&mut at, 2)? + 1, 0, "ext"),
+            0xc9 => (len(&mut at, 4)? + 1, 0, "ext"),
+            0xca => (4, 0, ""),
+            0xcb => (8, 0, ""),
+            0xcc | 0xd0 => (1, 0, ""),
+            0xcd | 0xd1 => (2, 0, ""),
+            0xce | 0xd2 => (4, 0, ""),
+            0xcf | 0xd3 => (8, 0, ""),
+            0xd4 => (2, 0, "ext"),
+            0xd5 => (3, 0, "ext"),
+            0xd6 => (5, 0, "ext"),
+            0xd7 => (9, 0, "ext"),
+            0xd8 => (17, 0, "ext"),
+            0xd9 => (len(&mut at, 1)?, 0, "string"),
+            0xda => (len(&mut at, 2)?, 0, "string"),
+            0xdb => (len(&mut at, 4)?, 0, "string"),
+            0xdc => (0, len(&mut at, 2)?, "array"),
+            0xdd => (0, len(&mut at, 4)?, "array"),
+            0xde => (0, 2 * len(&mut at, 2)?, "map"),
+            0xdf => (0, 2 * len(&mut at, 4)?, "map"),
+            0xc1 => return Err(bad(format!("the reserved marker 0xc1 at byte {}", at - 1))),
+        };
+        let remaining = (bytes.len() - at) as u64;
+        if skip > remaining {
+            return Err(bad(format!(
+                "a {kind} of {skip} bytes where {remaining} remain"
+            )));
+        }
+        let cap = match kind {
+            "string" => limits.max_string,
+            "binary" | "ext" => limits.max_binary,
+            _ => usize::MAX,
+        };
+        if skip > cap as u64 {
+            return Err(over(format!("a {kind} of {skip} bytes, more than {cap}")));
+        }
+        at += skip as usize;
+        if children > 0 {
+            // Every value takes at least one byte: a count the bytes cannot hold is a lie.
+            if children > (bytes.len() - at) as u64 {
+                return Err(bad(format!(
+                    "a {kind} of {children} values where {} bytes remain",
+                    bytes.len() - at
+                )));
+            }
+            if open.len() > limits.max_depth {
+                return Err(over(format!(
+                    "maps and arrays nested deeper than {}",
+                    limits.max_depth
+                )));
+            }
+            open.push(children);
+        }
+    }
+    if at != bytes.len() {
+        return Err(wire_err(
+            "<message>",
+            format!("{} bytes after the msgpack value", bytes.len() - at),
+        ));
+    }
+    Ok(())
+}
+
+/// Parses msgpack bytes within `WireLimits::default()` ([`check_limits`] first, so that a
+/// hostile message allocates nothing); trailing bytes are an error.
 pub fn from_bytes(bytes: &[u8]) -> Result<Value, WireError> {
+    from_bytes_within(bytes, &WireLimits::default())
+}
+
+/// [`from_bytes`] within `limits`.
+pub fn from_bytes_within(bytes: &[u8], limits: &WireLimits) -> Result<Value, WireError> {
+    check_limits(bytes, limits)?;
     let mut cursor = bytes;
     let v = rmpv::decode::read_value(&mut cursor)
         .map_err(|e| wire_err("<message>", format!("not msgpack: {e}")))?;

@@ -109,6 +109,8 @@ fn cache_batch(trainer: &mut Trainer, batch: &mut Batch, dir: &std::path::Path) 
         image_size: s,
         hand: hand.is_some(),
         encoders: encoder_fingerprint(&trainer.frozen_tensors())?,
+        shard_crc32: vec![crate::feature_cache::file_crc(&dir.join(&shard))?],
+        extra_crc32: crate::feature_cache::file_crc(&dir.join("extra.safetensors"))?,
         shards: vec![shard],
         instructions: batch.instructions[..1].to_vec(),
     };

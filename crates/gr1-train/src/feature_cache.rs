@@ -33,8 +33,8 @@ use sha2::{Digest, Sha256};
 use crate::config::TrainConfig;
 use crate::error::{Result, TrainError};
 
-/// The manifest's format tag.
-pub const FORMAT: &str = "gr1-feature-cache/1";
+/// The manifest's format tag (`/2`: shards carry their CRC-32).
+pub const FORMAT: &str = "gr1-feature-cache/2";
 /// Frames per shard.
 pub const SHARD_FRAMES: usize = 256;
 
@@ -59,8 +59,17 @@ pub struct CacheManifest {
     pub encoders: String,
     /// The shard files, in frame order.
     pub shards: Vec<String>,
+    /// The CRC-32 of each shard file, checked when the cache is opened.
+    pub shard_crc32: Vec<u32>,
+    /// The CRC-32 of `extra.safetensors`.
+    pub extra_crc32: u32,
     /// The instructions whose features `extra.safetensors` holds, in row order.
     pub instructions: Vec<String>,
+}
+
+/// The CRC-32 of a file of the cache being written.
+pub(crate) fn file_crc(path: &Path) -> Result<u32> {
+    gr1_io::crc32_file(path).map_err(|e| err(path, e))
 }
 
 impl CacheManifest {
@@ -124,7 +133,7 @@ pub fn build(
     let s = wc.image_size;
     let frames: Vec<u64> = source.episodes().iter().flat_map(|&(a, b)| a..=b).collect();
     let total = frames.len() as u64;
-    let mut shards = Vec::new();
+    let (mut shards, mut shard_crc32) = (Vec::new(), Vec::new());
     for (k, chunk) in frames.chunks(SHARD_FRAMES).enumerate() {
         let (mut st, mut gr) = (Vec::new(), Vec::new());
         for &f in chunk {
@@ -143,6 +152,7 @@ pub fn build(
             model,
             s,
         )?;
+        shard_crc32.push(file_crc(&tmp.join(&name))?);
         shards.push(name);
         progress(((k + 1) * SHARD_FRAMES).min(frames.len()) as u64, total);
     }
@@ -162,6 +172,8 @@ pub fn build(
         hand: wc.use_gripper,
         encoders: fingerprint.into(),
         shards,
+        shard_crc32,
+        extra_crc32: file_crc(&tmp.join("extra.safetensors"))?,
         instructions,
     };
     manifest.write(&tmp)?;
@@ -265,13 +277,45 @@ impl FeatureCache {
         if manifest.format != FORMAT {
             return Err(err(
                 &mpath,
-                format!("format `{}`, expected `{FORMAT}`", manifest.format),
+                format!(
+                    "format `{}`, expected `{FORMAT}`; rebuild the cache with `gr1 cache-features`",
+                    manifest.format
+                ),
             ));
         }
+        if manifest.shard_crc32.len() != manifest.shards.len() {
+            return Err(err(
+                &mpath,
+                format!(
+                    "{} shards and {} shard checksums",
+                    manifest.shards.len(),
+                    manifest.shard_crc32.len()
+                ),
+            ));
+        }
+        let check = |p: &Path, expected: u32| -> Result<()> {
+            let found = gr1_io::crc32_file(p).map_err(|e| err(p, e))?;
+            if found != expected {
+                return Err(err(
+                    p,
+                    format!(
+                        "fails its CRC-32 check (cache.json records {expected:08x}, the file \
+                         has {found:08x}): the cache is damaged; rebuild it"
+                    ),
+                ));
+            }
+            Ok(())
+        };
         let mut shards = Vec::new();
         let mut rows = HashMap::new();
         for (k, name) in manifest.shards.iter().enumerate() {
-            let p = dir.join(name);
+            let p = dir.join(gr1_io::relative_path(name).ok_or_else(|| {
+                err(
+                    &mpath,
+                    format!("shard `{name}` lies outside the cache folder"),
+                )
+            })?);
+            check(&p, manifest.shard_crc32[k])?;
             let m = gr1_kernels::mmap::safetensors(&p).map_err(|e| err(&p, e))?;
             let idx = m
                 .load("frame_index", &Device::Cpu)
@@ -282,6 +326,7 @@ impl FeatureCache {
             shards.push(m);
         }
         let epath = dir.join("extra.safetensors");
+        check(&epath, manifest.extra_crc32)?;
         let extra =
             candle_core::safetensors::load(&epath, &Device::Cpu).map_err(|e| err(&epath, e))?;
         let get = |n: &str| {

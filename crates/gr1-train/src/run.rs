@@ -8,7 +8,7 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use candle_core::Device;
-use gr1_data::loader::{spawn_epoch, LoaderConfig, SampleSource};
+use gr1_data::loader::{batches_in_epoch, spawn_epoch, LoaderConfig, SampleSource};
 use gr1_data::Batch;
 
 use crate::checkpoint;
@@ -81,11 +81,15 @@ pub fn train(
     let dev = Device::Cpu;
     while trainer.state.step < total && (trainer.state.epoch as usize) < cfg.epochs {
         let first_batch = (trainer.state.step_in_epoch as usize) * cfg.grad_accum.max(1);
-        let rx = spawn_epoch(source.clone(), lc, trainer.state.epoch, first_batch);
+        let epoch = trainer.state.epoch;
+        let rx = spawn_epoch(source.clone(), lc, epoch, first_batch);
+        let expected = batches_in_epoch(source.len(), lc.batch_size).saturating_sub(first_batch);
+        let mut received = 0;
         let mut micro = Vec::new();
         let mut t0 = Instant::now();
         for loaded in rx {
             let (samples, _) = loaded?;
+            received += 1;
             let origins = samples
                 .iter()
                 .map(|s| s.origin.as_str())
@@ -133,6 +137,16 @@ pub fn train(
             if step >= total || !go_on {
                 return Ok(());
             }
+        }
+        if received < expected {
+            return Err(gr1_data::DataError::Loader {
+                epoch,
+                batch: first_batch + received,
+                message: format!(
+                    "the loader stopped after {received} of the epoch's {expected} batches"
+                ),
+            }
+            .into());
         }
         trainer.state.epoch += 1;
         trainer.state.step_in_epoch = 0;

@@ -257,7 +257,8 @@ impl Trainer {
     pub fn token_ids(&self, texts: &[String]) -> Result<Tensor> {
         let mut ids = Vec::with_capacity(texts.len() * 77);
         for text in texts {
-            ids.extend(self.tokenizer.encode(text, true)?);
+            // Never cut silently: an instruction over 77 tokens is an error naming it.
+            ids.extend(self.tokenizer.encode(text, false)?);
         }
         Ok(Tensor::from_vec(ids, (texts.len(), 77), &Device::Cpu)?)
     }

@@ -700,3 +700,81 @@ fn a_bag_of_words_text_encoder_ignores_word_order_but_not_words() {
     .unwrap();
     assert!(features(&loaded, reordered) > 1e-3);
 }
+
+/// A source that panics while loading one item, as a bug in a user's reader would.
+struct PanicsAt {
+    inner: Arc<WindowSource>,
+    at: usize,
+}
+
+impl SampleSource for PanicsAt {
+    fn len(&self) -> usize {
+        self.inner.len()
+    }
+    fn load(&self, i: usize, seed: u64) -> gr1_data::Result<Sample> {
+        if i == self.at {
+            panic!("reader bug at item {i}");
+        }
+        self.inner.load(i, seed)
+    }
+}
+
+#[test]
+fn a_panicking_loader_ends_the_run_with_an_error_not_a_short_epoch() {
+    let src: Arc<dyn SampleSource> = Arc::new(PanicsAt {
+        inner: source(8),
+        at: 5,
+    });
+    let run_dir = tempfile::tempdir().unwrap();
+    let mut t = trainer(TrainConfig {
+        epochs: 1,
+        batch_size: 2,
+        ..cfg()
+    });
+    let e = run::train(&mut t, src, &[], run_dir.path(), |_| true)
+        .expect_err("the run fails")
+        .to_string();
+    assert!(
+        e.contains("reader bug at item 5") && e.contains("epoch 0"),
+        "{e}"
+    );
+    // No step past the failure was taken as the end of the epoch.
+    assert!(t.state.step < 4, "{}", t.state.step);
+}
+
+#[test]
+fn an_instruction_over_77_tokens_is_an_error_naming_it() {
+    let t = trainer(cfg());
+    let long = "open the drawer and then ".repeat(20);
+    let e = t.token_ids(&[long]).err().unwrap().to_string();
+    assert!(e.contains("77") && e.contains("open the drawer"), "{e}");
+    assert_eq!(
+        t.token_ids(&["open the drawer".into()]).unwrap().dims(),
+        &[1, 77]
+    );
+}
+
+#[test]
+fn a_damaged_feature_cache_is_refused_at_open_naming_the_shard() {
+    use gr1_train::feature_cache::{build, encoder_fingerprint, FeatureCache};
+    let split = calvin();
+    let dir = tempfile::tempdir().unwrap();
+    let at = dir.path().join("cache");
+    let t = trainer(cfg());
+    let fp = encoder_fingerprint(&t.frozen_tensors()).unwrap();
+    let m = build(&split, &window_cfg(), &t.model, &fp, &at, |_, _| {}).unwrap();
+    FeatureCache::open(&at).unwrap();
+    // One flipped byte in the middle of the first shard.
+    let shard = at.join(&m.shards[0]);
+    let mut bytes = std::fs::read(&shard).unwrap();
+    let mid = bytes.len() / 2;
+    bytes[mid] ^= 0x40;
+    std::fs::write(&shard, &bytes).unwrap();
+    let e = FeatureCache::open(&at).err().unwrap().to_string();
+    assert!(e.contains(&m.shards[0]) && e.contains("CRC"), "{e}");
+    // A truncated shard too.
+    bytes[mid] ^= 0x40;
+    std::fs::write(&shard, &bytes[..mid]).unwrap();
+    let e = FeatureCache::open(&at).err().unwrap().to_string();
+    assert!(e.contains(&m.shards[0]), "{e}");
+}

@@ -452,3 +452,97 @@ fn bench_train_counts_the_products_of_each_pass() {
     // Each figure is rounded to 0.1 GFLOP.
     assert!((encoders - (loop_ - cache)).abs() < 0.15, "{text}");
 }
+
+#[test]
+fn predict_refuses_non_finite_inputs_unless_allowed() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = dir.path().join("model");
+    let (ok, text) = convert_fixture("model.safetensors", &model);
+    assert!(ok, "{text}");
+    let mut tensors = gr1_testkit::load_tensors(&fixture("inputs.safetensors"));
+    let arm = &tensors["state_arm"];
+    let mut v = arm.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    v[4] = f32::NAN;
+    let shape = arm.shape().clone();
+    tensors.insert(
+        "state_arm".into(),
+        candle_core::Tensor::from_vec(v, shape, &candle_core::Device::Cpu).unwrap(),
+    );
+    let bad = dir.path().join("nan.safetensors");
+    candle_core::safetensors::save(&tensors, &bad).unwrap();
+    let out = dir.path().join("out.safetensors");
+    let predict = |extra: &[&str]| {
+        let mut args = vec![
+            "predict",
+            "--model",
+            model.to_str().unwrap(),
+            "--inputs",
+            bad.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ];
+        args.extend(extra);
+        gr1(&args)
+    };
+    let (ok, text) = predict(&[]);
+    assert!(!ok, "{text}");
+    assert!(
+        text.contains("nan.safetensors: `state_arm` has 1 non-finite values")
+            && text.contains("flat index 4")
+            && text.contains("--allow-nan"),
+        "{text}"
+    );
+    assert!(!out.exists(), "nothing is written");
+    let (ok, text) = predict(&["--allow-nan"]);
+    assert!(ok && text.contains("warning:") && out.exists(), "{text}");
+}
+
+#[test]
+fn resume_needs_only_out_and_refuses_flags_it_would_ignore() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = gr1_testkit::fixture("calvin/training");
+    let tiny = gr1_testkit::repo_root().join("models/gr1-tiny.json");
+    let run_dir = dir.path().join("run");
+    let run = run_dir.to_str().unwrap();
+    let (ok, text) = gr1(&[
+        "finetune",
+        "--data",
+        data.to_str().unwrap(),
+        "--config",
+        tiny.to_str().unwrap(),
+        "--max-steps",
+        "1",
+        "--batch-size",
+        "2",
+        "--no-augment",
+        "--out",
+        run,
+    ]);
+    assert!(ok, "{text}");
+    assert!(run_dir.join("run.json").exists());
+    // --resume with --out alone: the data comes from run.json.
+    let (ok, text) = gr1(&["finetune", "--resume", "--max-steps", "2", "--out", run]);
+    assert!(ok, "{text}");
+    let steps = std::fs::read_to_string(run_dir.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .count();
+    assert_eq!(steps, 2);
+    // Flags the checkpoint overrides are refused, by name.
+    let (ok, text) = gr1(&[
+        "finetune", "--resume", "--lr", "1", "--seed", "4", "--out", run,
+    ]);
+    assert!(
+        !ok && text.contains("--lr, --seed would be ignored"),
+        "{text}"
+    );
+    // Other data is refused; a run folder with no checkpoint says so.
+    let (ok, text) = gr1(&["finetune", "--resume", "--data", "/elsewhere", "--out", run]);
+    assert!(!ok && text.contains("--data /elsewhere differs"), "{text}");
+    let empty = dir.path().join("empty");
+    let (ok, text) = gr1(&["finetune", "--resume", "--out", empty.to_str().unwrap()]);
+    assert!(!ok && text.contains("run.json"), "{text}");
+    // A new run needs --data.
+    let (ok, text) = gr1(&["finetune", "--config", tiny.to_str().unwrap(), "--out", run]);
+    assert!(!ok && text.contains("--data"), "{text}");
+}

@@ -201,9 +201,8 @@ fn broken_split(entries: &[(&str, Vec<u8>)]) -> (tempfile::TempDir, CalvinSplit)
             std::fs::copy(src.join(&name), dst.join(&name)).unwrap();
         }
     }
-    if !entries.is_empty() {
-        write_npz(&dst.join("episode_0000003.npz"), entries).unwrap();
-    }
+    // Frame 3 holds `entries` (none: an empty archive, a frame whose every array is missing).
+    write_npz(&dst.join("episode_0000003.npz"), entries).unwrap();
     let split = CalvinSplit::open(&dst).unwrap();
     (dir, split)
 }
@@ -309,7 +308,7 @@ fn bad_annotation_files_are_reported() {
 
 #[test]
 fn the_loader_prefetches_and_skips_bad_samples_when_asked() {
-    let (d, split) = broken_split(&[]); // frame 3 missing
+    let (d, split) = broken_split(&[]); // frame 3 holds no arrays
     let cfg = small_cfg();
     let all: Vec<usize> = (0..split.segments.len()).collect();
     let w = windows(&split, &all, &cfg);

@@ -3,4 +3,5 @@
 
 mod calvin;
 mod calvin_writer;
+mod hostile;
 mod logs_and_clips;

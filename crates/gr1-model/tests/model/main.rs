@@ -2,6 +2,7 @@
 //! token layout's mask properties, model checks and the official weight files.
 
 mod common;
+mod hostile;
 mod mask_properties;
 mod model_checks;
 mod parity;

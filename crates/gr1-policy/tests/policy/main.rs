@@ -2,5 +2,6 @@
 //! server.
 
 mod common;
+mod hostile;
 mod policy;
 mod server;

@@ -35,6 +35,10 @@ pub struct Args {
     /// Cut instructions longer than 77 tokens instead of failing.
     #[arg(long)]
     truncate: bool,
+    /// Run on inputs with NaN or infinite values and write non-finite outputs, with a warning
+    /// (by default either is an error).
+    #[arg(long)]
+    allow_nan: bool,
     #[command(flatten)]
     speed: super::SpeedArgs,
 }
@@ -57,9 +61,31 @@ pub fn run(args: Args) -> Result<ExitCode> {
         );
     }
     let inputs = inputs_from_tensors(&args.inputs.display().to_string(), tensors, &cfg)?;
+    let mut named = vec![
+        ("rgb", &inputs.rgb),
+        ("attention_mask", &inputs.attention_mask),
+    ];
+    named.extend(inputs.hand_rgb.as_ref().map(|t| ("hand_rgb", t)));
+    if let Some(s) = &inputs.state {
+        named.extend([("state_arm", &s.arm), ("state_gripper", &s.gripper)]);
+    }
+    let nan_check = |what: &str, named: &[(&str, &candle_core::Tensor)]| -> Result<()> {
+        for (name, t) in named {
+            if let Some((n, i, v)) = gr1_model::io::non_finite(t)? {
+                let msg = format!("{what} `{name}` has {n} non-finite values (the first, at flat index {i}, is {v})");
+                if !args.allow_nan {
+                    anyhow::bail!("{msg}; pass --allow-nan to run anyway");
+                }
+                eprintln!("warning: {msg}");
+            }
+        }
+        Ok(())
+    };
+    nan_check(&format!("{}:", args.inputs.display()), &named)?;
     let layout = cfg.layout(args.training_target);
     let mut trace = BTreeMap::new();
     let out = model.forward(&inputs, &layout, None, args.trace.then_some(&mut trace))?;
+    nan_check("the output", &out.named())?;
     let mut tensors: BTreeMap<String, candle_core::Tensor> = out
         .named()
         .into_iter()

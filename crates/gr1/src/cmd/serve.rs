@@ -29,6 +29,16 @@ pub struct Args {
     /// Sessions served at once.
     #[arg(long, default_value_t = 64)]
     max_sessions: usize,
+    /// Connections handled at once (sessions, handshakes, health checks); beyond it a
+    /// connection gets `503` without a thread. At least --max-sessions.
+    #[arg(long, default_value_t = 96)]
+    max_connections: usize,
+    /// Seconds a client may take to send its request head (the WebSocket handshake).
+    #[arg(long, default_value_t = 10)]
+    handshake_timeout_s: u64,
+    /// Seconds a session may stay silent before it is closed and its slot freed.
+    #[arg(long, default_value_t = 60)]
+    idle_timeout_s: u64,
     #[command(flatten)]
     speed: super::SpeedArgs,
 }
@@ -45,6 +55,10 @@ pub fn run(args: Args) -> Result<ExitCode> {
         },
         max_message_bytes: args.max_message_mib << 20,
         max_sessions: args.max_sessions,
+        max_connections: args.max_connections.max(args.max_sessions),
+        handshake_timeout: std::time::Duration::from_secs(args.handshake_timeout_s.max(1)),
+        idle_timeout: std::time::Duration::from_secs(args.idle_timeout_s.max(1)),
+        ..ServerConfig::default()
     };
     let server = PolicyServer::new(Arc::new(model), Arc::new(tokenizer), config);
     let addr = format!("{}:{}", args.host, args.port);

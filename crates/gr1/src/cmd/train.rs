@@ -10,9 +10,9 @@ use gr1_train::{checkpoint, run, Stage, TrainConfig, Trainer};
 #[derive(Debug, clap::Args)]
 pub struct Args {
     /// Training data: a CALVIN split folder or a folder of MCAP robot logs (finetune), or an
-    /// Ego4D-style clip folder (pretrain).
-    #[arg(long)]
-    data: PathBuf,
+    /// Ego4D-style clip folder (pretrain). A resumed run reads it from the run (`run.json`).
+    #[arg(long, required_unless_present = "resume")]
+    data: Option<PathBuf>,
     /// Where the run goes: metrics.jsonl, checkpoints/, images/.
     #[arg(long)]
     out: PathBuf,
@@ -78,8 +78,115 @@ pub struct Args {
     val: Option<PathBuf>,
 }
 
+/// What a run was started with beyond its checkpoint: `run.json` of the run folder, so that
+/// `--resume` needs only `--out`.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+struct RunInputs {
+    data: PathBuf,
+    val: Option<PathBuf>,
+    feature_cache: Option<PathBuf>,
+    ten_percent: Option<u64>,
+}
+
+const RUN_FILE: &str = "run.json";
+
+/// The flags a resumed run would ignore (its checkpoint holds them), as given.
+fn ignored_on_resume(args: &Args) -> Vec<&'static str> {
+    let flags = [
+        ("--init", args.init.is_some()),
+        ("--config", args.config.is_some()),
+        ("--train-config", args.train_config.is_some()),
+        ("--batch-size", args.batch_size.is_some()),
+        ("--grad-accum", args.grad_accum.is_some()),
+        ("--lr", args.lr.is_some()),
+        ("--delta-t", args.delta_t.is_some()),
+        ("--no-video", args.no_video),
+        ("--train-image-encoder", args.train_image_encoder),
+        ("--train-text-encoder", args.train_text_encoder),
+        ("--standardise-inputs", args.standardise_inputs),
+        ("--no-augment", args.no_augment),
+        ("--ten-percent", args.ten_percent.is_some()),
+        ("--seed", args.seed.is_some()),
+    ];
+    flags
+        .iter()
+        .filter(|(_, on)| *on)
+        .map(|(f, _)| *f)
+        .collect()
+}
+
+/// The run's inputs: from the flags for a new run (recorded in `run.json`), from `run.json`
+/// for a resumed one (where flags that name other inputs are refused).
+fn run_inputs(args: &Args) -> Result<RunInputs> {
+    let path = args.out.join(RUN_FILE);
+    if !args.resume {
+        let inputs = RunInputs {
+            data: args.data.clone().context("--data is required")?,
+            val: args.val.clone(),
+            feature_cache: args.feature_cache.clone(),
+            ten_percent: args.ten_percent,
+        };
+        std::fs::create_dir_all(&args.out).with_context(|| {
+            format!("--out {}: cannot create the run folder", args.out.display())
+        })?;
+        let tmp = path.with_extension("json.tmp");
+        std::fs::write(&tmp, serde_json::to_string_pretty(&inputs)?)
+            .and_then(|_| std::fs::rename(&tmp, &path))
+            .with_context(|| format!("--out {}: cannot write {RUN_FILE}", args.out.display()))?;
+        return Ok(inputs);
+    }
+    let ignored = ignored_on_resume(args);
+    if !ignored.is_empty() {
+        anyhow::bail!(
+            "--resume continues the run in {} with its checkpoint's settings; {} would be \
+             ignored (only --max-steps and --epochs may extend a resumed run)",
+            args.out.display(),
+            ignored.join(", ")
+        );
+    }
+    let recorded: RunInputs = std::fs::read_to_string(&path)
+        .map_err(anyhow::Error::from)
+        .and_then(|t| Ok(serde_json::from_str(&t)?))
+        .with_context(|| {
+            format!(
+                "{}: cannot read the run's inputs (a run started before run.json was written \
+                 needs --data, --val and --feature-cache again)",
+                path.display()
+            )
+        })
+        .or_else(|e| match &args.data {
+            Some(data) => Ok(RunInputs {
+                data: data.clone(),
+                val: args.val.clone(),
+                feature_cache: args.feature_cache.clone(),
+                ten_percent: None,
+            }),
+            None => Err(e),
+        })?;
+    for (flag, given, was) in [
+        ("--data", args.data.as_ref(), Some(&recorded.data)),
+        ("--val", args.val.as_ref(), recorded.val.as_ref()),
+        (
+            "--feature-cache",
+            args.feature_cache.as_ref(),
+            recorded.feature_cache.as_ref(),
+        ),
+    ] {
+        if given.is_some() && given != was {
+            anyhow::bail!(
+                "{flag} {} differs from the run's ({}); a resumed run keeps its data",
+                given.map(|p| p.display().to_string()).unwrap_or_default(),
+                was.map(|p| p.display().to_string())
+                    .unwrap_or_else(|| "none".into())
+            );
+        }
+    }
+    Ok(recorded)
+}
+
 pub fn run(args: Args, stage: Stage) -> Result<ExitCode> {
     let tok = gr1_model::sources::load_tokenizer(&super::hub_options());
+    let inputs = run_inputs(&args)?;
     let mut trainer = if args.resume {
         let last = checkpoint::last(&args.out)
             .with_context(|| format!("{}: no checkpoint to resume", args.out.display()))?;
@@ -166,43 +273,42 @@ pub fn run(args: Args, stage: Stage) -> Result<ExitCode> {
     };
     let model_cfg = trainer.model.config().clone();
     let (src, skipped) = open_source(
-        &args.data,
+        &inputs.data,
         trainer.cfg.stage,
         &model_cfg,
         &trainer.cfg,
-        args.ten_percent,
+        inputs.ten_percent,
     )?;
     if skipped > 0 {
         eprintln!("skipped {skipped} clips without frames");
     }
-    let val = match &args.val {
+    let val = match &inputs.val {
         Some(p) => {
             let (vs, _) = open_source(p, trainer.cfg.stage, &model_cfg, &trainer.cfg, None)?;
             validation_batches(vs.as_ref(), 4, trainer.cfg.batch_size)?
         }
         None => Vec::new(),
     };
-    if let Some(dir) = &args.feature_cache {
+    if let Some(dir) = &inputs.feature_cache {
         let cache = gr1_train::feature_cache::FeatureCache::open(dir)?;
         let (a, b) = (
             std::fs::canonicalize(&cache.manifest.data).ok(),
-            std::fs::canonicalize(&args.data).ok(),
+            std::fs::canonicalize(&inputs.data).ok(),
         );
         if a.is_none() || a != b {
             anyhow::bail!(
                 "{}: the feature cache was built for {}, not for --data {}",
                 dir.display(),
                 cache.manifest.data.display(),
-                args.data.display()
+                inputs.data.display()
             );
         }
         trainer.use_feature_cache(std::sync::Arc::new(cache))?;
         eprintln!("reading encoder features from {}", dir.display());
     }
-    std::fs::create_dir_all(&args.out)?;
     eprintln!(
         "{}: {} windows, {:?} layout of {} tokens per step",
-        args.data.display(),
+        inputs.data.display(),
         src.len(),
         trainer.cfg.stage,
         trainer.layout().tokens_per_step()
@@ -214,7 +320,8 @@ pub fn run(args: Args, stage: Stage) -> Result<ExitCode> {
         )
         .expect("template"),
     );
-    run::train(&mut trainer, src, &val, &args.out, |p| {
+    let out = &args.out;
+    run::train(&mut trainer, src, &val, out, |p| {
         bar.set_length(p.total);
         bar.set_position(p.report.step);
         let l = p.report.loss;
@@ -232,7 +339,8 @@ pub fn run(args: Args, stage: Stage) -> Result<ExitCode> {
                 .unwrap_or_default()
         ));
         true
-    })?;
+    })
+    .with_context(|| format!("training into --out {}", out.display()))?;
     bar.finish();
     println!(
         "done: {} steps; checkpoints in {}",
