@@ -38,6 +38,7 @@ pub mod image_file;
 pub mod inspect;
 pub mod lang_ann;
 pub mod loader;
+pub mod mcap_check;
 pub mod mcap_log;
 pub mod npy;
 pub mod rng;

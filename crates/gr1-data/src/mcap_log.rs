@@ -293,6 +293,9 @@ impl RobotLogs {
         let (mut stat, mut grip, mut state, mut action, mut ann) =
             (vec![], vec![], vec![], vec![], vec![]);
         let b64 = base64::engine::general_purpose::STANDARD;
+        // The mcap crate trusts the lengths inside records: they are checked first.
+        crate::mcap_check::check(&bytes, &gr1_io::Limits::default())
+            .map_err(|m| DataError::field(path, "<mcap>", format!("damaged MCAP file: {m}")))?;
         let stream = mcap::MessageStream::new(&bytes).map_err(|e| {
             DataError::field(path, "<mcap>", format!("not a readable MCAP file: {e}"))
         })?;

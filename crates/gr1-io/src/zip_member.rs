@@ -62,23 +62,40 @@ pub fn read_member<R: std::io::Read + std::io::Seek>(
         return Err(MemberError::TooLarge { declared, limit });
     }
     let expected = entry.crc32();
-    let mut bytes = vec![0u8; declared as usize];
-    entry.read_exact(&mut bytes).map_err(|e| {
-        MemberError::Damaged(format!("fewer bytes than the {declared} declared ({e})"))
-    })?;
+    // The buffer grows with the bytes that really come out (at most one more than declared),
+    // so a member that declares a gigabyte over a few compressed bytes costs a few bytes.
+    let mut bytes = Vec::with_capacity((declared as usize).min(1 << 20));
+    (&mut entry)
+        .take(declared.saturating_add(1))
+        .read_to_end(&mut bytes)
+        .map_err(|e| {
+            // The zip crate checks the CRC itself when the member ends: say which bytes failed.
+            let found = crc32fast::hash(&bytes);
+            if bytes.len() as u64 == declared && found != expected {
+                MemberError::Checksum { expected, found }
+            } else {
+                MemberError::Damaged(e.to_string())
+            }
+        })?;
+    match (bytes.len() as u64).cmp(&declared) {
+        std::cmp::Ordering::Less => {
+            return Err(MemberError::Damaged(format!(
+                "{} bytes, fewer than the {declared} declared",
+                bytes.len()
+            )))
+        }
+        std::cmp::Ordering::Greater => {
+            return Err(MemberError::Damaged(format!(
+                "more bytes than the {declared} declared"
+            )))
+        }
+        std::cmp::Ordering::Equal => {}
+    }
     let found = crc32fast::hash(&bytes);
     if found != expected {
         return Err(MemberError::Checksum { expected, found });
     }
-    // Nothing past the declared size.
-    let mut more = [0u8; 1];
-    match entry.read(&mut more) {
-        Ok(0) => Ok(bytes),
-        Ok(_) => Err(MemberError::Damaged(format!(
-            "more bytes than the {declared} declared"
-        ))),
-        Err(e) => Err(MemberError::Damaged(e.to_string())),
-    }
+    Ok(bytes)
 }
 
 #[cfg(test)]
@@ -136,10 +153,7 @@ mod tests {
                 let mut bad = bytes.clone();
                 bad[at] ^= 0x10;
                 let err = read_member(&mut open(bad), "a/data/0", 1 << 20).unwrap_err();
-                assert!(
-                    matches!(err, MemberError::Checksum { .. } | MemberError::Damaged(_)),
-                    "{err}"
-                );
+                assert!(matches!(err, MemberError::Checksum { .. }), "{err}");
                 assert!(
                     err.to_string().contains("CRC") || err.to_string().contains("checksum"),
                     "{err}"

@@ -31,7 +31,6 @@
 //! ```
 
 pub mod adamw;
-#[cfg(feature = "mimalloc")]
 pub mod alloc;
 mod attention;
 pub mod bf16;

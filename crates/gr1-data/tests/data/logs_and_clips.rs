@@ -52,7 +52,7 @@ fn calvin_converted_to_mcap_reads_back_the_same_frames_and_annotations() {
     std::fs::write(&cut, &bytes[..bytes.len() / 2]).unwrap();
     let msg = RobotLogs::open(&cut, 5_000_000).unwrap_err().to_string();
     assert!(
-        msg.contains("cut.mcap") && (msg.contains("truncated") || msg.contains("not a readable")),
+        msg.contains("cut.mcap") && (msg.contains("cut short") || msg.contains("not a readable")),
         "{msg}"
     );
     // A stream missing its partner within the tolerance names the topic.
