@@ -73,15 +73,54 @@ pub fn spawn_epoch(
     epoch: u64,
     first_batch: usize,
 ) -> Receiver<Loaded> {
+    spawn_epoch_shard(source, cfg, epoch, first_batch, Shard::default())
+}
+
+/// One rank's part of each batch in a data-parallel run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Shard {
+    /// This rank, `0..world`.
+    pub rank: usize,
+    /// The number of ranks.
+    pub world: usize,
+}
+
+impl Default for Shard {
+    fn default() -> Self {
+        Self { rank: 0, world: 1 }
+    }
+}
+
+impl Shard {
+    /// This rank's items of a batch of `len`: consecutive, balanced slices in rank order,
+    /// empty where the batch has fewer items than ranks.
+    pub fn range(&self, len: usize) -> std::ops::Range<usize> {
+        let w = self.world.max(1);
+        len * self.rank / w..len * (self.rank + 1) / w
+    }
+}
+
+/// [`spawn_epoch`] for one rank: the epoch's batches are the same seeded ones on every rank
+/// (`cfg.batch_size` is the global batch), and this rank loads only its [`Shard::range`] of
+/// each, with the same augmentation draw as a single rank. A rank whose part of a batch is
+/// empty receives an empty batch, so every rank sees the same number of batches.
+pub fn spawn_epoch_shard(
+    source: Arc<dyn SampleSource>,
+    cfg: LoaderConfig,
+    epoch: u64,
+    first_batch: usize,
+    shard: Shard,
+) -> Receiver<Loaded> {
     let (tx, rx) = sync_channel(cfg.prefetch.max(1));
     std::thread::spawn(move || {
         let order = epoch_order(source.len(), &cfg, epoch);
         let mut skipped = 0;
-        for (b, chunk) in order
+        for (b, global) in order
             .chunks(cfg.batch_size.max(1))
             .enumerate()
             .skip(first_batch)
         {
+            let chunk = &global[shard.range(global.len())];
             let loaded = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
                 chunk
                     .par_iter()
@@ -114,7 +153,7 @@ pub fn spawn_epoch(
             }
             let msg = match failure {
                 Some(e) => Err(e),
-                None if samples.is_empty() => Err(DataError::Dataset {
+                None if samples.is_empty() && !chunk.is_empty() => Err(DataError::Dataset {
                     path: std::path::PathBuf::from(format!("batch {b}")),
                     message: "every sample of the batch failed to load".into(),
                 }),

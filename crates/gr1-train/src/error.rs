@@ -28,6 +28,9 @@ pub enum TrainError {
     /// A checkpoint cannot be read or written.
     #[error("{0}")]
     Checkpoint(String),
+    /// The ranks of a data-parallel run disagree, or one of them stopped.
+    #[error("data-parallel run: {0}")]
+    Distributed(String),
 }
 
 /// Result alias.

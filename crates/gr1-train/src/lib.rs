@@ -6,7 +6,8 @@
 //! and gradient clipping ([`optim`]), warm-up + cosine schedule ([`schedule`]), gradient
 //! accumulation, reproducible dropout, atomic, resumable checkpoints ([`checkpoint`]), input
 //! standardisation folded into the layers of a fresh model ([`standardise`]), and a cache of the
-//! frozen encoders' outputs so that training runs the trunk only ([`feature_cache`]).
+//! frozen encoders' outputs so that training runs the trunk only ([`feature_cache`]), and data
+//! parallelism over ranks that sum their gradients through a [`dist::Collective`].
 //!
 //! ```
 //! use gr1_encoders::ClipTokenizer;
@@ -23,6 +24,7 @@
 pub mod bench;
 pub mod checkpoint;
 pub mod config;
+pub mod dist;
 pub mod error;
 pub mod feature_cache;
 pub mod images;

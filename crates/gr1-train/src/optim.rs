@@ -58,6 +58,16 @@ impl Accumulated {
         &self.grads
     }
 
+    /// The gradients, by parameter name.
+    pub fn into_grads(self) -> BTreeMap<String, Tensor> {
+        self.grads
+    }
+
+    /// An accumulator holding `grads`.
+    pub fn from_grads(grads: BTreeMap<String, Tensor>) -> Self {
+        Self { grads }
+    }
+
     /// The global L2 norm, summed in f64: each gradient's squares in element order, then the
     /// gradients in name order (on the CPU in f32 the gradients in parallel, without a copy).
     pub fn norm(&self) -> Result<f64> {

@@ -8,10 +8,11 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use candle_core::Device;
-use gr1_data::loader::{batches_in_epoch, spawn_epoch, LoaderConfig, SampleSource};
+use gr1_data::loader::{batches_in_epoch, spawn_epoch_shard, LoaderConfig, SampleSource, Shard};
 use gr1_data::Batch;
 
 use crate::checkpoint;
+use crate::dist::{self, Collective, Single};
 use crate::error::{Result, TrainError};
 use crate::trainer::{StepReport, TrainState, Trainer};
 
@@ -55,11 +56,43 @@ pub fn train(
     source: Arc<dyn SampleSource>,
     val: &[Batch],
     run: &Path,
+    on_step: impl FnMut(&Progress) -> bool,
+) -> Result<()> {
+    train_over(trainer, source, val, run, &Single, on_step)
+}
+
+/// [`train`] as one rank of a data-parallel run over `comm`. `cfg.batch_size` is the global
+/// batch: every rank walks the same seeded batches and loads its shard of each
+/// ([`gr1_data::loader::Shard`]); the gradients are summed before each update, so the ranks
+/// stay identical and the run equals a one-rank run at the global batch. A checkpoint of it
+/// resumes on any number of ranks. Only rank 0 writes (metrics, images, checkpoints, input
+/// statistics) and computes the validation loss. The run stops when any rank's `on_step`
+/// says so, and a rank that fails or does not arrive stops the others with an error.
+pub fn train_over(
+    trainer: &mut Trainer,
+    source: Arc<dyn SampleSource>,
+    val: &[Batch],
+    run: &Path,
+    comm: &dyn Collective,
     mut on_step: impl FnMut(&Progress) -> bool,
 ) -> Result<()> {
-    std::fs::create_dir_all(run)
-        .map_err(|e| TrainError::Checkpoint(format!("{}: {e}", run.display())))?;
+    let lead = comm.rank() == 0;
+    if lead {
+        std::fs::create_dir_all(run)
+            .map_err(|e| TrainError::Checkpoint(format!("{}: {e}", run.display())))?;
+    }
     let cfg = trainer.cfg.clone();
+    let fingerprint = serde_json::json!({
+        "train": &cfg,
+        "model": trainer.model.config(),
+        "state": trainer.state,
+        "items": source.len(),
+    });
+    dist::check_same(
+        comm,
+        "training configurations, model configurations, run positions or datasets",
+        fnv(fingerprint.to_string().as_bytes()),
+    )?;
     let per_step = cfg.batch_size.max(1) * cfg.grad_accum.max(1);
     if source.is_empty() {
         return Err(TrainError::Checkpoint(
@@ -68,7 +101,7 @@ pub fn train(
     }
     trainer.state.steps_per_epoch = source.len().div_ceil(per_step) as u64;
     if cfg.standardise_inputs && trainer.state.step == 0 {
-        standardise(trainer, source.as_ref(), run)?;
+        standardise(trainer, source.as_ref(), lead.then_some(run))?;
     }
     let total = trainer.total_steps();
     let lc = LoaderConfig {
@@ -79,10 +112,14 @@ pub fn train(
         skip_bad: false,
     };
     let dev = Device::Cpu;
+    let shard = Shard {
+        rank: comm.rank(),
+        world: comm.world_size(),
+    };
     while trainer.state.step < total && (trainer.state.epoch as usize) < cfg.epochs {
         let first_batch = (trainer.state.step_in_epoch as usize) * cfg.grad_accum.max(1);
         let epoch = trainer.state.epoch;
-        let rx = spawn_epoch(source.clone(), lc, epoch, first_batch);
+        let rx = spawn_epoch_shard(source.clone(), lc, epoch, first_batch, shard);
         let expected = batches_in_epoch(source.len(), lc.batch_size).saturating_sub(first_batch);
         let mut received = 0;
         let mut micro = Vec::new();
@@ -95,17 +132,22 @@ pub fn train(
                 .map(|s| s.origin.as_str())
                 .collect::<Vec<_>>()
                 .join(", ");
-            micro.push((Batch::collate(&samples, &dev)?, origins));
+            micro.push(if samples.is_empty() {
+                None
+            } else {
+                Some((Batch::collate(&samples, &dev)?, origins))
+            });
             if micro.len() < cfg.grad_accum.max(1) {
                 continue;
             }
-            let n: usize = micro.iter().map(|(b, _)| b.instructions.len()).sum();
-            let (acc, loss) = trainer.accumulate(&micro)?;
-            let last_batch = micro.pop().map(|m| m.0);
+            let shards: Vec<Option<&(Batch, String)>> = micro.iter().map(Option::as_ref).collect();
+            let (acc, loss, n) = trainer.accumulate_over(&shards, comm)?;
+            let last_batch = micro.pop().flatten().map(|m| m.0);
             micro.clear();
             let report = trainer.apply(acc, loss, n)?;
             let step = trainer.state.step;
-            let val_loss = if !val.is_empty()
+            let val_loss = if lead
+                && !val.is_empty()
                 && (step.is_multiple_of(cfg.val_every.max(1)) || step == total)
             {
                 let mut sum = 0.0;
@@ -116,7 +158,7 @@ pub fn train(
             } else {
                 None
             };
-            if cfg.image_every > 0 && step.is_multiple_of(cfg.image_every) {
+            if lead && cfg.image_every > 0 && step.is_multiple_of(cfg.image_every) {
                 if let Some(b) = &last_batch {
                     write_grid(trainer, b, run, step)?;
                 }
@@ -128,10 +170,13 @@ pub fn train(
                 samples_per_s: n as f64 / t0.elapsed().as_secs_f64().max(1e-9),
                 val_loss,
             };
-            metrics_line(run, &p)?;
-            let go_on = on_step(&p);
+            if lead {
+                metrics_line(run, &p)?;
+            }
+            let go_on = all_go_on(comm, on_step(&p))?;
             t0 = Instant::now();
-            if step.is_multiple_of(cfg.checkpoint_every.max(1)) || step >= total || !go_on {
+            if lead && (step.is_multiple_of(cfg.checkpoint_every.max(1)) || step >= total || !go_on)
+            {
                 checkpoint::save(trainer, run, None)?;
             }
             if step >= total || !go_on {
@@ -151,22 +196,43 @@ pub fn train(
         trainer.state.epoch += 1;
         trainer.state.step_in_epoch = 0;
     }
-    checkpoint::save(trainer, run, None)?;
+    if lead {
+        checkpoint::save(trainer, run, None)?;
+    }
     Ok(())
+}
+
+/// Whether every rank goes on: one rank's stop stops them all.
+fn all_go_on(comm: &dyn Collective, go_on: bool) -> Result<bool> {
+    if comm.world_size() == 1 {
+        return Ok(go_on);
+    }
+    let t = candle_core::Tensor::new(&[if go_on { 0f32 } else { 1.0 }], &Device::Cpu)?;
+    Ok(comm.all_reduce_sum(&[t])?[0].to_vec1::<f32>()?[0] == 0.0)
+}
+
+/// FNV-1a, to compare the ranks' configurations.
+fn fnv(bytes: &[u8]) -> u64 {
+    bytes.iter().fold(0xcbf2_9ce4_8422_2325u64, |h, &b| {
+        (h ^ b as u64).wrapping_mul(0x100_0000_01b3)
+    })
 }
 
 /// Samples measured for [`crate::standardise`]: spread evenly over the source.
 const STAT_SAMPLES: usize = 512;
 
 /// Folds the input statistics of (up to) 512 evenly spaced windows into the fresh input layers
-/// and records them in `run/input_stats.json`.
-fn standardise(trainer: &mut Trainer, source: &dyn SampleSource, run: &Path) -> Result<()> {
+/// and records them in `run/input_stats.json` (where a `run` is given: rank 0's).
+fn standardise(trainer: &mut Trainer, source: &dyn SampleSource, run: Option<&Path>) -> Result<()> {
     let n = source.len();
     let k = n.min(STAT_SAMPLES);
     let samples = (0..k)
         .map(|i| source.load(i * n / k, 0))
         .collect::<std::result::Result<Vec<_>, _>>()?;
     let stats = trainer.standardise_inputs(&samples)?;
+    let Some(run) = run else {
+        return Ok(());
+    };
     let path = run.join("input_stats.json");
     std::fs::write(&path, serde_json::to_string_pretty(&stats).expect("stats"))
         .map_err(|e| TrainError::Checkpoint(format!("{}: {e}", path.display())))

@@ -14,9 +14,10 @@ use gr1_model::{Gr1, Gr1Config, Gr1Inputs, RobotState, TrainingTargets};
 use gr1_transformer::{DropoutStream, KernelSet, TokenLayout};
 
 use crate::config::{Stage, TextEncoderInit, TrainConfig};
+use crate::dist::{Collective, Single};
 use crate::error::{Result, TrainError};
 use crate::feature_cache::FeatureCache;
-use crate::losses::{gr1_loss, LossParts};
+use crate::losses::{gr1_loss, gr1_loss_shared, LossParts, LossShares};
 use crate::optim::{Accumulated, AdamW};
 use crate::schedule::lr_at;
 use crate::standardise::InputStats;
@@ -309,15 +310,53 @@ impl Trainer {
     /// Forward and backward over micro-batches, gradients summed (each loss scaled by
     /// `1 / micro.len()`, so the sum is the mean gradient).
     pub fn accumulate(&self, micro: &[(Batch, String)]) -> Result<(Accumulated, LossParts)> {
+        let micro: Vec<Option<&(Batch, String)>> = micro.iter().map(Some).collect();
+        let (acc, parts, _) = self.accumulate_over(&micro, &Single)?;
+        Ok((acc, parts))
+    }
+
+    /// [`Self::accumulate`] as one rank of a data-parallel run. `micro` holds this rank's
+    /// shard of each global micro-batch (`None` where its shard is empty). Each loss part is
+    /// weighted by the shard's share of the global micro-batch's valid timesteps or video
+    /// targets ([`LossShares`]), then the gradients and the losses are summed over the ranks
+    /// of `comm`. So every rank gets what one rank gets from the whole
+    /// global batch, and applies the same update. Also returns the global sample count.
+    ///
+    /// Without dropout the sum equals the one-rank step within rounding. With dropout each
+    /// rank draws its own masks, as under torch's DistributedDataParallel.
+    pub fn accumulate_over(
+        &self,
+        micro: &[Option<&(Batch, String)>],
+        comm: &dyn Collective,
+    ) -> Result<(Accumulated, LossParts, usize)> {
         // The step's dropout masks: one stream, seeded by the run seed and the step.
         let stream = DropoutStream::new(
             self.cfg.seed ^ (self.state.step + 1).wrapping_mul(0x2545_f491_4f6c_dd1d),
         );
+        // Per micro-batch: samples, valid timesteps, valid video targets; summed over ranks.
+        let mut local = Vec::with_capacity(micro.len() * 3);
+        for m in micro {
+            let counts = match m {
+                Some((b, _)) => LossShares::counts(b)?,
+                None => [0.0; 2],
+            };
+            let samples = m.map_or(0, |(b, _)| b.instructions.len());
+            local.extend([samples as f32, counts[0] as f32, counts[1] as f32]);
+        }
+        let global = if comm.world_size() == 1 {
+            local.clone()
+        } else {
+            let t = Tensor::from_vec(local.clone(), local.len(), &Device::Cpu)?;
+            comm.all_reduce_sum(&[t])?[0].to_vec1::<f32>()?
+        };
         let mut acc = Accumulated::default();
         let mut mean = LossParts::default();
         let k = micro.len().max(1) as f64;
         let layout = self.layout();
-        for (batch, origins) in micro {
+        for (j, m) in micro.iter().enumerate() {
+            let Some((batch, origins)) = m else { continue };
+            let at = |v: &[f32]| [v[3 * j + 1] as f64, v[3 * j + 2] as f64];
+            let shares = LossShares::of(at(&local), at(&global));
             // The fused blocks hand their parameters' gradients over directly.
             let ((grads, parts), sunk) = gr1_kernels::param_grads::collect(|| {
                 let inputs = self.inputs(batch)?;
@@ -325,12 +364,13 @@ impl Trainer {
                 let out =
                     self.model
                         .forward_encoded(&inputs, &encoded, &layout, Some(&stream), None)?;
-                let (loss, parts) = gr1_loss(
+                let (loss, parts) = gr1_loss_shared(
                     &out,
                     batch,
                     &self.cfg.loss,
                     self.model.config(),
                     self.cfg.kernels,
+                    shares,
                 )?;
                 if !parts.total.is_finite() {
                     return Err(TrainError::NonFinite {
@@ -342,17 +382,20 @@ impl Trainer {
                 Ok(((loss / k)?.backward()?, parts))
             })?;
             acc.add(&self.opt.vars, &grads, &sunk)?;
-            for (m, p) in [
-                (&mut mean.total, parts.total),
-                (&mut mean.arm, parts.arm),
-                (&mut mean.gripper, parts.gripper),
-                (&mut mean.video, parts.video),
-                (&mut mean.video_hand, parts.video_hand),
-            ] {
+            for (m, p) in mean.fields_mut().into_iter().zip(parts.fields()) {
                 *m += p / k;
             }
         }
-        Ok((acc, mean))
+        if comm.world_size() > 1 {
+            acc = all_reduce_grads(acc, &self.opt.vars, comm)?;
+            let t = Tensor::new(mean.fields().map(|x| x as f32).as_slice(), &Device::Cpu)?;
+            let sums = comm.all_reduce_sum(&[t])?[0].to_vec1::<f32>()?;
+            for (m, s) in mean.fields_mut().into_iter().zip(sums) {
+                *m = s as f64;
+            }
+        }
+        let samples = global.iter().step_by(3).sum::<f32>() as usize;
+        Ok((acc, mean, samples))
     }
 
     /// Clips and applies accumulated gradients with the scheduled learning rate.
@@ -419,4 +462,35 @@ impl Trainer {
         self.state = state;
         Ok(())
     }
+}
+
+/// Sums `acc`'s gradients over the ranks of `comm`. A gradient this rank lacks counts as
+/// zeros, and a parameter keeps a gradient when any rank has one.
+fn all_reduce_grads(
+    acc: Accumulated,
+    vars: &BTreeMap<String, Var>,
+    comm: &dyn Collective,
+) -> Result<Accumulated> {
+    let mut grads = acc.into_grads();
+    let present: Vec<f32> = vars
+        .keys()
+        .map(|k| if grads.contains_key(k) { 1.0 } else { 0.0 })
+        .collect();
+    let mut tensors = vec![Tensor::from_vec(present, vars.len(), &Device::Cpu)?];
+    for (k, v) in vars {
+        tensors.push(match grads.remove(k) {
+            Some(g) => g,
+            None => v.as_tensor().zeros_like()?,
+        });
+    }
+    let mut sums = comm.all_reduce_sum(&tensors)?.into_iter();
+    let present = sums.next().expect("the presence vector").to_vec1::<f32>()?;
+    Ok(Accumulated::from_grads(
+        vars.keys()
+            .zip(sums)
+            .zip(present)
+            .filter(|(_, p)| *p > 0.0)
+            .map(|((k, g), _)| (k.clone(), g))
+            .collect(),
+    ))
 }

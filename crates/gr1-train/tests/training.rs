@@ -12,6 +12,7 @@ use gr1_data::window::{windows, WindowConfig, WindowRef, WindowSource};
 use gr1_data::{Batch, Sample};
 use gr1_encoders::ClipTokenizer;
 use gr1_model::{DropoutStream, Gr1Config, Kernels};
+use gr1_train::dist::{Collective as _, InProcess};
 use gr1_train::{checkpoint, run, Stage, TrainConfig, Trainer};
 
 fn calvin() -> CalvinSplit {
@@ -777,4 +778,223 @@ fn a_damaged_feature_cache_is_refused_at_open_naming_the_shard() {
     std::fs::write(&shard, &bytes[..mid]).unwrap();
     let e = FeatureCache::open(&at).err().unwrap().to_string();
     assert!(e.contains(&m.shards[0]), "{e}");
+}
+
+/// Runs `world` ranks of the same run as threads summing through [`InProcess`]; each rank
+/// starts from `start` (a fresh trainer, or a checkpoint) and stops where `stop_after` says.
+/// Returns every rank's weights.
+fn ranks(
+    world: usize,
+    start: &(dyn Fn() -> Trainer + Sync),
+    src: &Arc<dyn SampleSource>,
+    dir: &std::path::Path,
+    stop_after: Option<u64>,
+) -> Vec<BTreeMap<String, Tensor>> {
+    let group = InProcess::group(world, std::time::Duration::from_secs(120));
+    std::thread::scope(|s| {
+        let handles: Vec<_> = group
+            .into_iter()
+            .map(|comm| {
+                s.spawn(move || {
+                    let mut t = start();
+                    run::train_over(&mut t, src.clone(), &[], dir, &comm, |p| {
+                        stop_after.is_none_or(|n| p.report.step < n)
+                    })
+                    .unwrap();
+                    t.tensors().unwrap()
+                })
+            })
+            .collect();
+        handles.into_iter().map(|h| h.join().unwrap()).collect()
+    })
+}
+
+fn assert_same_weights(
+    got: &BTreeMap<String, Tensor>,
+    want: &BTreeMap<String, Tensor>,
+    what: &str,
+) {
+    assert_eq!(got.len(), want.len());
+    let mut bad = vec![];
+    for (k, w) in want {
+        let d = max_diff(&got[k], w);
+        if d > 5e-4 {
+            bad.push(format!("{k} {d}"));
+        }
+    }
+    assert!(bad.is_empty(), "{what}: {bad:?}");
+}
+
+/// The tiny model without dropout: with it each rank draws its own masks, as under torch's
+/// DistributedDataParallel, and the ranks' step is not the one-rank step.
+fn without_dropout() -> Gr1Config {
+    let mut mc = Gr1Config::tiny();
+    mc.transformer.embd_pdrop = 0.0;
+    mc
+}
+
+/// One step's summed gradients and losses over N ranks equal one rank's at the global
+/// batch: 4 samples as 2 + 2, and as 1 + 1 + 2 with two micro-batches each.
+#[test]
+fn n_ranks_at_batch_b_give_the_gradients_of_one_rank_at_batch_n_b() {
+    let src = source(12);
+    let t = Trainer::fresh(&without_dropout(), cfg(), ClipTokenizer::embedded()).unwrap();
+    let micro = [
+        (batch(&src, 0..4), "a".to_string()),
+        (batch(&src, 4..8), "b".to_string()),
+    ];
+    let (want, want_loss) = t.accumulate(&micro).unwrap();
+    for cuts in [vec![0, 2, 4], vec![0, 1, 2, 4]] {
+        let world = cuts.len() - 1;
+        let group = InProcess::group(world, std::time::Duration::from_secs(60));
+        let got: Vec<_> = std::thread::scope(|s| {
+            let handles: Vec<_> = group
+                .iter()
+                .map(|comm| {
+                    let (t, src, cuts) = (&t, &src, &cuts);
+                    s.spawn(move || {
+                        let r = comm.rank();
+                        let shards: Vec<(Batch, String)> = [0, 4]
+                            .map(|o| (batch(src, o + cuts[r]..o + cuts[r + 1]), "s".to_string()))
+                            .into();
+                        let shards: Vec<_> = shards.iter().map(Some).collect();
+                        t.accumulate_over(&shards, comm).unwrap()
+                    })
+                })
+                .collect();
+            handles.into_iter().map(|h| h.join().unwrap()).collect()
+        });
+        for (r, (acc, loss, n)) in got.iter().enumerate() {
+            assert_eq!(*n, 8);
+            assert!(
+                (loss.total - want_loss.total).abs() <= 1e-6,
+                "{loss:?} {want_loss:?}"
+            );
+            assert_eq!(acc.grads().len(), want.grads().len());
+            let mut worst = (0f32, String::new());
+            for (k, g) in want.grads() {
+                let scale = g
+                    .abs()
+                    .unwrap()
+                    .max_all()
+                    .unwrap()
+                    .to_scalar::<f32>()
+                    .unwrap();
+                let d = max_diff(&acc.grads()[k], g) / scale.max(1.0);
+                if d > worst.0 {
+                    worst = (d, k.clone());
+                }
+            }
+            eprintln!("{world} ranks, rank {r}: worst relative gradient difference {worst:?}");
+            assert!(worst.0 <= 1e-6, "{world} ranks, rank {r}: {worst:?}");
+        }
+    }
+}
+
+/// Whole runs: 2 ranks, and 2 ranks resumed on 3, follow the one-rank run. The losses agree
+/// within 1e-5; the weights within 5e-4 after 6 AdamW steps, because AdamW divides by
+/// sqrt(v): the attention key biases get a gradient of pure rounding noise (softmax ignores
+/// them), and a different rounding there becomes a different step of up to the learning rate.
+#[test]
+fn n_ranks_at_batch_b_run_as_one_rank_at_batch_n_b_and_resume_on_another_world_size() {
+    let src: Arc<dyn SampleSource> = source(12);
+    // The global batch is 4: 2 ranks take 2 samples each, 3 ranks take 1, 1 and 2.
+    let c = TrainConfig {
+        epochs: 2,
+        batch_size: 4,
+        checkpoint_every: 1000,
+        augment: true,
+        ..cfg()
+    };
+    let mc = without_dropout();
+    let fresh = || Trainer::fresh(&mc, c.clone(), ClipTokenizer::embedded()).unwrap();
+    let one = tempfile::tempdir().unwrap();
+    let want = ranks(1, &fresh, &src, one.path(), None).remove(0);
+    let want_losses = losses_of(one.path());
+    assert_eq!(want_losses.len(), 6);
+
+    let two = tempfile::tempdir().unwrap();
+    let got = ranks(2, &fresh, &src, two.path(), None);
+    for (r, w) in got.iter().enumerate() {
+        assert_same_weights(w, &want, &format!("2 ranks, rank {r}"));
+    }
+    let got_losses = losses_of(two.path());
+    assert_eq!(got_losses.len(), 6, "only rank 0 writes metrics");
+    for (g, w) in got_losses.iter().zip(&want_losses) {
+        assert!((g - w).abs() <= 1e-5, "{g} vs {w}");
+    }
+
+    // 3 steps on 2 ranks, then resumed from the checkpoint on 3 ranks.
+    let split = tempfile::tempdir().unwrap();
+    ranks(2, &fresh, &src, split.path(), Some(3));
+    let last = checkpoint::last(split.path()).unwrap();
+    let resume = || checkpoint::load(&last, ClipTokenizer::embedded()).unwrap();
+    assert_eq!(resume().state.step, 3);
+    let got = ranks(3, &resume, &src, split.path(), None);
+    for (r, w) in got.iter().enumerate() {
+        assert_same_weights(w, &want, &format!("resumed on 3 ranks, rank {r}"));
+    }
+}
+
+#[test]
+fn ranks_with_different_configs_stop_with_an_error_instead_of_training() {
+    let src: Arc<dyn SampleSource> = source(8);
+    let group = InProcess::group(2, std::time::Duration::from_secs(60));
+    let dir = tempfile::tempdir().unwrap();
+    let errors: Vec<String> = std::thread::scope(|s| {
+        let handles: Vec<_> = group
+            .into_iter()
+            .map(|comm| {
+                let (src, dir) = (&src, dir.path());
+                s.spawn(move || {
+                    let c = TrainConfig {
+                        lr: if comm.rank() == 0 { 1e-3 } else { 2e-3 },
+                        ..cfg()
+                    };
+                    let mut t = trainer(c);
+                    run::train_over(&mut t, src.clone(), &[], dir, &comm, |_| true)
+                        .unwrap_err()
+                        .to_string()
+                })
+            })
+            .collect();
+        handles.into_iter().map(|h| h.join().unwrap()).collect()
+    });
+    for (r, e) in errors.iter().enumerate() {
+        assert!(
+            e.contains(&format!("rank {r} of 2")) && e.contains("differ"),
+            "{e}"
+        );
+    }
+}
+
+#[test]
+fn a_rank_that_stops_mid_run_stops_the_others_with_its_name() {
+    let src: Arc<dyn SampleSource> = source(8);
+    let mut group = InProcess::group(2, std::time::Duration::from_secs(60));
+    let dir = tempfile::tempdir().unwrap();
+    let survivor = group.remove(0);
+    let quitter = group.remove(0);
+    let err = std::thread::scope(|s| {
+        let (src, dir) = (&src, dir.path());
+        s.spawn(move || {
+            // Rank 1 takes the first step with rank 0, then fails (its process dies).
+            let mut t = trainer(TrainConfig { epochs: 5, ..cfg() });
+            let mut steps = 0;
+            let died = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+                run::train_over(&mut t, src.clone(), &[], dir, &quitter, |_| {
+                    steps += 1;
+                    assert!(steps == 1, "rank 1 dies");
+                    true
+                })
+            }));
+            assert!(died.is_err());
+            drop(quitter);
+        });
+        let mut t = trainer(TrainConfig { epochs: 5, ..cfg() });
+        run::train_over(&mut t, src.clone(), &[], dir, &survivor, |_| true)
+            .unwrap_err()
+            .to_string()
+    });
+    assert!(err.contains("rank 1 left the run"), "{err}");
 }
