@@ -209,8 +209,9 @@ class Gr1(nn.Module):
         n = tokens.shape[2]
         x = F.dropout(self.embed_ln(tokens.reshape(b, l * n, h)), 0.1, self.training)
         obs = 2 * self.nl + 4  # observation tokens a timestep: lang, state, 2 x (latents + CLS)
-        keys = torch.cat([mask[:, :, None].expand(b, l, obs), torch.zeros(b, l, n - obs)], 2).reshape(b, 1, 1, l * n)
-        causal = torch.ones(l * n, l * n).tril()
+        keys = torch.cat([mask[:, :, None].expand(b, l, obs), torch.zeros(b, l, n - obs, device=x.device)],
+                         2).reshape(b, 1, 1, l * n)
+        causal = torch.ones(l * n, l * n, device=x.device).tril()
         bias = torch.where(causal.bool(), 0.0, -10000.0) + (1 - keys) * -10000.0
         for blk in self.blocks:
             x = blk(x, bias)
@@ -233,12 +234,18 @@ def main():
     ap.add_argument("--batch", type=int, default=4)
     ap.add_argument("--repeats", type=int, default=2, help="timed steps after one warm-up")
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--device", default="cpu", help="cpu or cuda[:N]")
+    ap.add_argument("--autocast", action="store_true", help="bf16 autocast (torch.autocast), as for gr1 --precision bf16")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     torch.manual_seed(0)
-    m = Gr1().train()
+    dev = torch.device(a.device)
+    cuda = dev.type == "cuda"
+    m = Gr1().train().to(dev)
     params = [p for p in m.parameters() if p.requires_grad]
-    print(f"torch {torch.__version__}, {a.threads} threads; trainable parameters {sum(p.numel() for p in params):,}")
+    where = torch.cuda.get_device_name(dev) if cuda else f"{a.threads} threads"
+    print(f"torch {torch.__version__}, {where}, {'bf16 autocast' if a.autocast else 'f32'}; "
+          f"trainable parameters {sum(p.numel() for p in params):,}")
     opt = torch.optim.AdamW(params, lr=1e-4, weight_decay=0.01)
     b, l, shift = a.batch, 10, 3
     rgb, hand = torch.randn(b, l, 3, 224, 224), torch.randn(b, l, 3, 224, 224)
@@ -247,10 +254,14 @@ def main():
     ids[:, 12] = 49407
     mask = torch.ones(b, l)
     arm_t, grip_t = torch.randn(b, l, 6), torch.randint(0, 2, (b, l, 1)).float()
+    rgb, hand, arm, gripper, ids, mask, arm_t, grip_t = (
+        t.to(dev) for t in (rgb, hand, arm, gripper, ids, mask, arm_t, grip_t))
     targets, hand_targets = patch_targets(rgb), patch_targets(hand)
 
     def step():
-        arm_p, grip_p, obs_p, hand_p = m(rgb, hand, arm, gripper, ids, mask)
+        with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=a.autocast):
+            arm_p, grip_p, obs_p, hand_p = m(rgb, hand, arm, gripper, ids, mask)
+        arm_p, grip_p, obs_p, hand_p = (t.float() for t in (arm_p, grip_p, obs_p, hand_p))
         loss = (F.smooth_l1_loss(arm_p, arm_t) + F.binary_cross_entropy_with_logits(grip_p, grip_t)
                 + F.mse_loss(obs_p[:, :-shift], targets[:, shift:])
                 + F.mse_loss(hand_p[:, :-shift], hand_targets[:, shift:]))
@@ -260,14 +271,17 @@ def main():
         return loss.item()
 
     times = []
+    if cuda:
+        torch.cuda.reset_peak_memory_stats(dev)
     for i in range(a.repeats + 1):
         t = time.perf_counter()
-        loss = step()
+        loss = step()  # .item() waits for the device
         times.append(time.perf_counter() - t)
         print(f"step {i}{' (warm-up)' if i == 0 else ''}: {times[-1]:.2f} s, loss {loss:.4f}", flush=True)
     med = statistics.median(times[1:])
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
-    print(f"batch {b}: step {med * 1e3:.0f} ms, {b / med:.3f} samples/s, peak RSS {rss:.2f} GiB")
+    gpu = f", peak GPU memory {torch.cuda.max_memory_allocated(dev) / 2**30:.2f} GiB" if cuda else ""
+    print(f"batch {b}: step {med * 1e3:.0f} ms, {b / med:.3f} samples/s, peak RSS {rss:.2f} GiB{gpu}")
 
 
 if __name__ == "__main__":

@@ -96,6 +96,27 @@ pub struct Batch {
 }
 
 impl Batch {
+    /// The batch with every tensor on `dev` (a batch is collated on the CPU, where the
+    /// loader decodes, then moved to the device that trains on it).
+    pub fn to_device(&self, dev: &Device) -> candle_core::Result<Self> {
+        let on = |t: &Tensor| t.to_device(dev);
+        let opt = |t: &Option<Tensor>| t.as_ref().map(on).transpose();
+        Ok(Batch {
+            instructions: self.instructions.clone(),
+            rgb: on(&self.rgb)?,
+            hand_rgb: opt(&self.hand_rgb)?,
+            future_rgb: on(&self.future_rgb)?,
+            future_hand_rgb: opt(&self.future_hand_rgb)?,
+            attention_mask: on(&self.attention_mask)?,
+            target_mask: on(&self.target_mask)?,
+            arm_state: opt(&self.arm_state)?,
+            gripper_state: opt(&self.gripper_state)?,
+            arm_action: opt(&self.arm_action)?,
+            gripper_action: opt(&self.gripper_action)?,
+            frame_ids: self.frame_ids.clone(),
+        })
+    }
+
     /// Stacks samples of the same `seq_len`, `delta_t` and image size.
     pub fn collate(samples: &[Sample], dev: &Device) -> candle_core::Result<Self> {
         let first = samples

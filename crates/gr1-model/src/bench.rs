@@ -39,6 +39,19 @@ pub fn median(xs: &[f64]) -> f64 {
     }
 }
 
+/// [`time`] on `dev`, waiting for the device after each run (CUDA runs asynchronously).
+pub fn time_on(
+    dev: &Device,
+    name: &str,
+    repeats: usize,
+    mut f: impl FnMut() -> candle_core::Result<()>,
+) -> candle_core::Result<Timing> {
+    time(name, repeats, || {
+        f()?;
+        dev.synchronize()
+    })
+}
+
 /// Runs `f` once to warm up, then `repeats` times, and records each wall time.
 pub fn time(
     name: &str,
@@ -100,13 +113,20 @@ pub fn model_workloads(
         report(&t);
         out.push(t);
     };
-    push(time("CLIP text encoder, 1 instruction", repeats, || {
-        model.encoders.encode_language(&inputs.language).map(drop)
-    })?);
-    push(time(&format!("MAE encoder, {l} frames"), repeats, || {
-        model.encoders.encode_images(&frames).map(drop)
-    })?);
-    push(time(
+    push(time_on(
+        &dev,
+        "CLIP text encoder, 1 instruction",
+        repeats,
+        || model.encoders.encode_language(&inputs.language).map(drop),
+    )?);
+    push(time_on(
+        &dev,
+        &format!("MAE encoder, {l} frames"),
+        repeats,
+        || model.encoders.encode_images(&frames).map(drop),
+    )?);
+    push(time_on(
+        &dev,
         &format!("(a) frozen encoders: text + {} images", 2 * l),
         repeats,
         || {
@@ -119,7 +139,8 @@ pub fn model_workloads(
     let lang_feat = model.encoders.encode_language(&inputs.language)?;
     let feats = model.encoders.encode_images(&frames)?;
     let hand_feats = model.encoders.encode_images(&hand)?;
-    push(time(
+    push(time_on(
+        &dev,
         &format!("perceiver resampler, 2 x {l} frames"),
         repeats,
         || {
@@ -128,7 +149,8 @@ pub fn model_workloads(
             Ok(())
         },
     )?);
-    push(time(
+    push(time_on(
+        &dev,
         "(b) trunk + heads from encoder features",
         repeats,
         || {
@@ -157,7 +179,8 @@ pub fn model_workloads(
                 .map(drop)
         },
     )?);
-    push(time(
+    push(time_on(
+        &dev,
         "(c) whole evaluation step, everything re-encoded",
         repeats,
         || model.forward(&inputs, &layout, None, None).map(drop),

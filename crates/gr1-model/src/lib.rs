@@ -37,6 +37,7 @@
 
 pub mod bench;
 pub mod config;
+pub mod device;
 pub mod error;
 pub mod gr1;
 pub mod hf_layout;

@@ -6,7 +6,11 @@
 //! at batch b take the step one rank takes at batch N*b (see
 //! [`crate::Trainer::accumulate_over`]). Two implementations: [`Single`], the one-rank run,
 //! and [`InProcess`], N ranks as threads of one process summing through shared memory, which
-//! tests the data-parallel logic without a GPU. NCCL is the third one, for real runs.
+//! tests the data-parallel logic without a GPU; and, with the `nccl` feature, `nccl::Nccl`
+//! for GPUs, one process each.
+
+#[cfg(feature = "nccl")]
+pub mod nccl;
 
 use std::sync::{Arc, Condvar, Mutex};
 use std::time::Duration;
@@ -69,6 +73,59 @@ pub fn check_same(comm: &dyn Collective, what: &str, fingerprint: u64) -> Result
             "rank {} of {n}: the ranks' {what} differ (every rank must start the same run)",
             comm.rank()
         )))
+    }
+}
+
+/// What a rank learns from its environment.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct RankEnv {
+    /// `RANK`.
+    pub rank: usize,
+    /// `WORLD_SIZE`.
+    pub world: usize,
+    /// `LOCAL_RANK`: the GPU of this process on its host.
+    pub local_rank: usize,
+    /// `MASTER_ADDR:MASTER_PORT`.
+    pub master: String,
+}
+
+impl RankEnv {
+    /// Reads torchrun's variables; `None` when `WORLD_SIZE` is unset (a one-process run).
+    pub fn from_env() -> Result<Option<RankEnv>> {
+        Self::from_vars(|k| std::env::var(k).ok())
+    }
+
+    /// [`Self::from_env`] with the variables looked up by `var`.
+    pub fn from_vars(var: impl Fn(&str) -> Option<String>) -> Result<Option<RankEnv>> {
+        let Some(world) = var("WORLD_SIZE") else {
+            return Ok(None);
+        };
+        let num = |k: &str, v: Option<String>| -> Result<usize> {
+            let v = v.ok_or_else(|| dist_err(format!("{k} is unset (WORLD_SIZE is {world})")))?;
+            v.trim()
+                .parse()
+                .map_err(|_| dist_err(format!("{k}={v} is not a non-negative integer")))
+        };
+        let world_n = num("WORLD_SIZE", Some(world.clone()))?;
+        let rank = num("RANK", var("RANK"))?;
+        let local_rank = match var("LOCAL_RANK") {
+            Some(v) => num("LOCAL_RANK", Some(v))?,
+            None => rank,
+        };
+        if world_n == 0 || rank >= world_n {
+            return Err(dist_err(format!("RANK={rank} with WORLD_SIZE={world_n}")));
+        }
+        let addr = var("MASTER_ADDR").unwrap_or_else(|| "127.0.0.1".into());
+        let port = num(
+            "MASTER_PORT",
+            Some(var("MASTER_PORT").unwrap_or("29500".into())),
+        )?;
+        Ok(Some(RankEnv {
+            rank,
+            world: world_n,
+            local_rank,
+            master: format!("{addr}:{port}"),
+        }))
     }
 }
 
@@ -251,6 +308,51 @@ mod tests {
         let t = Tensor::new(&[1f32], &candle_core::Device::Cpu).unwrap();
         let e = lone.all_reduce_sum(&[t]).unwrap_err().to_string();
         assert!(e.contains("rank(s) 1 did not reach all-reduce #0"), "{e}");
+    }
+
+    #[test]
+    fn torchrun_variables_give_the_rank_and_bad_ones_are_named() {
+        let vars = |pairs: &'static [(&'static str, &'static str)]| {
+            move |k: &str| {
+                pairs
+                    .iter()
+                    .find(|(n, _)| *n == k)
+                    .map(|(_, v)| v.to_string())
+            }
+        };
+        assert_eq!(RankEnv::from_vars(vars(&[])).unwrap(), None);
+        let env = RankEnv::from_vars(vars(&[
+            ("WORLD_SIZE", "4"),
+            ("RANK", "3"),
+            ("LOCAL_RANK", "1"),
+            ("MASTER_ADDR", "10.0.0.2"),
+            ("MASTER_PORT", "29501"),
+        ]))
+        .unwrap()
+        .unwrap();
+        assert_eq!(
+            env,
+            RankEnv {
+                rank: 3,
+                world: 4,
+                local_rank: 1,
+                master: "10.0.0.2:29501".into()
+            }
+        );
+        for (pairs, want) in [
+            (&[("WORLD_SIZE", "2")][..], "RANK is unset"),
+            (
+                &[("WORLD_SIZE", "2"), ("RANK", "2")][..],
+                "RANK=2 with WORLD_SIZE=2",
+            ),
+            (
+                &[("WORLD_SIZE", "two"), ("RANK", "0")][..],
+                "WORLD_SIZE=two",
+            ),
+        ] {
+            let e = RankEnv::from_vars(vars(pairs)).unwrap_err().to_string();
+            assert!(e.contains(want), "{e}");
+        }
     }
 
     #[test]

@@ -20,7 +20,7 @@
 
 use std::collections::BTreeSet;
 
-use candle_core::{Device, Tensor};
+use candle_core::Tensor;
 use gr1_data::Sample;
 use serde::{Deserialize, Serialize};
 
@@ -112,7 +112,7 @@ impl Inputs {
         let language = if texts.len() < 2 {
             None
         } else {
-            let ids = trainer.token_ids(&texts)?;
+            let ids = trainer.token_ids(&texts)?.to_device(&trainer.device())?;
             Some(trainer.model.encoders.encode_language(&ids)?)
         };
         Ok(Self {
@@ -162,8 +162,9 @@ fn fold(trainer: &Trainer, layer: &str, m: &Moments) -> Result<()> {
         )));
     }
     let inv: Vec<f32> = m.std.iter().map(|s| 1.0 / s).collect();
-    let inv = Tensor::from_vec(inv, (1, cols), &Device::Cpu)?;
-    let mean = Tensor::from_vec(m.mean.clone(), (cols, 1), &Device::Cpu)?;
+    let dev = w.as_tensor().device();
+    let inv = Tensor::from_vec(inv, (1, cols), dev)?;
+    let mean = Tensor::from_vec(m.mean.clone(), (cols, 1), dev)?;
     let w2 = w.as_tensor().broadcast_mul(&inv)?;
     let b2 = (b.as_tensor() - w2.matmul(&mean)?.squeeze(1)?)?;
     w.set(&w2)?;
@@ -204,8 +205,8 @@ pub(crate) fn standardise(trainer: &mut Trainer, samples: &[Sample]) -> Result<I
         if fresh(trainer, "embed_state") {
             let k = inputs.arm.len() / 6;
             let state = gr1_model::RobotState {
-                arm: Tensor::from_vec(inputs.arm.clone(), (k, 1, 6), &Device::Cpu)?,
-                gripper: Tensor::from_vec(inputs.gripper.clone(), (k, 1, 2), &Device::Cpu)?,
+                arm: Tensor::from_vec(inputs.arm.clone(), (k, 1, 6), &trainer.device())?,
+                gripper: Tensor::from_vec(inputs.gripper.clone(), (k, 1, 2), &trainer.device())?,
             };
             let out = trainer.model.core.embed_state(&state)?.squeeze(1)?;
             stats.state_token_scale = Some(unit_output(trainer, "embed_state", &out)?);

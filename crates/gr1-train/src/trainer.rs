@@ -121,7 +121,22 @@ impl Trainer {
         let layout = self.layout();
         match &self.cache {
             None => Ok(self.model.encode_inputs(inputs, &layout, None)?),
-            Some(c) => c.encoded(batch, inputs, &self.model, layout.hand),
+            Some(c) => {
+                // The cache reads its shards into host memory; the features follow the model.
+                let e = c.encoded(batch, inputs, &self.model, layout.hand)?;
+                let dev = inputs.rgb.device();
+                let mae = |f: gr1_encoders::MaeFeatures| -> Result<_> {
+                    Ok(gr1_encoders::MaeFeatures {
+                        cls: f.cls.to_device(dev)?,
+                        patches: f.patches.to_device(dev)?,
+                    })
+                };
+                Ok(gr1_model::EncodedInputs {
+                    language: e.language.to_device(dev)?,
+                    rgb: mae(e.rgb)?,
+                    hand: e.hand.map(mae).transpose()?,
+                })
+            }
         }
     }
 
@@ -139,6 +154,7 @@ impl Trainer {
         store: &WeightStore,
         cfg: TrainConfig,
         tokenizer: ClipTokenizer,
+        device: &Device,
     ) -> Result<Self> {
         let varmap = VarMap::new();
         let pick: fn(&str) -> bool = match (cfg.train_image_encoder, cfg.train_text_encoder) {
@@ -147,8 +163,7 @@ impl Trainer {
             (false, true) => trainable_with_text_encoder,
             (false, false) => is_trainable,
         };
-        let (vb, recorder) =
-            store.builder_with(DType::F32, &Device::Cpu, Some(&varmap), Some(pick));
+        let (vb, recorder) = store.builder_with(DType::F32, device, Some(&varmap), Some(pick));
         let model = Gr1::new(model_cfg, cfg.kernels, vb)?;
         let loaded = LoadedWeights::check(store, &recorder)?;
         let vars: BTreeMap<String, Var> = varmap
@@ -185,14 +200,16 @@ impl Trainer {
     ) -> Result<Self> {
         let seeded = WeightStore::seeded(cfg.seed);
         match cfg.text_encoder_init {
-            TextEncoderInit::Random => Self::build(model_cfg, &seeded, cfg, tokenizer),
+            TextEncoderInit::Random => {
+                Self::build(model_cfg, &seeded, cfg, tokenizer, &Device::Cpu)
+            }
             TextEncoderInit::BagOfWords => {
                 let (_, init) =
                     gr1_model::build_model(model_cfg, &seeded, &Device::Cpu, cfg.kernels)?;
                 let mut all = init.tensors;
                 gr1_encoders::bag_of_words_init(&mut all, "model_clip.", &model_cfg.clip)?;
                 let store = WeightStore::from_tensors("initial weights", all.into_iter().collect());
-                Self::build(model_cfg, &store, cfg, tokenizer)
+                Self::build(model_cfg, &store, cfg, tokenizer, &Device::Cpu)
             }
         }
     }
@@ -226,9 +243,71 @@ impl Trainer {
             }
         }
         let store = WeightStore::from_tensors("initial weights", all.into_iter().collect());
-        let mut trainer = Self::build(model_cfg, &store, cfg, tokenizer)?;
+        let mut trainer = Self::build(model_cfg, &store, cfg, tokenizer, &Device::Cpu)?;
         trainer.fresh = fresh.iter().cloned().collect();
         Ok((trainer, fresh))
+    }
+
+    /// The device the trainer's parameters live on (where it was built: the CPU, until
+    /// [`Self::to_device`]).
+    pub fn device(&self) -> Device {
+        self.opt
+            .vars
+            .values()
+            .next()
+            .map_or(Device::Cpu, |v| v.device().clone())
+    }
+
+    /// The trainer with its model, frozen encoders and optimizer moments on `device`: a run
+    /// is built (or resumed) on the CPU and then moved, and batches follow it there. The run
+    /// position and the feature cache stay as they are.
+    pub fn to_device(self, device: &Device) -> Result<Self> {
+        if self.device().same_device(device) {
+            return Ok(self);
+        }
+        self.rebuilt_on(device)
+    }
+
+    /// [`Self::to_device`] even where the trainer is on `device` already: the model rebuilt
+    /// from its tensors, the moments restored (what the tests check on the CPU).
+    #[doc(hidden)]
+    pub fn rebuilt_on(self, device: &Device) -> Result<Self> {
+        let Trainer {
+            model,
+            opt,
+            cfg,
+            state,
+            frozen,
+            tokenizer,
+            fresh,
+            cache,
+        } = self;
+        let mut all: std::collections::HashMap<String, Tensor> = frozen.into_iter().collect();
+        for (k, v) in &opt.vars {
+            all.insert(k.clone(), v.as_tensor().clone());
+        }
+        let store = WeightStore::from_tensors("the trainer's weights", all);
+        let mut moved = Self::build(model.config(), &store, cfg, tokenizer, device)?;
+        let moments = opt
+            .state()?
+            .into_iter()
+            .map(|(k, v)| Ok((k, v.to_device(device)?)))
+            .collect::<Result<BTreeMap<_, _>>>()?;
+        moved.opt.load_state(&moments, opt.t)?;
+        moved.state = state;
+        moved.fresh = fresh;
+        moved.cache = cache;
+        Ok(moved)
+    }
+
+    /// `batch` on the trainer's device (a cheap clone where it is there already).
+    fn on_device(&self, batch: &Batch) -> Result<Batch> {
+        let dev = self.device();
+        if batch.rgb.device().same_device(&dev) {
+            Ok(batch.clone())
+        } else {
+            Ok(batch.to_device(&dev)?)
+        }
     }
 
     /// The token layout the stage trains.
@@ -294,6 +373,7 @@ impl Trainer {
 
     /// The loss of `batch` without updating anything (dropout off).
     pub fn evaluate(&self, batch: &Batch) -> Result<(LossParts, gr1_model::Gr1Outputs)> {
+        let batch = &self.on_device(batch)?;
         let out = self
             .model
             .forward(&self.inputs(batch)?, &self.layout(), None, None)?;
@@ -355,6 +435,7 @@ impl Trainer {
         let layout = self.layout();
         for (j, m) in micro.iter().enumerate() {
             let Some((batch, origins)) = m else { continue };
+            let batch = &self.on_device(batch)?;
             let at = |v: &[f32]| [v[3 * j + 1] as f64, v[3 * j + 2] as f64];
             let shares = LossShares::of(at(&local), at(&global));
             // The fused blocks hand their parameters' gradients over directly.

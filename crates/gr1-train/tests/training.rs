@@ -998,3 +998,30 @@ fn a_rank_that_stops_mid_run_stops_the_others_with_its_name() {
     });
     assert!(err.contains("rank 1 left the run"), "{err}");
 }
+
+/// Moving a trainer to a device rebuilds it from its tensors and optimizer moments; on the
+/// CPU the rebuilt trainer continues the run exactly.
+#[test]
+fn a_trainer_rebuilt_on_a_device_continues_the_same_run() {
+    let src = source(8);
+    let b = batch(&src, 0..4);
+    let mut straight = trainer(cfg());
+    let mut moved = trainer(cfg());
+    for _ in 0..2 {
+        step(&mut straight, &b);
+        step(&mut moved, &b);
+    }
+    let mut moved = moved.rebuilt_on(&Device::Cpu).unwrap();
+    assert_eq!(moved.state, straight.state);
+    assert_eq!(moved.opt.t, straight.opt.t);
+    for _ in 0..2 {
+        let want = step(&mut straight, &b).loss.total;
+        let got = step(&mut moved, &b).loss.total;
+        assert_eq!(got, want);
+    }
+    let (want, got) = (straight.tensors().unwrap(), moved.tensors().unwrap());
+    for (k, w) in &want {
+        assert_eq!(max_diff(&got[k], w), 0.0, "{k}");
+    }
+    assert!(moved.device().is_cpu());
+}

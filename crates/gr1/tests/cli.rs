@@ -6,8 +6,14 @@ use std::process::Command;
 use gr1_testkit::tiny as fixture;
 
 fn gr1(args: &[&str]) -> (bool, String) {
+    gr1_with(args, &[])
+}
+
+/// [`gr1`] with environment variables set.
+fn gr1_with(args: &[&str], env: &[(&str, &str)]) -> (bool, String) {
     let out = Command::new(env!("CARGO_BIN_EXE_gr1"))
         .args(args)
+        .envs(env.iter().copied())
         .output()
         .unwrap();
     let text =
@@ -497,27 +503,36 @@ fn predict_refuses_non_finite_inputs_unless_allowed() {
     assert!(ok && text.contains("warning:") && out.exists(), "{text}");
 }
 
+/// One fine-tuning step of the tiny model on the CALVIN fixture into `out`, with `env` set.
+fn finetune_tiny_step(out: &str, env: &[(&str, &str)]) -> (bool, String) {
+    let data = gr1_testkit::fixture("calvin/training");
+    let tiny = gr1_testkit::repo_root().join("models/gr1-tiny.json");
+    gr1_with(
+        &[
+            "finetune",
+            "--data",
+            data.to_str().unwrap(),
+            "--config",
+            tiny.to_str().unwrap(),
+            "--max-steps",
+            "1",
+            "--batch-size",
+            "2",
+            "--no-augment",
+            "--out",
+            out,
+        ],
+        env,
+    )
+}
+
 #[test]
 fn resume_needs_only_out_and_refuses_flags_it_would_ignore() {
     let dir = tempfile::tempdir().unwrap();
-    let data = gr1_testkit::fixture("calvin/training");
     let tiny = gr1_testkit::repo_root().join("models/gr1-tiny.json");
     let run_dir = dir.path().join("run");
     let run = run_dir.to_str().unwrap();
-    let (ok, text) = gr1(&[
-        "finetune",
-        "--data",
-        data.to_str().unwrap(),
-        "--config",
-        tiny.to_str().unwrap(),
-        "--max-steps",
-        "1",
-        "--batch-size",
-        "2",
-        "--no-augment",
-        "--out",
-        run,
-    ]);
+    let (ok, text) = finetune_tiny_step(run, &[]);
     assert!(ok, "{text}");
     assert!(run_dir.join("run.json").exists());
     // --resume with --out alone: the data comes from run.json.
@@ -545,4 +560,64 @@ fn resume_needs_only_out_and_refuses_flags_it_would_ignore() {
     // A new run needs --data.
     let (ok, text) = gr1(&["finetune", "--config", tiny.to_str().unwrap(), "--out", run]);
     assert!(!ok && text.contains("--data"), "{text}");
+}
+
+/// `--device` names what it needs: the `cuda` feature in a CPU build, the forms it takes.
+#[cfg(not(feature = "cuda"))]
+#[test]
+fn a_device_this_build_cannot_open_is_an_error_naming_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = dir.path().join("model");
+    let (ok, text) = convert_fixture("model.safetensors", &model);
+    assert!(ok, "{text}");
+    let out = dir.path().join("out.safetensors");
+    let inputs = fixture("inputs.safetensors");
+    let predict = |device: &str| {
+        gr1(&[
+            "predict",
+            "--model",
+            model.to_str().unwrap(),
+            "--inputs",
+            inputs.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--device",
+            device,
+        ])
+    };
+    let (ok, text) = predict("cuda:7");
+    assert!(
+        !ok && text.contains("cuda:7") && text.contains("`cuda` feature"),
+        "{text}"
+    );
+    let (ok, text) = predict("tpu");
+    assert!(!ok && text.contains("`cpu`, `cuda` or `cuda:N`"), "{text}");
+    assert!(!out.exists());
+    let (ok, text) = predict("cpu");
+    assert!(ok, "{text}");
+    let (ok, text) = gr1(&["bench", "train", "--device", "cuda"]);
+    assert!(!ok && text.contains("runs on the CPU only"), "{text}");
+}
+
+/// Under torchrun's variables a build without `nccl` runs one rank, and refuses more.
+#[cfg(not(feature = "nccl"))]
+#[test]
+fn a_torchrun_launch_needs_the_nccl_build_beyond_one_rank() {
+    let dir = tempfile::tempdir().unwrap();
+    let finetune = |world: &str, run: &str| {
+        let out = dir.path().join(run);
+        finetune_tiny_step(
+            out.to_str().unwrap(),
+            &[("WORLD_SIZE", world), ("RANK", "0")],
+        )
+    };
+    let (ok, text) = finetune("2", "two");
+    assert!(
+        !ok && text.contains("WORLD_SIZE=2") && text.contains("`nccl` feature"),
+        "{text}"
+    );
+    let (ok, text) = finetune("1", "one");
+    assert!(ok, "{text}");
+    let (ok, text) = finetune("x", "bad");
+    assert!(!ok && text.contains("WORLD_SIZE=x"), "{text}");
 }

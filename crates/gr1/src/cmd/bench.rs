@@ -5,7 +5,6 @@ use std::process::ExitCode;
 use std::sync::Arc;
 
 use anyhow::Result;
-use candle_core::Device;
 use gr1_model::bench::{median, model_workloads};
 use gr1_model::{build_model, load_model_dir, Gr1, WeightStore};
 use gr1_policy::{Gr1Policy, InferenceMode, PolicyServer, ServerConfig};
@@ -51,7 +50,7 @@ pub struct Args {
 }
 
 fn load(args: &Args, k: gr1_model::Kernels) -> Result<Gr1> {
-    let dev = Device::Cpu;
+    let dev = args.speed.device()?;
     Ok(match &args.model {
         Some(dir) => load_model_dir(dir, &dev, k)?.0,
         None => {
@@ -64,6 +63,13 @@ fn load(args: &Args, k: gr1_model::Kernels) -> Result<Gr1> {
 pub fn run(args: Args) -> Result<ExitCode> {
     let kernels = args.speed.kernels()?;
     println!("{}", super::SpeedArgs::describe(kernels));
+    if matches!(args.what, What::Kernels | What::Train) && !args.speed.on_cpu()? {
+        anyhow::bail!(
+            "--device: `gr1 bench {:?}` runs on the CPU only; `bench model`, `step` and `serve` \
+             take --device cuda",
+            args.what
+        );
+    }
     if args.what == What::Kernels {
         println!(
             "{:55} {:>10} {:>10} {:>8}",
@@ -141,8 +147,9 @@ pub fn run(args: Args) -> Result<ExitCode> {
         .map(|n| n.get())
         .unwrap_or(1);
     println!(
-        "gr1 bench {:?}: {} timesteps, batch 1, f32, CPU ({threads} threads available), {} repeats, medians",
+        "gr1 bench {:?}: {} timesteps, batch 1, f32, {} ({threads} CPU threads available), {} repeats, medians",
         args.what,
+        args.speed.device,
         model.config().seq_len,
         args.repeats
     );

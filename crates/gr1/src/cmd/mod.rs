@@ -43,9 +43,12 @@ pub fn hub_options() -> HubOptions {
     }
 }
 
-/// Kernel and precision switches shared by the commands that run the model.
+/// Kernel, precision and device switches shared by the commands that run the model.
 #[derive(Debug, Clone, clap::Args)]
 pub struct SpeedArgs {
+    /// Where the model runs: `cpu`, `cuda` or `cuda:N` (CUDA needs the `cuda` build).
+    #[arg(long, default_value = "cpu")]
+    device: String,
     /// Element-wise, softmax, LayerNorm and attention kernels: gr1's (`fast`) or candle's.
     #[arg(long, value_enum, default_value = "fast")]
     kernels: KernelChoice,
@@ -61,6 +64,17 @@ enum KernelChoice {
 }
 
 impl SpeedArgs {
+    /// The device `--device` names, opened.
+    pub fn device(&self) -> anyhow::Result<candle_core::Device> {
+        Ok(gr1_model::device::parse_device(&self.device)?)
+    }
+
+    /// Whether `--device` names the CPU.
+    pub fn on_cpu(&self) -> anyhow::Result<bool> {
+        Ok(self.device.parse::<gr1_model::device::DeviceSpec>()?
+            == gr1_model::device::DeviceSpec::Cpu)
+    }
+
     /// The kernels and precision the switches ask for.
     pub fn kernels(&self) -> anyhow::Result<Kernels> {
         let k = match self.kernels {

@@ -44,7 +44,7 @@ pub struct Args {
 }
 
 pub fn run(args: Args) -> Result<ExitCode> {
-    let dev = Device::Cpu;
+    let dev = args.speed.device()?;
     let (model, _) = load_model_dir(&args.model, &dev, args.speed.kernels()?)?;
     let cfg = model.config().clone();
     let mut tensors = read_input_tensors(&args.inputs, &dev)?;
@@ -89,9 +89,11 @@ pub fn run(args: Args) -> Result<ExitCode> {
     let mut tensors: BTreeMap<String, candle_core::Tensor> = out
         .named()
         .into_iter()
-        .map(|(n, t)| (n.to_string(), t.clone()))
-        .collect();
-    tensors.extend(trace);
+        .map(|(n, t)| Ok((n.to_string(), t.to_device(&Device::Cpu)?)))
+        .collect::<Result<_>>()?;
+    for (n, t) in trace {
+        tensors.insert(n, t.to_device(&Device::Cpu)?);
+    }
     write_safetensors(&args.out, &tensors, None)?;
     for (name, t) in &tensors {
         println!("{name}: {:?}", t.dims());

@@ -5,7 +5,6 @@ use std::process::ExitCode;
 use std::sync::Arc;
 
 use anyhow::{Context, Result};
-use candle_core::Device;
 use gr1_policy::{InferenceMode, PolicyServer, ServerConfig};
 
 #[derive(Debug, clap::Args)]
@@ -45,7 +44,7 @@ pub struct Args {
 
 pub fn run(args: Args) -> Result<ExitCode> {
     let kernels = args.speed.kernels()?;
-    let (model, _) = gr1_model::load_model_dir(&args.model, &Device::Cpu, kernels)?;
+    let (model, _) = gr1_model::load_model_dir(&args.model, &args.speed.device()?, kernels)?;
     let tokenizer = gr1_model::sources::load_tokenizer(&super::hub_options());
     let config = ServerConfig {
         mode: if args.uncached {

@@ -4,6 +4,7 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 use anyhow::{Context, Result};
+use candle_core::Device;
 use gr1_train::sources::{open_source, validation_batches};
 use gr1_train::{checkpoint, run, Stage, TrainConfig, Trainer};
 
@@ -26,6 +27,10 @@ pub struct Args {
     /// Continue the run in --out from its last checkpoint.
     #[arg(long)]
     resume: bool,
+    /// Where the model trains: `cpu`, `cuda` or `cuda:N` (the `cuda` build). Launched by
+    /// torchrun (`WORLD_SIZE` set), each rank takes `cuda:$LOCAL_RANK` (the `nccl` build).
+    #[arg(long, default_value = "cpu")]
+    device: String,
     /// Train configuration JSON (defaults: paper Table 3).
     #[arg(long)]
     train_config: Option<PathBuf>,
@@ -313,7 +318,14 @@ pub fn run(args: Args, stage: Stage) -> Result<ExitCode> {
         trainer.cfg.stage,
         trainer.layout().tokens_per_step()
     );
-    let bar = indicatif::ProgressBar::new(0);
+    let (comm, device) = collective(&args.device)?;
+    let mut trainer = trainer.to_device(&device)?;
+    let lead = comm.rank() == 0;
+    let bar = if lead {
+        indicatif::ProgressBar::new(0)
+    } else {
+        indicatif::ProgressBar::hidden()
+    };
     bar.set_style(
         indicatif::ProgressStyle::with_template(
             "{bar:30} {pos}/{len} steps {elapsed_precise} (eta {eta}) {msg}",
@@ -321,7 +333,7 @@ pub fn run(args: Args, stage: Stage) -> Result<ExitCode> {
         .expect("template"),
     );
     let out = &args.out;
-    run::train(&mut trainer, src, &val, out, |p| {
+    run::train_over(&mut trainer, src, &val, out, comm.as_ref(), |p| {
         bar.set_length(p.total);
         bar.set_position(p.report.step);
         let l = p.report.loss;
@@ -348,4 +360,55 @@ pub fn run(args: Args, stage: Stage) -> Result<ExitCode> {
         checkpoint::checkpoints_dir(&args.out).display()
     );
     Ok(ExitCode::SUCCESS)
+}
+
+/// The collective of this process and the device it trains on: one rank on `--device`, or,
+/// under torchrun (`WORLD_SIZE` set), rank `RANK` on `cuda:$LOCAL_RANK` joined through NCCL
+/// (a build without `nccl` runs `WORLD_SIZE=1` as one rank, and refuses more).
+fn collective(device: &str) -> Result<(Box<dyn gr1_train::dist::Collective>, Device)> {
+    let Some(env) = gr1_train::dist::RankEnv::from_env()? else {
+        return Ok((
+            Box::new(gr1_train::dist::Single),
+            gr1_model::device::parse_device(device)?,
+        ));
+    };
+    join(env, device)
+}
+
+#[cfg(feature = "nccl")]
+fn join(
+    env: gr1_train::dist::RankEnv,
+    _device: &str,
+) -> Result<(Box<dyn gr1_train::dist::Collective>, Device)> {
+    let dev = gr1_model::device::parse_device(&format!("cuda:{}", env.local_rank))?;
+    let timeout = std::time::Duration::from_secs(
+        std::env::var("GR1_DIST_TIMEOUT_S")
+            .ok()
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(600),
+    );
+    let comm = gr1_train::dist::nccl::Nccl::join(&env, &dev, timeout)?;
+    eprintln!(
+        "rank {} of {} on cuda:{}, joined through {}",
+        env.rank, env.world, env.local_rank, env.master
+    );
+    Ok((Box::new(comm), dev))
+}
+
+#[cfg(not(feature = "nccl"))]
+fn join(
+    env: gr1_train::dist::RankEnv,
+    device: &str,
+) -> Result<(Box<dyn gr1_train::dist::Collective>, Device)> {
+    if env.world == 1 {
+        return Ok((
+            Box::new(gr1_train::dist::Single),
+            gr1_model::device::parse_device(device)?,
+        ));
+    }
+    anyhow::bail!(
+        "WORLD_SIZE={}: a data-parallel run needs gr1 built with the `nccl` feature \
+         (`cargo build --release -p gr1 --features nccl`)",
+        env.world
+    )
 }

@@ -1,0 +1,108 @@
+#!/usr/bin/env bash
+# The GPU check: one short script for a machine with an NVIDIA GPU, nvcc-free, with PyTorch
+# and the CUDA libraries but no Rust toolchain. It builds nothing there.
+#
+# Here (the build machine), once:
+#   exports="$(scripts/cuda-toolchain.sh --link)" && eval "$exports"
+#   cargo build --release -p gr1 --features cuda,nccl
+#   scripts/gpu-check.sh --stage target/gpu-check     # the stripped binary, xz-compressed
+# There (the GPU machine), from the repository root of the carried tree (tracked files, so
+# tests/fixtures, travel with it; carry target/gpu-check):
+#   scripts/gpu-check.sh target/gpu-check             # writes target/gpu-check/report.json
+# The tree that travels is limited to 64 MiB, and the tracked files take 48 MB of it (41 MB
+# of fixtures). The stripped CPU binary is 25 MB and would not fit; compressed with xz it is
+# 6 MB. --stage prints the sizes, and the check unpacks the binary with Python's lzma.
+#
+# It runs, each step with its own time limit, and records every result (or why it failed)
+# in one JSON report:
+#   1. parity: the tiny official checkpoint on cuda:0 against the PyTorch outputs (1e-4);
+#   2. gr1 bench model and gr1 bench step on cuda:0;
+#   3. a fine-tuning run of the tiny model on cuda:0 for at most 2 minutes; its loss must fall;
+#   4. the same run as a 1-rank NCCL job (WORLD_SIZE=1, the nccl build);
+#   5. scripts/bench_torch_train.py on the same GPU, f32 and bf16 autocast, for the ratio.
+# Not yet in gr1, and so reported as missing rather than run: bf16 on the GPU
+# (--precision), gr1 bench train --device cuda.
+set -uo pipefail
+cd "$(dirname "$0")/.."
+
+if [[ "${1:-}" == "--stage" ]]; then
+  dir="${2:?--stage DIR}"
+  set -e
+  mkdir -p "$dir/bin"
+  rm -f "$dir/bin/gr1"
+  cp target/release/gr1 "$dir/bin/gr1.full"
+  strip "$dir/bin/gr1.full"
+  xz -T0 -6 -c "$dir/bin/gr1.full" >"$dir/bin/gr1.xz"
+  rm "$dir/bin/gr1.full"
+  du -sh "$dir/bin/gr1.xz"
+  git ls-files -z | xargs -0 du -cb | tail -n 1 | awk '{printf "tracked files: %.1f MB\n", $1 / 1e6}'
+  echo "carry $dir (the limit is 64 MiB in all, tracked files included)"
+  exit 0
+fi
+
+dir="${1:?usage: scripts/gpu-check.sh DIR (staged with --stage DIR)}"
+gr1="$dir/bin/gr1"
+fx=tests/fixtures/gr1-tiny
+out="$dir/out"
+mkdir -p "$out"
+report="$dir/report.json"
+python="${GR1_TORCH_PYTHON:-python3}"
+if [[ ! -x "$gr1" ]]; then
+  "$python" -c 'import lzma, shutil, sys; shutil.copyfileobj(lzma.open(sys.argv[1]), open(sys.argv[2], "wb"))' \
+    "$gr1.xz" "$gr1" && chmod +x "$gr1"
+fi
+# The CUDA libraries gr1 links against come from the machine (its torch wheels carry them).
+for lib in $("$python" - <<'EOF' 2>/dev/null
+import glob, os, site
+roots = site.getsitepackages()
+print(" ".join(sorted({os.path.dirname(p) for r in roots for p in glob.glob(r + "/nvidia/**/lib/*.so*", recursive=True)})))
+EOF
+); do
+  LD_LIBRARY_PATH="$lib${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}"
+done
+export LD_LIBRARY_PATH
+
+results=()
+# step NAME SECONDS COMMAND...: runs it, keeps its output in out/NAME.log, records the result.
+step() {
+  local name="$1" limit="$2"
+  shift 2
+  local t0=$SECONDS rc
+  timeout "$limit" "$@" >"$out/$name.log" 2>&1
+  rc=$?
+  local secs=$((SECONDS - t0))
+  results+=("$("$python" -c 'import json,sys; print(json.dumps({"step": sys.argv[1], "rc": int(sys.argv[2]), "seconds": round(float(sys.argv[3]), 1), "tail": open(sys.argv[4], errors="replace").read()[-3000:]}))' "$name" "$rc" "$secs" "$out/$name.log")")
+  echo "$name: rc $rc in $secs s"
+}
+
+nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv >"$out/gpu.txt" 2>&1
+step convert 60 "$gr1" convert --weights "$fx/model.safetensors" --official-config "$fx/config.json" --out "$out/model"
+step parity 60 bash -c "'$gr1' predict --device cuda:0 --model '$out/model' --inputs '$fx/inputs.safetensors' --out '$out/outputs.safetensors' --trace && '$gr1' compare '$out/outputs.safetensors' '$fx/outputs.safetensors' --atol 1e-4"
+step bench_model 90 "$gr1" bench model --device cuda:0 --preset calvin --repeats 5
+step bench_step 90 "$gr1" bench step --device cuda:0 --preset calvin --repeats 20
+step finetune 150 "$gr1" finetune --device cuda:0 --data tests/fixtures/calvin/training --config models/gr1-tiny.json --max-steps 200 --batch-size 8 --out "$out/ft"
+step nccl_1_rank 120 env WORLD_SIZE=1 RANK=0 LOCAL_RANK=0 MASTER_ADDR=127.0.0.1 MASTER_PORT=29511 "$gr1" finetune --data tests/fixtures/calvin/training --config models/gr1-tiny.json --max-steps 20 --batch-size 8 --out "$out/ft-nccl"
+step torch_f32 150 "$python" scripts/bench_torch_train.py --device cuda --batch 32 --repeats 5
+step torch_bf16 150 "$python" scripts/bench_torch_train.py --device cuda --batch 32 --repeats 5 --autocast
+
+"$python" - "$report" "$out" "${results[@]}" <<'EOF'
+import json, sys, pathlib
+report, out, *steps = sys.argv[1:]
+steps = [json.loads(s) for s in steps]
+def losses(run):
+    p = pathlib.Path(out, run, "metrics.jsonl")
+    if not p.exists():
+        return None
+    ls = [json.loads(l)["loss"]["total"] for l in p.read_text().splitlines() if l.strip()]
+    return {"steps": len(ls), "first": ls[0], "last": ls[-1], "falls": ls[-1] < ls[0]} if ls else None
+doc = {
+    "gpu": pathlib.Path(out, "gpu.txt").read_text(),
+    "steps": steps,
+    "finetune_loss": losses("ft"),
+    "nccl_loss": losses("ft-nccl"),
+    "missing": ["bf16 on the GPU (--precision bf16)", "gr1 bench train --device cuda"],
+}
+doc["ok"] = all(s["rc"] == 0 for s in steps) and bool(doc["finetune_loss"] and doc["finetune_loss"]["falls"])
+pathlib.Path(report).write_text(json.dumps(doc, indent=2))
+print(f"wrote {report}: ok={doc['ok']}")
+EOF
