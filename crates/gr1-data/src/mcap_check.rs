@@ -9,6 +9,9 @@
 
 use gr1_io::Limits;
 
+/// Records one file or chunk may hold (a day of five 30 Hz streams is 13 million).
+pub const MAX_RECORDS: u64 = 100_000_000;
+
 /// The MCAP magic that opens and closes a file.
 pub const MAGIC: &[u8; 8] = b"\x89MCAP0\r\n";
 
@@ -48,8 +51,8 @@ fn records(region: &[u8], base: usize, limits: &Limits, in_chunk: bool) -> Resul
         record(opcode, body, limits, in_chunk)
             .map_err(|m| format!("record 0x{opcode:02x} at offset {}: {m}", base + at))?;
         count += 1;
-        if count > limits.max_objects {
-            return Err(format!("more than {} records", limits.max_objects));
+        if count > MAX_RECORDS {
+            return Err(format!("more than {MAX_RECORDS} records"));
         }
         at += 9 + body.len();
     }

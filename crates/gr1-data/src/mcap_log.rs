@@ -217,8 +217,13 @@ fn numbers<const N: usize>(v: &Value, path: &Path, field: &str) -> Result<[f32; 
     Ok(out)
 }
 
+/// Nanoseconds of a `{sec, nsec}` time; `None` where a field is missing or the time does not
+/// fit in 64 bits.
 fn time_of(v: &Value) -> Option<u64> {
-    Some(v.get("sec")?.as_u64()? * 1_000_000_000 + v.get("nsec")?.as_u64()?)
+    v.get("sec")?
+        .as_u64()?
+        .checked_mul(1_000_000_000)?
+        .checked_add(v.get("nsec")?.as_u64()?)
 }
 
 fn nearest<T>(items: &[(u64, T)], t: u64, tol: u64) -> Option<&T> {

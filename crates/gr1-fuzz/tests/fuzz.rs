@@ -106,14 +106,20 @@ fn every_input_that_ever_failed_replays_cleanly() {
     eprintln!("{replayed} regression inputs replayed, each refused with an error");
 }
 
-/// Every target for `GR1_FUZZ_SECONDS` (default 15) seconds; the table of executions is
-/// printed.
+/// Every target for its first `GR1_FUZZ_EXECS` executions (default 1000), within
+/// `GR1_FUZZ_SECONDS` (default 30) each. The executions follow a fixed sequence (each input
+/// is drawn from its iteration's seed and the errors seen before it), so a run is the same on
+/// every machine, or a prefix of it where the time runs out first: CI fails on a change to
+/// the code, never on a faster machine reaching new inputs. The table is printed.
 #[test]
 fn a_bounded_run_of_every_target_finds_nothing() {
-    let seconds = std::env::var("GR1_FUZZ_SECONDS").unwrap_or_else(|_| "15".into());
+    let execs = std::env::var("GR1_FUZZ_EXECS").unwrap_or_else(|_| "1000".into());
+    let seconds = std::env::var("GR1_FUZZ_SECONDS").unwrap_or_else(|_| "30".into());
     let failures = Path::new(env!("CARGO_TARGET_TMPDIR")).join("fuzz-failures");
     let (ok, text) = gr1_fuzz(&[
         "run",
+        "--max-execs",
+        &execs,
         "--seconds",
         &seconds,
         "--failures",

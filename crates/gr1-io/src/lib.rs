@@ -34,7 +34,9 @@ pub struct Limits {
     pub max_bytes: u64,
     /// Nesting depth of containers in a pickle.
     pub max_depth: usize,
-    /// Objects a pickle may build, counting every copy a memo reference makes.
+    /// Objects a pickle may build, counting every copy a memo reference makes (4 million:
+    /// CALVIN's largest annotation file builds a few hundred thousand, an official checkpoint
+    /// a few thousand; 4 million small objects stay under about 400 MB decoded).
     pub max_objects: u64,
 }
 
@@ -43,7 +45,7 @@ impl Default for Limits {
         Self {
             max_bytes: 1 << 30,
             max_depth: 200,
-            max_objects: 50_000_000,
+            max_objects: 4_000_000,
         }
     }
 }

@@ -6,7 +6,7 @@
 //! holds its own memo entry twice, 40 times over). [`check`] runs the pickle machine over the
 //! opcodes without building anything: each stack item is only its nesting depth and the number
 //! of objects it stands for (a memo reference copies that number, as the decoders copy the
-//! value). It refuses a stream nested deeper than [`Limits::max_depth`], one that would build
+//! value; a string or bytes counts one object per 64 bytes besides itself). It refuses a stream nested deeper than [`Limits::max_depth`], one that would build
 //! more than [`Limits::max_objects`] objects, a declared length past the end of the stream, an
 //! unknown opcode, a memo reference to nothing, and a stream that does not end with STOP.
 
@@ -51,11 +51,23 @@ const SCALAR: Item = Item::Value {
     objects: 1,
 };
 
+/// A string or bytes of `n` bytes: one object, and one more for every 64 bytes it holds, so
+/// that memo copies of a large string count by its size.
+fn sized(n: usize) -> Item {
+    Item::Value {
+        depth: 0,
+        objects: 1 + n as u64 / 64,
+    }
+}
+
 struct Machine<'a> {
     bytes: &'a [u8],
     at: usize,
     op_at: usize,
     stack: Vec<Item>,
+    /// Marks on the stack: a decoder keeps a stack per open mark (serde-pickle allocates
+    /// each with room for 128 values), so they are bounded like nesting.
+    open_marks: usize,
     memo: HashMap<u64, (usize, u64)>,
     limits: Limits,
     stats: PickleStats,
@@ -143,7 +155,10 @@ impl<'a> Machine<'a> {
         let (mut depth, mut objects) = (0usize, 0u64);
         loop {
             match self.stack.pop() {
-                Some(Item::Mark) => return Ok((depth, objects)),
+                Some(Item::Mark) => {
+                    self.open_marks -= 1;
+                    return Ok((depth, objects));
+                }
                 Some(Item::Value {
                     depth: d,
                     objects: o,
@@ -197,7 +212,16 @@ impl<'a> Machine<'a> {
             self.at += 1;
             match op {
                 b'.' => return Ok(self.stats),
-                b'(' => self.stack.push(Item::Mark),
+                b'(' => {
+                    self.open_marks += 1;
+                    if self.open_marks > self.limits.max_depth {
+                        return self.fail(format!(
+                            "opens more than {} marks at once (the limit on nesting)",
+                            self.limits.max_depth
+                        ));
+                    }
+                    self.stack.push(Item::Mark)
+                }
                 0x80 => {
                     self.take(1)?;
                 }
@@ -238,18 +262,18 @@ impl<'a> Machine<'a> {
                 0x8a | b'U' | b'C' | 0x8c => {
                     let n = self.uint(1)? as usize;
                     self.take(n)?;
-                    self.push(SCALAR)?
+                    self.push(sized(n))?
                 }
                 0x8b | b'T' | b'X' | b'B' => {
                     let n = self.uint(4)? as usize;
                     self.take(n)?;
-                    self.push(SCALAR)?
+                    self.push(sized(n))?
                 }
                 0x8d | 0x8e | 0x96 => {
                     let n = self.uint(8)?;
                     let n = usize::try_from(n).unwrap_or(usize::MAX);
                     self.take(n)?;
-                    self.push(SCALAR)?
+                    self.push(sized(n))?
                 }
                 // Scalars with a text argument.
                 b'F' | b'I' | b'L' | b'S' | b'V' | b'P' => {
@@ -335,7 +359,9 @@ impl<'a> Machine<'a> {
                 }
                 // Stack manipulation.
                 b'0' => {
-                    self.stack.pop();
+                    if let Some(Item::Mark) = self.stack.pop() {
+                        self.open_marks -= 1;
+                    }
                 }
                 b'1' => {
                     self.pop_mark()?;
@@ -392,6 +418,7 @@ pub fn check(bytes: &[u8], limits: &Limits) -> Result<PickleStats, PickleError> 
         at: 0,
         op_at: 0,
         stack: Vec::new(),
+        open_marks: 0,
         memo: HashMap::new(),
         limits: *limits,
         stats: PickleStats {
@@ -434,6 +461,44 @@ mod tests {
         p.extend(std::iter::repeat_n(b'a', 149));
         p.push(b'.');
         assert_eq!(check(&p, &limits()).unwrap().depth, 150);
+    }
+
+    /// serde-pickle keeps a stack with room for 128 values per open mark: two million marks
+    /// in a 2 MB file took 3 GB. Open marks are bounded like nesting.
+    #[test]
+    fn marks_left_open_are_bounded_like_nesting() {
+        let mut p = vec![0x80, 2];
+        p.extend(std::iter::repeat_n(b'(', 100_000));
+        p.push(b'N');
+        p.push(b'.');
+        let err = check(&p, &limits()).unwrap_err();
+        assert!(err.message.contains("more than 200 marks"), "{err}");
+        // Marks that close as they go are fine, however many.
+        let mut p = vec![0x80, 2, b']'];
+        for _ in 0..10_000 {
+            p.extend(b"(K\x01e");
+        }
+        p.push(b'.');
+        check(&p, &limits()).unwrap();
+    }
+
+    /// A string's memo copies count by its size: 5000 copies of a 60 kB string (300 MB
+    /// decoded) are refused, 2000 pass.
+    #[test]
+    fn memo_copies_of_a_large_string_count_by_its_size() {
+        let copies = |n: usize| {
+            let mut p = vec![0x80, 2, b']', b'X'];
+            p.extend(60_000u32.to_le_bytes());
+            p.extend(std::iter::repeat_n(b'a', 60_000));
+            p.extend(b"q\x00(");
+            p.extend(std::iter::repeat_n(&b"h\x00"[..], n).flatten());
+            p.extend(b"e0.");
+            check(&p, &limits())
+        };
+        let stats = copies(2000).unwrap();
+        assert!(stats.objects > 2000 * 900, "{stats:?}");
+        let err = copies(5000).unwrap_err();
+        assert!(err.message.contains("more than the limit"), "{err}");
     }
 
     #[test]
