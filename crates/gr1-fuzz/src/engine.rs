@@ -21,6 +21,9 @@ use crate::mutate::havoc;
 use crate::rng::Rng;
 use crate::targets::Target;
 
+/// Bytes of mutated inputs the loop keeps for further mutation, besides the seeds.
+const POOL_BYTES: usize = 128 << 20;
+
 /// Exit code of a child whose execution ran over the time cap.
 pub const TIMEOUT_EXIT: i32 = 70;
 /// Exit code of a child whose mutator panicked: a bug of the harness, not of a reader.
@@ -148,6 +151,7 @@ pub fn fuzz(
 ) -> Tally {
     let current = work.join("current");
     let mut pool: Vec<Vec<u8>> = target.seeds().to_vec();
+    let mut pool_bytes = 0usize;
     let mut seen = BTreeSet::new();
     let mut tally = Tally::default();
     let max_len = pool.iter().map(Vec::len).max().unwrap_or(0) * 2 + 65_536;
@@ -184,7 +188,14 @@ pub fn fuzz(
         tally.execs += 1;
         if let Err(e) = result {
             tally.errors += 1;
-            if seen.insert(error_kind(&e)) && pool.len() < target.seeds().len() + 256 {
+            // The pool is the harness's own memory, under the same cap as the readers: at
+            // most 256 inputs and 128 MiB (the weight files of `pt` and `safetensors` are
+            // megabytes each, and 127 of them once crossed the 1 GiB cap).
+            if seen.insert(error_kind(&e))
+                && pool.len() < target.seeds().len() + 256
+                && pool_bytes + input.len() <= POOL_BYTES
+            {
+                pool_bytes += input.len();
                 pool.push(input);
             }
         }
