@@ -1,34 +1,28 @@
-//! The harness's random numbers: SplitMix64, so that an iteration's input follows from the
-//! target, the run's seed and the iteration number alone.
+//! The harness's random numbers: gr1-data's SplitMix64, seeded so that an iteration's input
+//! follows from the target, the run's seed and the iteration number alone, with the draws
+//! the mutators use.
 
-/// SplitMix64 (Steele, Lea and Flood, 2014).
+/// SplitMix64 ([`gr1_data::rng::Rng`]) with the mutators' draws.
 #[derive(Debug, Clone)]
-pub struct Rng(u64);
+pub struct Rng(gr1_data::rng::Rng);
 
 impl Rng {
     /// A generator for `seed`.
     pub fn new(seed: u64) -> Self {
-        Self(seed)
+        Self(gr1_data::rng::Rng::new(seed))
     }
 
     /// The generator of iteration `iter` of target `name` in a run seeded with `seed`.
     pub fn for_iteration(name: &str, seed: u64, iter: u64) -> Self {
-        let mut h = 0xcbf2_9ce4_8422_2325u64;
-        for b in name.bytes() {
-            h = (h ^ b as u64).wrapping_mul(0x100_0000_01b3);
-        }
-        let mut r = Self(h ^ seed.rotate_left(17) ^ iter.wrapping_mul(0x9e37_79b9_7f4a_7c15));
+        let h = crate::engine::fnv(name.as_bytes());
+        let mut r = Self::new(h ^ seed.rotate_left(17) ^ iter.wrapping_mul(0x9e37_79b9_7f4a_7c15));
         r.next_u64();
         r
     }
 
     /// The next 64 random bits.
     pub fn next_u64(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9e37_79b9_7f4a_7c15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-        z ^ (z >> 31)
+        self.0.next_u64()
     }
 
     /// Uniform in `0..n` (0 when `n` is 0).

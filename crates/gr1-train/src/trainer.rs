@@ -414,16 +414,18 @@ impl Trainer {
             self.cfg.seed ^ (self.state.step + 1).wrapping_mul(0x2545_f491_4f6c_dd1d),
         );
         // Per micro-batch: samples, valid timesteps, valid video targets; summed over ranks.
+        // A single rank holds the whole batch, so it needs the sample counts only.
+        let single = comm.world_size() == 1;
         let mut local = Vec::with_capacity(micro.len() * 3);
         for m in micro {
             let counts = match m {
-                Some((b, _)) => LossShares::counts(b)?,
-                None => [0.0; 2],
+                Some((b, _)) if !single => LossShares::counts(b)?,
+                _ => [0.0; 2],
             };
             let samples = m.map_or(0, |(b, _)| b.instructions.len());
             local.extend([samples as f32, counts[0] as f32, counts[1] as f32]);
         }
-        let global = if comm.world_size() == 1 {
+        let global = if single {
             local.clone()
         } else {
             let t = Tensor::from_vec(local.clone(), local.len(), &Device::Cpu)?;
@@ -437,7 +439,11 @@ impl Trainer {
             let Some((batch, origins)) = m else { continue };
             let batch = &self.on_device(batch)?;
             let at = |v: &[f32]| [v[3 * j + 1] as f64, v[3 * j + 2] as f64];
-            let shares = LossShares::of(at(&local), at(&global));
+            let shares = if single {
+                LossShares::WHOLE
+            } else {
+                LossShares::of(at(&local), at(&global))
+            };
             // The fused blocks hand their parameters' gradients over directly.
             let ((grads, parts), sunk) = gr1_kernels::param_grads::collect(|| {
                 let inputs = self.inputs(batch)?;

@@ -61,6 +61,18 @@ fn cfg() -> TrainConfig {
     }
 }
 
+/// Two epochs at batch 4 with augmentation, checkpointing only at the end: the runs that
+/// resume.
+fn two_epochs_of_batch_4() -> TrainConfig {
+    TrainConfig {
+        epochs: 2,
+        batch_size: 4,
+        checkpoint_every: 1000,
+        augment: true,
+        ..cfg()
+    }
+}
+
 fn trainer(c: TrainConfig) -> Trainer {
     let mut t = Trainer::fresh(&Gr1Config::tiny(), c, ClipTokenizer::embedded()).unwrap();
     t.state.steps_per_epoch = 1;
@@ -319,13 +331,7 @@ fn losses_of(run: &std::path::Path) -> Vec<f64> {
 #[test]
 fn resuming_gives_the_same_losses_and_weights() {
     let src: Arc<dyn SampleSource> = source(12);
-    let c = TrainConfig {
-        epochs: 2,
-        batch_size: 4,
-        checkpoint_every: 1000,
-        augment: true,
-        ..cfg()
-    };
+    let c = two_epochs_of_batch_4();
     // One run of 6 steps (2 epochs of 3).
     let full = tempfile::tempdir().unwrap();
     let mut t = Trainer::fresh(&Gr1Config::tiny(), c.clone(), ClipTokenizer::embedded()).unwrap();
@@ -899,13 +905,7 @@ fn n_ranks_at_batch_b_give_the_gradients_of_one_rank_at_batch_n_b() {
 fn n_ranks_at_batch_b_run_as_one_rank_at_batch_n_b_and_resume_on_another_world_size() {
     let src: Arc<dyn SampleSource> = source(12);
     // The global batch is 4: 2 ranks take 2 samples each, 3 ranks take 1, 1 and 2.
-    let c = TrainConfig {
-        epochs: 2,
-        batch_size: 4,
-        checkpoint_every: 1000,
-        augment: true,
-        ..cfg()
-    };
+    let c = two_epochs_of_batch_4();
     let mc = without_dropout();
     let fresh = || Trainer::fresh(&mc, c.clone(), ClipTokenizer::embedded()).unwrap();
     let one = tempfile::tempdir().unwrap();
