@@ -66,9 +66,9 @@ pub struct Inspection {
     pub instructions: usize,
     /// Frames the statistics were computed on (evenly spaced).
     pub stats_frames: usize,
-    /// `robot_obs[0:6]`.
+    /// The arm state as the model reads it (CALVIN: `robot_obs[0:6]`).
     pub arm_state: Stats,
-    /// `rel_actions[0:6]`.
+    /// The arm action as the model predicts it (CALVIN: `rel_actions[0:6]`).
     pub arm_action: Stats,
     /// Fraction of frames whose action opens the gripper.
     pub gripper_open_fraction: f64,
@@ -91,11 +91,11 @@ pub fn inspect(source: &dyn FrameSource, max_frames: usize) -> Result<Inspection
     use rayon::prelude::*;
     let frames = picked
         .par_iter()
-        .map(|&i| source.read_frame(i))
+        .map(|&i| source.read_step(i))
         .collect::<Result<Vec<_>>>()?;
-    let states: Vec<Vec<f32>> = frames.iter().map(|f| f.robot_obs[..6].to_vec()).collect();
-    let actions: Vec<Vec<f32>> = frames.iter().map(|f| f.rel_actions[..6].to_vec()).collect();
-    let open = frames.iter().filter(|f| f.rel_actions[6] > 0.0).count() as f64
+    let states: Vec<Vec<f32>> = frames.iter().map(|f| f.arm_state.clone()).collect();
+    let actions: Vec<Vec<f32>> = frames.iter().map(|f| f.arm_action.clone()).collect();
+    let open = frames.iter().filter(|f| f.gripper_action > 0.0).count() as f64
         / frames.len().max(1) as f64;
     Ok(Inspection {
         path: source.location().display().to_string(),
@@ -120,9 +120,9 @@ pub fn sheet(source: &dyn FrameSource, windows: usize, frames: usize) -> Result<
         let (mut st, mut gr) = (Vec::new(), Vec::new());
         let last = source.episode_of(seg.start).map_or(seg.end, |e| e.1);
         for f in (seg.start..=seg.end.min(last)).take(frames) {
-            let raw = source.read_frame(f)?;
+            let raw = source.read_step(f)?;
             st.push(raw.rgb_static);
-            gr.push(raw.rgb_gripper);
+            gr.extend(raw.rgb_gripper);
         }
         rows.push((
             format!(
@@ -131,7 +131,9 @@ pub fn sheet(source: &dyn FrameSource, windows: usize, frames: usize) -> Result<
             ),
             st,
         ));
-        rows.push((String::new(), gr));
+        if !gr.is_empty() {
+            rows.push((String::new(), gr));
+        }
     }
     Ok(contact_sheet(&rows, 2))
 }

@@ -8,7 +8,11 @@
 //! * Ego4D-style clips ([`ego4d`]): a JSON-lines manifest with narrations and pre-extracted
 //!   frames 1/3 s apart, built from Ego4D's `narration.json` with ffmpeg;
 //! * MCAP robot logs ([`mcap_log`]): a documented JSON/Foxglove schema, a converter from CALVIN
-//!   and a reader; both robot sources implement [`source::FrameSource`].
+//!   and a reader;
+//! * LeRobot datasets ([`lerobot`]), v3.0 and v2.1, video (AV1, H.264, HEVC through ffmpeg) or
+//!   parquet-image cameras, with a [`lerobot::Mapping`] from their features to GR-1's inputs.
+//!
+//! The robot sources implement [`source::FrameSource`].
 //!
 //! Frames are pre-processed exactly as the official evaluation does (PyTorch's float bicubic to
 //! 224, ImageNet mean/std), with optional random-shift augmentation ([`augment`]), and batched
@@ -37,6 +41,7 @@ pub mod error;
 pub mod image_file;
 pub mod inspect;
 pub mod lang_ann;
+pub mod lerobot;
 pub mod loader;
 pub mod mcap_check;
 pub mod mcap_log;

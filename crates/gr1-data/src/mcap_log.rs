@@ -29,7 +29,7 @@ use serde_json::{json, Value};
 use crate::calvin::RawFrame;
 use crate::error::{DataError, Result};
 use crate::lang_ann::Segment;
-use crate::source::FrameSource;
+use crate::source::{FrameSource, Step};
 
 /// Topic of the static camera.
 pub const STATIC_TOPIC: &str = "/camera/static";
@@ -501,17 +501,9 @@ fn decode(bytes: &[u8], path: &Path, topic: &str, t: u64) -> Result<Image> {
     crate::image_file::decode(bytes, path, &format!("{topic} at {t} ns"))
 }
 
-impl FrameSource for RobotLogs {
-    fn location(&self) -> &Path {
-        &self.location
-    }
-    fn episodes(&self) -> &[(u64, u64)] {
-        &self.episodes
-    }
-    fn segments(&self) -> &[Segment] {
-        &self.segments
-    }
-    fn read_frame(&self, index: u64) -> Result<RawFrame> {
+impl RobotLogs {
+    /// Decodes frame `index`.
+    pub fn read_frame(&self, index: u64) -> Result<RawFrame> {
         let f = self
             .frames
             .get(index as usize)
@@ -526,6 +518,21 @@ impl FrameSource for RobotLogs {
             robot_obs: f.robot_obs,
             rel_actions: f.rel_actions,
         })
+    }
+}
+
+impl FrameSource for RobotLogs {
+    fn location(&self) -> &Path {
+        &self.location
+    }
+    fn episodes(&self) -> &[(u64, u64)] {
+        &self.episodes
+    }
+    fn segments(&self) -> &[Segment] {
+        &self.segments
+    }
+    fn read_step(&self, index: u64) -> Result<Step> {
+        self.read_frame(index).map(Step::from)
     }
     fn frame_label(&self, index: u64) -> String {
         match self.frames.get(index as usize) {

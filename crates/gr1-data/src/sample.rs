@@ -16,11 +16,11 @@ use candle_core::{DType, Device, Tensor};
 /// Robot-side fields of a sample (absent for video clips).
 #[derive(Debug, Clone, PartialEq)]
 pub struct RobotData {
-    /// `(seq_len, 6)`: `robot_obs[0:6]`, raw.
+    /// `(seq_len, state.arm_dim)`: the arm state (CALVIN: `robot_obs[0:6]`, raw).
     pub arm_state: Vec<f32>,
     /// `(seq_len, 2)`: one-hot of `robot_obs[14]` (closed `[1, 0]`, open `[0, 1]`).
     pub gripper_state: Vec<f32>,
-    /// `(seq_len, 6)`: `rel_actions[0:6]`.
+    /// `(seq_len, action_head.arm_dim)`: the arm action (CALVIN: `rel_actions[0:6]`).
     pub arm_action: Vec<f32>,
     /// `(seq_len,)`: 1.0 for open (`rel_actions[6] > 0`), 0.0 for close: the BCE target.
     pub gripper_action: Vec<f32>,
@@ -83,11 +83,11 @@ pub struct Batch {
     pub attention_mask: Tensor,
     /// `(b, l)` u8: steps whose video target exists.
     pub target_mask: Tensor,
-    /// `(b, l, 6)` f32.
+    /// `(b, l, state.arm_dim)` f32.
     pub arm_state: Option<Tensor>,
     /// `(b, l, 2)` f32.
     pub gripper_state: Option<Tensor>,
-    /// `(b, l, 6)` f32.
+    /// `(b, l, action_head.arm_dim)` f32.
     pub arm_action: Option<Tensor>,
     /// `(b, l)` f32.
     pub gripper_action: Option<Tensor>,
@@ -160,17 +160,21 @@ impl Batch {
             .collect();
         let target: Vec<u8> = samples.iter().flat_map(|x| x.target_mask()).collect();
         let robot = |f: &dyn Fn(&RobotData) -> &Vec<f32>,
-                     width: usize|
+                     squeeze: bool|
          -> candle_core::Result<Option<Tensor>> {
             if samples.iter().any(|x| x.robot.is_none()) {
                 return Ok(None);
             }
+            let width = f(first.robot.as_ref().expect("checked")).len() / l.max(1);
             let v: Vec<f32> = samples
                 .iter()
                 .flat_map(|x| f(x.robot.as_ref().expect("checked")).clone())
                 .collect();
+            if v.len() != b * l * width {
+                candle_core::bail!("samples of different arm widths in one batch")
+            }
             let t = Tensor::from_vec(v, (b, l, width), dev)?;
-            Ok(Some(if width == 1 { t.squeeze(2)? } else { t }))
+            Ok(Some(if squeeze { t.squeeze(2)? } else { t }))
         };
         Ok(Self {
             instructions: samples.iter().map(|x| x.instruction.clone()).collect(),
@@ -180,10 +184,10 @@ impl Batch {
             future_hand_rgb: hand.map(|h| h.1),
             attention_mask: Tensor::from_vec(mask, (b, l), dev)?,
             target_mask: Tensor::from_vec(target, (b, l), dev)?.to_dtype(DType::U8)?,
-            arm_state: robot(&|r| &r.arm_state, 6)?,
-            gripper_state: robot(&|r| &r.gripper_state, 2)?,
-            arm_action: robot(&|r| &r.arm_action, 6)?,
-            gripper_action: robot(&|r| &r.gripper_action, 1)?,
+            arm_state: robot(&|r| &r.arm_state, false)?,
+            gripper_state: robot(&|r| &r.gripper_state, false)?,
+            arm_action: robot(&|r| &r.arm_action, false)?,
+            gripper_action: robot(&|r| &r.gripper_action, true)?,
             frame_ids: samples.iter().map(|x| x.frame_ids.clone()).collect(),
         })
     }

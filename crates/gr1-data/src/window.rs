@@ -12,7 +12,7 @@ use crate::augment::{draw_shift, shift, ShiftAugment};
 use crate::error::{DataError, Result};
 use crate::rng::Rng;
 use crate::sample::{RobotData, Sample};
-use crate::source::FrameSource;
+use crate::source::{FrameSource, Step};
 
 /// How windows are cut and pre-processed.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -96,7 +96,7 @@ pub fn preprocess_frame(
     index: u64,
     cfg: &WindowConfig,
 ) -> Result<(Vec<f32>, Option<Vec<f32>>)> {
-    let raw = split.read_frame(index)?;
+    let raw = split.read_step(index)?;
     let err = |e: candle_core::Error| {
         DataError::field(
             std::path::Path::new(&split.frame_label(index)),
@@ -106,11 +106,23 @@ pub fn preprocess_frame(
     };
     let st = prep(&raw.rgb_static, cfg.image_size, 0, None).map_err(err)?;
     let gr = if cfg.use_gripper {
-        Some(prep(&raw.rgb_gripper, cfg.image_size, 0, None).map_err(err)?)
+        let img = gripper_image(split, &raw)?;
+        Some(prep(img, cfg.image_size, 0, None).map_err(err)?)
     } else {
         None
     };
     Ok((st, gr))
+}
+
+/// The wrist camera of `step`, or an error saying the model needs one.
+fn gripper_image<'a>(split: &dyn FrameSource, step: &'a Step) -> Result<&'a Image> {
+    step.rgb_gripper.as_ref().ok_or_else(|| {
+        DataError::field(
+            std::path::Path::new(&split.frame_label(step.index)),
+            "<wrist camera>",
+            "the model reads a wrist camera (use_hand_rgb) and this source maps none",
+        )
+    })
 }
 
 /// Loads window `w`; `seed` drives the augmentation draw (the same seed, the same shift).
@@ -151,16 +163,15 @@ pub fn load_window(
     let mut gripper_frames = cfg.use_gripper.then(|| vec![0f32; total * frame]);
     let mut frame_valid = vec![0u8; total];
     let mut attention_mask = vec![0u8; l];
+    let (arm_s, arm_a) = split.arm_dims();
     let mut robot = RobotData {
-        arm_state: vec![0.0; l * 6],
+        arm_state: vec![0.0; l * arm_s],
         gripper_state: (0..l).flat_map(|_| gripper_one_hot(-1.0)).collect(),
-        arm_action: vec![0.0; l * 6],
+        arm_action: vec![0.0; l * arm_a],
         gripper_action: vec![0.0; l],
     };
-    let indices: Vec<(usize, u64)> = (0..total)
-        .map(|t| (t, w.start + t as u64))
-        .filter(|&(_, f)| f <= ep_end)
-        .collect();
+    let count = (total as u64).min(ep_end - w.start + 1);
+    let steps = split.read_steps(w.start, count)?;
     let map_err = |e: candle_core::Error, f: u64| {
         DataError::field(
             std::path::Path::new(&split.frame_label(f)),
@@ -168,14 +179,14 @@ pub fn load_window(
             e.to_string(),
         )
     };
-    // (step, static frame, gripper frame, raw frame) per loaded step.
-    type Loaded = (usize, Vec<f32>, Option<Vec<f32>>, crate::calvin::RawFrame);
-    let loaded: Vec<Loaded> = {
+    // (static frame, gripper frame) per loaded step.
+    type Prepared = (Vec<f32>, Option<Vec<f32>>);
+    let prepared: Vec<Prepared> = {
         use rayon::prelude::*;
-        indices
+        steps
             .par_iter()
-            .map(|&(t, f)| {
-                let raw = split.read_frame(f)?;
+            .map(|raw| {
+                let f = raw.index;
                 let st = prep(
                     &raw.rgb_static,
                     s,
@@ -186,7 +197,7 @@ pub fn load_window(
                 let gr = if cfg.use_gripper {
                     Some(
                         prep(
-                            &raw.rgb_gripper,
+                            gripper_image(split, raw)?,
                             s,
                             aug.map_or(0, |a| a.0.pad_gripper),
                             aug.map(|a| a.2),
@@ -196,11 +207,22 @@ pub fn load_window(
                 } else {
                     None
                 };
-                Ok((t, st, gr, raw))
+                Ok((st, gr))
             })
             .collect::<Result<Vec<_>>>()?
     };
-    for (t, st, gr, raw) in loaded {
+    for (t, (raw, (st, gr))) in steps.iter().zip(prepared).enumerate() {
+        if raw.arm_state.len() != arm_s || raw.arm_action.len() != arm_a {
+            return Err(DataError::field(
+                std::path::Path::new(&split.frame_label(raw.index)),
+                "<arm>",
+                format!(
+                    "expected {arm_s} arm state and {arm_a} arm action values, found {} and {}",
+                    raw.arm_state.len(),
+                    raw.arm_action.len()
+                ),
+            ));
+        }
         static_frames[t * frame..(t + 1) * frame].copy_from_slice(&st);
         if let (Some(dst), Some(gr)) = (gripper_frames.as_mut(), gr) {
             dst[t * frame..(t + 1) * frame].copy_from_slice(&gr);
@@ -210,11 +232,11 @@ pub fn load_window(
         // official padding state; their frames still serve as video targets of earlier steps.
         if t < l && raw.index <= seg.end {
             attention_mask[t] = 1;
-            robot.arm_state[t * 6..t * 6 + 6].copy_from_slice(&raw.robot_obs[..6]);
+            robot.arm_state[t * arm_s..(t + 1) * arm_s].copy_from_slice(&raw.arm_state);
             robot.gripper_state[t * 2..t * 2 + 2]
-                .copy_from_slice(&gripper_one_hot(raw.robot_obs[14]));
-            robot.arm_action[t * 6..t * 6 + 6].copy_from_slice(&raw.rel_actions[..6]);
-            robot.gripper_action[t] = if raw.rel_actions[6] > 0.0 { 1.0 } else { 0.0 };
+                .copy_from_slice(&gripper_one_hot(raw.gripper_state));
+            robot.arm_action[t * arm_a..(t + 1) * arm_a].copy_from_slice(&raw.arm_action);
+            robot.gripper_action[t] = if raw.gripper_action > 0.0 { 1.0 } else { 0.0 };
         }
     }
     let frame_ids = (0..l)

@@ -51,6 +51,20 @@ fn hub_error(file: &HubFile, message: String) -> Error {
     }
 }
 
+/// The hub client of `opts` (cache, progress bar, token, endpoint).
+fn client(opts: &HubOptions) -> std::result::Result<hf_hub::api::sync::Api, String> {
+    let mut builder = hf_hub::api::sync::ApiBuilder::new()
+        .with_cache_dir(opts.cache_dir.clone())
+        .with_progress(opts.progress)
+        .with_token(opts.token.clone());
+    if let Some(endpoint) = &opts.endpoint {
+        builder = builder.with_endpoint(endpoint.clone());
+    }
+    builder
+        .build()
+        .map_err(|e| format!("cannot set up the hub client: {e}"))
+}
+
 /// The cached copy of `file`, if there is one.
 pub fn cached(file: &HubFile, opts: &HubOptions) -> Option<PathBuf> {
     let repo_dir = opts
@@ -91,16 +105,7 @@ pub fn fetch(file: &HubFile, opts: &HubOptions) -> Result<PathBuf> {
             ),
         ));
     }
-    let mut builder = hf_hub::api::sync::ApiBuilder::new()
-        .with_cache_dir(opts.cache_dir.clone())
-        .with_progress(opts.progress)
-        .with_token(opts.token.clone());
-    if let Some(endpoint) = &opts.endpoint {
-        builder = builder.with_endpoint(endpoint.clone());
-    }
-    let api = builder
-        .build()
-        .map_err(|e| hub_error(file, format!("cannot set up the hub client: {e}")))?;
+    let api = client(opts).map_err(|e| hub_error(file, e))?;
     let repo = hf_hub::Repo::with_revision(
         file.repo.clone(),
         hf_hub::RepoType::Model,
@@ -174,4 +179,114 @@ pub fn write_cache_entry(
     std::fs::create_dir_all(p.parent().expect("snapshot folder"))?;
     std::fs::write(&p, bytes)?;
     Ok(p)
+}
+
+/// The snapshot folder of dataset `repo` at `revision` in the cache, if it holds one that has
+/// `marker` (a file every complete snapshot has, such as `meta/info.json`).
+pub fn cached_dataset(
+    repo: &str,
+    revision: &str,
+    marker: &str,
+    opts: &HubOptions,
+) -> Option<PathBuf> {
+    let repo_dir = opts
+        .cache_dir
+        .join(format!("datasets--{}", repo.replace('/', "--")));
+    let snapshot = |hash: &str| -> Option<PathBuf> {
+        let p = repo_dir.join("snapshots").join(hash.trim());
+        p.join(marker).exists().then_some(p)
+    };
+    std::fs::read_to_string(repo_dir.join("refs").join(revision))
+        .ok()
+        .and_then(|h| snapshot(&h))
+        .or_else(|| snapshot(revision))
+}
+
+/// The local folder of dataset `repo` at `revision` (a hub snapshot: every file of the repo):
+/// from the cache, or downloaded into it file by file unless offline. `marker` is a file that
+/// a complete snapshot holds.
+pub fn fetch_dataset(
+    repo: &str,
+    revision: &str,
+    marker: &str,
+    opts: &HubOptions,
+) -> Result<PathBuf> {
+    let what = HubFile {
+        repo: repo.to_string(),
+        revision: revision.to_string(),
+        file: marker.to_string(),
+    };
+    if let Some(p) = cached_dataset(repo, revision, marker, opts) {
+        return Ok(p);
+    }
+    if opts.offline {
+        return Err(hub_error(
+            &what,
+            format!(
+                "dataset {repo}@{revision} is not in the hub cache {} and HF_HUB_OFFLINE is set, \
+                 so it cannot be downloaded; fetch it on a connected machine \
+                 (`huggingface-cli download --repo-type dataset {repo} --revision {revision}`) \
+                 and copy the cache folder, or pass the local folder",
+                opts.cache_dir.display()
+            ),
+        ));
+    }
+    let api = client(opts).map_err(|e| hub_error(&what, e))?;
+    let api = api.repo(hf_hub::Repo::with_revision(
+        repo.to_string(),
+        hf_hub::RepoType::Dataset,
+        revision.to_string(),
+    ));
+    let endpoint = opts.endpoint.as_deref().unwrap_or("https://huggingface.co");
+    let info = api.info().map_err(|e| {
+        hub_error(
+            &what,
+            format!("cannot list the dataset's files at {endpoint}: {e}"),
+        )
+    })?;
+    let mut root = None;
+    for s in &info.siblings {
+        let local = api.get(&s.rfilename).map_err(|e| {
+            hub_error(
+                &what,
+                format!("download of {} from {endpoint} failed: {e}", s.rfilename),
+            )
+        })?;
+        // snapshots/<commit>/<rfilename>: the snapshot folder is what is left of the path.
+        let depth = Path::new(&s.rfilename).components().count();
+        root = local.ancestors().nth(depth).map(Path::to_path_buf);
+    }
+    root.filter(|r| r.join(marker).exists())
+        .ok_or_else(|| hub_error(&what, format!("the dataset has no {marker} after download")))
+}
+
+/// Creates a dataset cache entry for tests and air-gapped sites: `refs/<revision>` = `hash`,
+/// and `snapshots/<hash>/` a copy of the folder `from`.
+pub fn write_dataset_cache_entry(
+    cache_dir: &Path,
+    repo: &str,
+    revision: &str,
+    hash: &str,
+    from: &Path,
+) -> std::io::Result<PathBuf> {
+    let repo_dir = cache_dir.join(format!("datasets--{}", repo.replace('/', "--")));
+    let ref_path = repo_dir.join("refs").join(revision);
+    std::fs::create_dir_all(ref_path.parent().expect("refs folder"))?;
+    std::fs::write(&ref_path, hash)?;
+    let root = repo_dir.join("snapshots").join(hash);
+    fn copy(from: &Path, to: &Path) -> std::io::Result<()> {
+        std::fs::create_dir_all(to)?;
+        for e in std::fs::read_dir(from)? {
+            let e = e?;
+            let dst = to.join(e.file_name());
+            if e.file_type()?.is_dir() {
+                copy(&e.path(), &dst)?;
+            } else {
+                std::fs::copy(e.path(), dst)?;
+            }
+        }
+        Ok(())
+    }
+    copy(from, &root)?;
+    Ok(root)
 }

@@ -97,17 +97,18 @@ pub struct InputStats {
     pub timestep_scale: Option<f32>,
 }
 
-/// The inputs of a set of samples: arm `(k*6)` and gripper `(k*2)` states of the valid steps,
-/// and the CLIP features `(m, d)` of the distinct instructions (None for fewer than two).
+/// The inputs of a set of samples: arm `(k*arm_dim)` and gripper `(k*2)` states of the valid
+/// steps, and the CLIP features `(m, d)` of the distinct instructions (None for fewer than two).
 struct Inputs {
     arm: Vec<f32>,
+    arm_dim: usize,
     gripper: Vec<f32>,
     language: Option<Tensor>,
 }
 
 impl Inputs {
     fn of(trainer: &Trainer, samples: &[Sample]) -> Result<Self> {
-        let (arm, gripper) = valid_states(samples);
+        let (arm, arm_dim, gripper) = valid_states(samples);
         let texts = distinct_instructions(samples);
         let language = if texts.len() < 2 {
             None
@@ -117,19 +118,21 @@ impl Inputs {
         };
         Ok(Self {
             arm,
+            arm_dim,
             gripper,
             language,
         })
     }
 
     fn stats(&self) -> Result<InputStats> {
-        let arm: Vec<Vec<f32>> = self.arm.chunks(6).map(<[f32]>::to_vec).collect();
+        let d = self.arm_dim.max(1);
+        let arm: Vec<Vec<f32>> = self.arm.chunks(d).map(<[f32]>::to_vec).collect();
         let language = match &self.language {
             Some(f) => Moments::of(&f.to_vec2()?, f.dim(1)?),
             None => None,
         };
         Ok(InputStats {
-            arm_state: Moments::of(&arm, 6),
+            arm_state: Moments::of(&arm, d),
             language,
             ..Default::default()
         })
@@ -236,20 +239,24 @@ pub(crate) fn standardise(trainer: &mut Trainer, samples: &[Sample]) -> Result<I
     Ok(stats)
 }
 
-/// The arm `(k*6)` and gripper `(k*2)` states of the valid steps of `samples`.
-fn valid_states(samples: &[Sample]) -> (Vec<f32>, Vec<f32>) {
+/// The arm `(k*arm_dim)` states, `arm_dim` and the gripper `(k*2)` states of the valid steps of
+/// `samples`.
+fn valid_states(samples: &[Sample]) -> (Vec<f32>, usize, Vec<f32>) {
     let (mut arm, mut gripper) = (Vec::new(), Vec::new());
+    let mut arm_dim = 0;
     for s in samples {
         if let Some(r) = &s.robot {
+            let d = r.arm_state.len() / s.seq_len.max(1);
+            arm_dim = d;
             for t in 0..s.seq_len {
                 if s.attention_mask.get(t) == Some(&1) {
-                    arm.extend_from_slice(&r.arm_state[t * 6..t * 6 + 6]);
+                    arm.extend_from_slice(&r.arm_state[t * d..(t + 1) * d]);
                     gripper.extend_from_slice(&r.gripper_state[t * 2..t * 2 + 2]);
                 }
             }
         }
     }
-    (arm, gripper)
+    (arm, arm_dim, gripper)
 }
 
 fn distinct_instructions(samples: &[Sample]) -> Vec<String> {

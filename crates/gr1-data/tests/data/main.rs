@@ -4,4 +4,5 @@
 mod calvin;
 mod calvin_writer;
 mod hostile;
+mod lerobot;
 mod logs_and_clips;

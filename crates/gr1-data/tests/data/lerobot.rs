@@ -1,0 +1,325 @@
+//! The LeRobot reader against datasets written by the real `lerobot` package
+//! (scripts/make_lerobot_fixture.py): the values `LeRobotDataset[i]` returned are recorded in
+//! each fixture's `expected.json`, the frames it decoded beside it.
+
+use std::path::{Path, PathBuf};
+
+use gr1_data::lerobot::{LeRobotDataset, Mapping};
+use gr1_data::npy::read_npy;
+use gr1_data::source::FrameSource;
+use gr1_testkit::fixture;
+
+/// Whether ffmpeg is there to decode the videos; CI sets GR1_REQUIRE_FFMPEG=1 so that a
+/// missing one fails instead of skipping.
+pub fn have_ffmpeg() -> bool {
+    match gr1_data::lerobot::video::ffmpeg() {
+        Ok(_) => true,
+        Err(e) => {
+            assert!(
+                std::env::var_os("GR1_REQUIRE_FFMPEG").is_none(),
+                "GR1_REQUIRE_FFMPEG is set and {e}"
+            );
+            eprintln!("skipped: {e}");
+            false
+        }
+    }
+}
+
+fn expected(dir: &Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(dir.join("expected.json")).unwrap()).unwrap()
+}
+
+fn floats(v: &serde_json::Value) -> Vec<f32> {
+    v.as_array()
+        .unwrap()
+        .iter()
+        .map(|x| x.as_f64().unwrap() as f32)
+        .collect()
+}
+
+/// Checks every recorded frame of `dir`: index, episode, task, the raw state and action, and
+/// each camera within `tolerance` uint8 levels of the frame LeRobot decoded.
+fn check_against_lerobot(dir: &Path, tolerance: u8) -> LeRobotDataset {
+    let ds = LeRobotDataset::open(dir, None).unwrap();
+    let exp = expected(dir);
+    assert_eq!(
+        ds.num_frames(),
+        exp["dataset"]["num_frames"].as_u64().unwrap()
+    );
+    assert_eq!(
+        ds.episodes().len() as u64,
+        exp["dataset"]["num_episodes"].as_u64().unwrap()
+    );
+    for f in exp["frames"].as_array().unwrap() {
+        let i = f["index"].as_u64().unwrap();
+        let e = f["episode_index"].as_u64().unwrap() as usize;
+        let (start, _) = ds.episodes()[e];
+        assert_eq!(i - start, f["frame_index"].as_u64().unwrap(), "frame {i}");
+        assert_eq!(ds.task_of(i), f["task"].as_str(), "frame {i}");
+        assert!((ds.timestamp(i).unwrap() - f["timestamp"].as_f64().unwrap()).abs() < 1e-6);
+        assert_eq!(ds.raw_state(i).unwrap(), floats(&f["observation.state"]));
+        assert_eq!(ds.raw_action_vector(i).unwrap(), floats(&f["action"]));
+        for (key, img) in f["images"].as_object().unwrap() {
+            let want = read_npy(&dir.join(img["expected"].as_str().unwrap())).unwrap();
+            let got = &ds.camera_frames(key, i, 1).unwrap()[0];
+            assert_eq!([got.height, got.width, 3], want.shape[..]);
+            let worst = got
+                .pixels
+                .iter()
+                .zip(&want.data)
+                .map(|(a, b)| a.abs_diff(*b))
+                .max()
+                .unwrap();
+            assert!(
+                worst <= tolerance,
+                "{}: frame {i} {key} differs from LeRobot's by {worst} levels",
+                dir.display()
+            );
+        }
+    }
+    ds
+}
+
+/// How far gr1's frames may lie from LeRobot's: ffmpeg decodes the same AV1 stream LeRobot's
+/// torchcodec does; with ffmpeg 9.0.2 (imageio-ffmpeg) and Debian's 5.1.9 the frames are
+/// identical, and 2 levels leave room for another build's colour conversion rounding.
+const CODEC_LEVELS: u8 = 2;
+
+fn v30() -> PathBuf {
+    fixture("lerobot/v30")
+}
+
+#[test]
+fn v30_video_dataset_reads_as_lerobot_does() {
+    if !have_ffmpeg() {
+        return;
+    }
+    let ds = check_against_lerobot(&v30(), CODEC_LEVELS);
+    // Several episodes share one mp4 per camera: episode 1 starts later in the same file.
+    let (a, b) = (&ds.episode_table[0], &ds.episode_table[1]);
+    let key = "observation.images.top";
+    assert_eq!(a.videos[key].0, b.videos[key].0);
+    assert!(b.videos[key].1 > 0.0);
+}
+
+#[test]
+fn proposed_mapping_reads_names_and_shapes() {
+    let (_, m, why) = gr1_data::lerobot::propose(&v30()).unwrap();
+    assert_eq!(m.static_camera, "observation.images.top");
+    assert_eq!(m.wrist_camera.as_deref(), Some("observation.images.wrist"));
+    assert_eq!(
+        (m.state_arm.clone(), m.state_gripper),
+        ((0..6).collect(), Some(6))
+    );
+    assert_eq!(
+        (m.action_arm.clone(), m.action_gripper),
+        ((0..6).collect(), Some(6))
+    );
+    assert!(m.normalize);
+    assert!(
+        why.iter()
+            .any(|w| w.contains("gripper = dim 6 (`gripper`)")),
+        "{why:?}"
+    );
+}
+
+#[test]
+fn mapping_overrides_and_their_errors() {
+    let (info, mut m, _) = gr1_data::lerobot::propose(&v30()).unwrap();
+    m.apply(&info, "observation.images.wrist=none").unwrap();
+    assert_eq!(m.wrist_camera, None);
+    m.apply(&info, "observation.state[0:5]=arm").unwrap();
+    assert_eq!(m.state_arm, vec![0, 1, 2, 3, 4]);
+    m.apply(&info, "gripper=arm").unwrap();
+    assert_eq!(m.action_arm_dim(), 7);
+    m.apply(&info, "gripper.open=below").unwrap();
+    let json = serde_json::to_string(&m).unwrap();
+    assert_eq!(serde_json::from_str::<Mapping>(&json).unwrap(), m);
+    for (spec, says) in [
+        (
+            "observation.images.nope=static",
+            "no feature `observation.images.nope`",
+        ),
+        ("observation.state=static", "is not a camera"),
+        ("observation.state[9]=gripper", "has 7 dims, no dim 9"),
+        ("observation.state[3:1]=arm", "the range 3:1 is empty"),
+        ("actions=minus_state", "pairs the arm dims"),
+        ("frobnicate", "expected KEY=ROLE"),
+    ] {
+        let e = m.clone().apply(&info, spec).unwrap_err();
+        assert!(e.contains(says), "{spec}: {e}");
+    }
+}
+
+#[test]
+fn steps_are_normalised_with_the_dataset_statistics() {
+    if !have_ffmpeg() {
+        return;
+    }
+    let ds = LeRobotDataset::open(&v30(), None).unwrap();
+    let n = &ds.normalization;
+    assert_eq!(n.source, "meta/stats.json");
+    let raw = ds.raw_state(12).unwrap().to_vec();
+    let act = ds.raw_action_vector(12).unwrap().to_vec();
+    let s = ds.read_step(12).unwrap();
+    for (j, r) in raw.iter().take(6).enumerate() {
+        let want = (*r as f64 - n.state_mean[j]) / (n.state_std[j] + 1e-8);
+        assert!((s.arm_state[j] as f64 - want).abs() < 1e-5);
+    }
+    let thr = ds.mapping.gripper.action_threshold;
+    assert_eq!(
+        s.gripper_action,
+        if act[6] as f64 > thr { 1.0 } else { -1.0 }
+    );
+    // Back in the dataset's units.
+    let units = ds.action_units();
+    let back = units.action(&s.arm_action, s.gripper_action, Some(&raw));
+    for j in 0..6 {
+        assert!(
+            (back[j] - act[j] as f64).abs() < 1e-5,
+            "{j}: {} vs {}",
+            back[j],
+            act[j]
+        );
+    }
+    // A window read in one pass equals frames read one by one.
+    let run = ds.read_steps(12, 4).unwrap();
+    for (k, step) in run.iter().enumerate() {
+        assert_eq!(step, &ds.read_step(12 + k as u64).unwrap());
+    }
+}
+
+#[test]
+fn v21_per_episode_files_read_as_lerobot_does() {
+    if !have_ffmpeg() {
+        return;
+    }
+    let ds = check_against_lerobot(&fixture("lerobot/v21"), CODEC_LEVELS);
+    // v2.1 has no stats.json: the per-episode statistics are pooled.
+    assert_eq!(
+        ds.normalization.source,
+        "meta/episodes_stats.jsonl (pooled)"
+    );
+    let v30 = LeRobotDataset::open(&v30(), None).unwrap();
+    for (a, b) in ds
+        .normalization
+        .state_mean
+        .iter()
+        .zip(&v30.normalization.state_mean)
+    {
+        assert!((a - b).abs() < 1e-6, "{a} vs {b}");
+    }
+    for (a, b) in ds
+        .normalization
+        .state_std
+        .iter()
+        .zip(&v30.normalization.state_std)
+    {
+        assert!((a - b).abs() < 1e-4 * b.max(1e-3), "{a} vs {b}");
+    }
+}
+
+#[test]
+fn parquet_images_read_as_lerobot_does() {
+    let dir = fixture("lerobot/v30_images");
+    let ds = check_against_lerobot(&dir, 0);
+    assert_eq!(ds.mapping.static_camera, "observation.images.image");
+    assert_eq!(
+        ds.mapping.wrist_camera.as_deref(),
+        Some("observation.images.wrist_image")
+    );
+    // LIBERO-style: two finger dims, the first is the gripper, the second is left out.
+    assert_eq!(ds.mapping.state_gripper, Some(6));
+    assert_eq!(ds.arm_dims(), (6, 6));
+}
+
+fn copy_dir(from: &Path, to: &Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for e in std::fs::read_dir(from).unwrap() {
+        let e = e.unwrap();
+        let dst = to.join(e.file_name());
+        if e.path().is_dir() {
+            copy_dir(&e.path(), &dst);
+        } else {
+            std::fs::copy(e.path(), dst).unwrap();
+        }
+    }
+}
+
+fn open_err(dir: &Path) -> String {
+    match LeRobotDataset::open(dir, None) {
+        Ok(ds) => match ds.read_steps(0, 3) {
+            Ok(_) => panic!("{} opened and read", dir.display()),
+            Err(e) => e.to_string(),
+        },
+        Err(e) => e.to_string(),
+    }
+}
+
+#[test]
+fn broken_datasets_get_errors_naming_file_and_field() {
+    let tmp = tempfile::tempdir().unwrap();
+    let fresh = |name: &str| {
+        let d = tmp.path().join(name);
+        copy_dir(&v30(), &d);
+        d
+    };
+    let edit_info = |d: &Path, from: &str, to: &str| {
+        let p = d.join("meta/info.json");
+        let s = std::fs::read_to_string(&p).unwrap();
+        assert!(s.contains(from));
+        std::fs::write(&p, s.replacen(from, to, 1)).unwrap();
+    };
+
+    let d = fresh("version");
+    edit_info(&d, "\"v3.0\"", "\"v1.6\"");
+    let e = open_err(&d);
+    assert!(
+        e.contains("info.json") && e.contains("codebase_version") && e.contains("v1.6"),
+        "{e}"
+    );
+
+    let d = fresh("truncated");
+    let p = d.join("data/chunk-000/file-000.parquet");
+    let bytes = std::fs::read(&p).unwrap();
+    std::fs::write(&p, &bytes[..bytes.len() / 2]).unwrap();
+    let e = open_err(&d);
+    assert!(
+        e.contains("file-000.parquet") && e.contains("<parquet>"),
+        "{e}"
+    );
+
+    let d = fresh("bad_fps");
+    edit_info(&d, "\"fps\": 10", "\"fps\": -3");
+    let e = open_err(&d);
+    assert!(e.contains("`fps`") && e.contains("positive"), "{e}");
+
+    let d = fresh("huge_camera");
+    edit_info(&d, "48,\n", "100000,\n");
+    let e = open_err(&d);
+    assert!(e.contains("features.observation.images.top.shape"), "{e}");
+
+    if have_ffmpeg() {
+        let d = fresh("no_video");
+        std::fs::remove_file(d.join("videos/observation.images.top/chunk-000/file-000.mp4"))
+            .unwrap();
+        let e = open_err(&d);
+        assert!(
+            e.contains("file-000.mp4") && e.contains("no such video"),
+            "{e}"
+        );
+
+        let d = fresh("wrong_size");
+        edit_info(&d, "48,\n", "40,\n");
+        let e = open_err(&d);
+        assert!(e.contains("of another size than info.json says"), "{e}");
+    }
+
+    let d = fresh("no_info");
+    std::fs::remove_file(d.join("meta/info.json")).unwrap();
+    let e = open_err(&d);
+    assert!(
+        e.contains("not a LeRobot dataset (no meta/info.json)"),
+        "{e}"
+    );
+}
