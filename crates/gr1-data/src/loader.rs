@@ -17,6 +17,15 @@ pub trait SampleSource: Send + Sync + 'static {
     fn len(&self) -> usize;
     /// Loads item `i`.
     fn load(&self, i: usize, seed: u64) -> Result<Sample>;
+    /// Loads a batch of `(item, seed)`, one result per item in order. The default loads them
+    /// in parallel one by one; a source whose reads are cheaper together (video decoded by
+    /// one ffmpeg process for many windows) overrides it.
+    fn load_batch(&self, items: &[(usize, u64)]) -> Vec<Result<Sample>> {
+        items
+            .par_iter()
+            .map(|&(i, seed)| self.load(i, seed))
+            .collect()
+    }
     /// Whether there is no item.
     fn is_empty(&self) -> bool {
         self.len() == 0
@@ -122,10 +131,11 @@ pub fn spawn_epoch_shard(
         {
             let chunk = &global[shard.range(global.len())];
             let loaded = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-                chunk
-                    .par_iter()
-                    .map(|&i| source.load(i, cfg.seed ^ (epoch << 32) ^ i as u64))
-                    .collect::<Vec<Result<Sample>>>()
+                let items: Vec<(usize, u64)> = chunk
+                    .iter()
+                    .map(|&i| (i, cfg.seed ^ (epoch << 32) ^ i as u64))
+                    .collect();
+                source.load_batch(&items)
             }));
             let results = match loaded {
                 Ok(r) => r,

@@ -63,6 +63,15 @@ pub trait FrameSource: Sync + Send {
             .map(|i| self.read_step(i))
             .collect()
     }
+    /// Decodes several runs `(first, count)` at once (a training batch's windows), one result
+    /// per run in order; the default reads them in parallel one by one, a video source decodes
+    /// many runs per ffmpeg process.
+    fn read_windows(&self, runs: &[(u64, u64)]) -> Vec<Result<Vec<Step>>> {
+        use rayon::prelude::*;
+        runs.par_iter()
+            .map(|&(first, count)| self.read_steps(first, count))
+            .collect()
+    }
     /// `(arm state, arm action)` widths of its steps.
     fn arm_dims(&self) -> (usize, usize) {
         (6, 6)

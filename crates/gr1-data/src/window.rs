@@ -132,21 +132,54 @@ pub fn load_window(
     cfg: &WindowConfig,
     seed: u64,
 ) -> Result<Sample> {
-    let seg = split
+    let (first, count) = window_frames(split, w, cfg)?;
+    build_window(split, w, cfg, seed, split.read_steps(first, count)?)
+}
+
+/// The frames window `w` reads: `(first, count)`, within its episode.
+pub fn window_frames(
+    split: &dyn FrameSource,
+    w: WindowRef,
+    cfg: &WindowConfig,
+) -> Result<(u64, u64)> {
+    split
         .segments()
         .get(w.segment)
         .ok_or_else(|| DataError::Dataset {
             path: split.location().to_path_buf(),
             message: format!("no segment {}", w.segment),
         })?;
-    let (_, ep_end) = split
-        .episode_of(w.start)
+    let (_, ep_end) = episode_end(split, w)?;
+    Ok((
+        w.start,
+        ((cfg.seq_len + cfg.delta_t) as u64).min(ep_end - w.start + 1),
+    ))
+}
+
+fn episode_end(split: &dyn FrameSource, w: WindowRef) -> Result<(u64, u64)> {
+    split.episode_of(w.start).ok_or_else(|| DataError::Dataset {
+        path: split.location().to_path_buf(),
+        message: format!(
+            "frame {} of segment {} lies in no episode of ep_start_end_ids.npy",
+            w.start, w.segment
+        ),
+    })
+}
+
+/// Window `w` made from its decoded `steps` (those [`window_frames`] names).
+pub fn build_window(
+    split: &dyn FrameSource,
+    w: WindowRef,
+    cfg: &WindowConfig,
+    seed: u64,
+    steps: Vec<Step>,
+) -> Result<Sample> {
+    let seg = split
+        .segments()
+        .get(w.segment)
         .ok_or_else(|| DataError::Dataset {
             path: split.location().to_path_buf(),
-            message: format!(
-                "frame {} of segment {} lies in no episode of ep_start_end_ids.npy",
-                w.start, w.segment
-            ),
+            message: format!("no segment {}", w.segment),
         })?;
     let (l, d, s) = (cfg.seq_len, cfg.delta_t, cfg.image_size);
     let frame = 3 * s * s;
@@ -170,8 +203,6 @@ pub fn load_window(
         arm_action: vec![0.0; l * arm_a],
         gripper_action: vec![0.0; l],
     };
-    let count = (total as u64).min(ep_end - w.start + 1);
-    let steps = split.read_steps(w.start, count)?;
     let map_err = |e: candle_core::Error, f: u64| {
         DataError::field(
             std::path::Path::new(&split.frame_label(f)),
@@ -274,5 +305,29 @@ impl crate::loader::SampleSource for WindowSource {
     }
     fn load(&self, i: usize, seed: u64) -> Result<Sample> {
         load_window(self.source.as_ref(), self.windows[i], &self.cfg, seed)
+    }
+    /// The batch's frames are read together ([`FrameSource::read_windows`]), then each window
+    /// is made in parallel.
+    fn load_batch(&self, items: &[(usize, u64)]) -> Vec<Result<Sample>> {
+        use rayon::prelude::*;
+        let src = self.source.as_ref();
+        let ranges: Vec<Result<(u64, u64)>> = items
+            .iter()
+            .map(|&(i, _)| window_frames(src, self.windows[i], &self.cfg))
+            .collect();
+        let ok: Vec<(u64, u64)> = ranges
+            .iter()
+            .filter_map(|r| r.as_ref().ok().copied())
+            .collect();
+        let mut read = src.read_windows(&ok).into_iter();
+        let steps: Vec<Result<Vec<Step>>> = ranges
+            .into_iter()
+            .map(|r| r.and_then(|_| read.next().expect("one result per range")))
+            .collect();
+        items
+            .par_iter()
+            .zip(steps)
+            .map(|(&(i, seed), steps)| build_window(src, self.windows[i], &self.cfg, seed, steps?))
+            .collect()
     }
 }

@@ -37,7 +37,9 @@ pub struct DataSummary {
     pub clip_count: usize,
 }
 
-fn write_split(
+/// Writes `count` episodes of `cfg`'s world, from episode index `first` on, as a CALVIN split
+/// folder `dir` at camera `sizes`; returns the frames and annotated segments written.
+pub fn write_split(
     dir: &Path,
     cfg: &DemoConfig,
     first: u64,

@@ -115,7 +115,7 @@ fn cache_features(trainer: &mut Trainer, data: &Path, dir: &Path, ui: &mut dyn U
     let fingerprint = encoder_fingerprint(&trainer.frozen_tensors())?;
     let cache_dir = dir.join(&fingerprint[..16]);
     if !cache_dir.exists() {
-        let frames = gr1_train::sources::open_frames(data)?;
+        let frames = gr1_train::sources::open_frames(data, None)?;
         ui.stage("caching encoder features", frames.num_frames());
         build(
             frames.as_ref(),
@@ -179,7 +179,14 @@ pub fn run_demo(cfg: &DemoConfig, out: &Path, ui: &mut dyn Ui) -> Result<DemoRep
     // Video generative pre-training on the clips.
     let t = Instant::now();
     let pre_cfg = train_config(cfg, Stage::Pretrain, cfg.pretrain_steps, data.clip_count);
-    let (clips, _) = open_source(&data.clips, Stage::Pretrain, &model_cfg, &pre_cfg, None)?;
+    let (clips, _) = open_source(
+        &data.clips,
+        Stage::Pretrain,
+        &model_cfg,
+        &pre_cfg,
+        None,
+        None,
+    )?;
     let mut pre = Trainer::fresh(&model_cfg, pre_cfg, ClipTokenizer::embedded())?;
     let s = train(
         "pre-training on clips",
@@ -202,12 +209,14 @@ pub fn run_demo(cfg: &DemoConfig, out: &Path, ui: &mut dyn Ui) -> Result<DemoRep
         &model_cfg,
         &ft_cfg,
         None,
+        None,
     )?;
     let (val_source, _) = open_source(
         &data.mcap_validation,
         Stage::Finetune,
         &model_cfg,
         &ft_cfg,
+        None,
         None,
     )?;
     let val = validation_batches(val_source.as_ref(), 2, cfg.batch_size)?;

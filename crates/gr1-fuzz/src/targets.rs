@@ -697,7 +697,7 @@ impl Target for Wire {
     fn run(&self, input: &[u8]) -> Result<(), String> {
         let limits = gr1_policy::wire::WireLimits::default();
         let v = gr1_policy::wire::from_bytes_within(input, &limits).map_err(text)?;
-        let req = gr1_policy::server::parse_request(&v).map_err(text)?;
+        let req = gr1_policy::server::parse_request(&v, None).map_err(text)?;
         for img in
             std::iter::once(&req.observation.rgb_static).chain(req.observation.rgb_gripper.as_ref())
         {

@@ -117,7 +117,9 @@ pub fn synthetic_observation(step: usize) -> crate::policy::Observation {
     crate::policy::Observation {
         rgb_static: frame(200, 0),
         rgb_gripper: Some(frame(84, 1)),
-        arm: std::array::from_fn(|i| (i as f32 + step as f32 * 0.1).sin()),
+        arm: (0..6)
+            .map(|i| (i as f32 + step as f32 * 0.1).sin())
+            .collect(),
         gripper: if step % 8 < 4 { 1.0 } else { -1.0 },
     }
 }

@@ -112,19 +112,31 @@ pub fn observation(
     Value::Map(items)
 }
 
-/// The 7 action values of a reply.
+/// The 7 action values of a reply (CALVIN's units).
 pub fn actions(reply: &Value) -> Result<[f32; 7], ClientError> {
+    let v = action_vector(reply)?;
+    if v.len() != 7 {
+        return Err(ClientError::Reply(format!(
+            "{} action values, expected 7",
+            v.len()
+        )));
+    }
+    Ok(std::array::from_fn(|i| v[i]))
+}
+
+/// The action vector of a reply (`actions` of shape `[1, n]`).
+pub fn action_vector(reply: &Value) -> Result<Vec<f32>, ClientError> {
     let arr =
         wire::get(reply, "actions").ok_or_else(|| ClientError::Reply("no `actions`".into()))?;
     let a = wire::ndarray(arr, "actions").map_err(|e| ClientError::Reply(e.to_string()))?;
     let v = a
         .to_f32("actions")
         .map_err(|e| ClientError::Reply(e.to_string()))?;
-    if a.shape != [1, 7] {
+    if a.shape.len() != 2 || a.shape[0] != 1 {
         return Err(ClientError::Reply(format!(
-            "actions of shape {:?}, expected [1, 7]",
+            "actions of shape {:?}, expected [1, n]",
             a.shape
         )));
     }
-    Ok(std::array::from_fn(|i| v[i]))
+    Ok(v)
 }

@@ -17,7 +17,7 @@
 //! let mut policy = Gr1Policy::new(Arc::new(model), Arc::new(ClipTokenizer::embedded()), InferenceMode::Cached);
 //! policy.reset("open the drawer")?;
 //! let frame = |side: usize| Image { height: side, width: side, pixels: vec![128; side * side * 3] };
-//! let obs = Observation { rgb_static: frame(200), rgb_gripper: Some(frame(84)), arm: [0.0; 6], gripper: 1.0 };
+//! let obs = Observation { rgb_static: frame(200), rgb_gripper: Some(frame(84)), arm: vec![0.0; 6], gripper: 1.0 };
 //! let action = policy.step(&obs)?;
 //! assert!(action.gripper == 1.0 || action.gripper == -1.0);
 //! # Ok(())

@@ -58,20 +58,18 @@ pub struct Observation {
     pub rgb_static: Image,
     /// The gripper camera (CALVIN `rgb_gripper`, 84 x 84); required when the model uses it.
     pub rgb_gripper: Option<Image>,
-    /// `robot_obs[0:6]`: tcp position and Euler angles, raw.
-    pub arm: [f32; 6],
+    /// The arm state as the model reads it (`state.arm_dim` values; CALVIN: `robot_obs[0:6]`,
+    /// tcp position and Euler angles, raw).
+    pub arm: Vec<f32>,
     /// `robot_obs[14]`: the gripper action, -1 closed, +1 open.
     pub gripper: f32,
 }
 
 impl Observation {
     /// Arm and gripper from CALVIN's 15-value `robot_obs`, or from 7 values (arm 6 + gripper).
-    pub fn state_from_slice(state: &[f32]) -> Result<([f32; 6], f32), PolicyError> {
+    pub fn state_from_slice(state: &[f32]) -> Result<(Vec<f32>, f32), PolicyError> {
         match state.len() {
-            15 | 7 => {
-                let arm = std::array::from_fn(|i| state[i]);
-                Ok((arm, state[state.len() - 1]))
-            }
+            15 | 7 => Ok((state[..6].to_vec(), state[state.len() - 1])),
             n => Err(PolicyError::Observation {
                 field: "state",
                 message: format!(
@@ -83,10 +81,11 @@ impl Observation {
 }
 
 /// The action sent to the robot: CALVIN `rel_actions` convention.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct Action {
-    /// Relative position (3) and Euler (3) deltas, raw model outputs.
-    pub arm: [f32; 6],
+    /// The arm action, raw model outputs (`action_head.arm_dim` values; CALVIN: relative
+    /// position (3) and Euler (3) deltas).
+    pub arm: Vec<f32>,
     /// +1 open, -1 close.
     pub gripper: f32,
     /// The gripper logit before thresholding.
@@ -94,11 +93,10 @@ pub struct Action {
 }
 
 impl Action {
-    /// The 7-vector `[arm..., gripper]` a CALVIN environment takes.
-    pub fn to_vec(&self) -> [f32; 7] {
-        let mut v = [0f32; 7];
-        v[..6].copy_from_slice(&self.arm);
-        v[6] = self.gripper;
+    /// `[arm..., gripper]`: the 7-vector a CALVIN environment takes.
+    pub fn to_vec(&self) -> Vec<f32> {
+        let mut v = self.arm.clone();
+        v.push(self.gripper);
         v
     }
 }
@@ -132,7 +130,7 @@ enum Frame {
     Raw {
         rgb: Tensor,
         hand: Option<Tensor>,
-        arm: [f32; 6],
+        arm: Vec<f32>,
         gripper: f32,
     },
 }
@@ -239,6 +237,16 @@ impl Gr1Policy {
                 message: "missing; the model uses the gripper camera".into(),
             });
         }
+        let arm_dim = self.model.config().state.arm_dim;
+        if obs.arm.len() != arm_dim {
+            return Err(PolicyError::Observation {
+                field: "state",
+                message: format!(
+                    "{} arm values, the model reads {arm_dim} (state.arm_dim)",
+                    obs.arm.len()
+                ),
+            });
+        }
         if obs.arm.iter().chain([&obs.gripper]).any(|v| !v.is_finite()) {
             return Err(PolicyError::Observation {
                 field: "state",
@@ -257,7 +265,7 @@ impl Gr1Policy {
             InferenceMode::Uncached => Frame::Raw {
                 rgb,
                 hand,
-                arm: obs.arm,
+                arm: obs.arm.clone(),
                 gripper: obs.gripper,
             },
         };
@@ -280,10 +288,10 @@ impl Gr1Policy {
         })
     }
 
-    fn state_tensors(&self, arm: &[f32; 6], gripper: f32) -> Result<RobotState, PolicyError> {
+    fn state_tensors(&self, arm: &[f32], gripper: f32) -> Result<RobotState, PolicyError> {
         let dev = self.device();
         Ok(RobotState {
-            arm: Tensor::from_vec(arm.to_vec(), (1, 1, 6), &dev)?,
+            arm: Tensor::from_vec(arm.to_vec(), (1, 1, arm.len()), &dev)?,
             gripper: Tensor::from_vec(gripper_one_hot(gripper).to_vec(), (1, 1, 2), &dev)?,
         })
     }
@@ -307,7 +315,7 @@ impl Gr1Policy {
         Ok(Frame::Encoded { frame, hand, state })
     }
 
-    fn act_cached(&self) -> Result<([f32; 6], f32), PolicyError> {
+    fn act_cached(&self) -> Result<(Vec<f32>, f32), PolicyError> {
         let core = &self.model.core;
         let l = self.history.len();
         let (mut cls, mut patches, mut hcls, mut hpatches, mut states) =
@@ -350,13 +358,14 @@ impl Gr1Policy {
         last_action(&out, l - 1)
     }
 
-    fn act_uncached(&self, instruction: &str) -> Result<([f32; 6], f32), PolicyError> {
+    fn act_uncached(&self, instruction: &str) -> Result<(Vec<f32>, f32), PolicyError> {
         let cfg = self.model.config();
         let (l, n) = (cfg.seq_len, self.history.len());
+        let d = cfg.state.arm_dim;
         let dev = self.device();
         let s = cfg.mae.img_size;
         let zeros = Tensor::zeros((3, s, s), DType::F32, &dev)?;
-        let (mut rgb, mut hand, mut arm, mut grip) = (vec![], vec![], vec![0f32; l * 6], vec![]);
+        let (mut rgb, mut hand, mut arm, mut grip) = (vec![], vec![], vec![0f32; l * d], vec![]);
         for (t, f) in self.history.iter().enumerate() {
             if let Frame::Raw {
                 rgb: r,
@@ -367,7 +376,7 @@ impl Gr1Policy {
             {
                 rgb.push(r.clone());
                 hand.push(h.clone().unwrap_or_else(|| zeros.clone()));
-                arm[t * 6..t * 6 + 6].copy_from_slice(a);
+                arm[t * d..(t + 1) * d].copy_from_slice(a);
                 grip.extend(gripper_one_hot(*gripper));
             }
         }
@@ -385,7 +394,7 @@ impl Gr1Policy {
                 .then(|| Tensor::stack(&hand, 0).and_then(|t| t.unsqueeze(0)))
                 .transpose()?,
             state: Some(RobotState {
-                arm: Tensor::from_vec(arm, (1, l, 6), &dev)?,
+                arm: Tensor::from_vec(arm, (1, l, d), &dev)?,
                 gripper: Tensor::from_vec(grip, (1, l, 2), &dev)?,
             }),
             language: self.tokens(instruction)?,
@@ -398,7 +407,7 @@ impl Gr1Policy {
     }
 }
 
-fn last_action(out: &gr1_model::Gr1Outputs, t: usize) -> Result<([f32; 6], f32), PolicyError> {
+fn last_action(out: &gr1_model::Gr1Outputs, t: usize) -> Result<(Vec<f32>, f32), PolicyError> {
     let arm = out
         .arm_action_preds
         .as_ref()
@@ -413,5 +422,5 @@ fn last_action(out: &gr1_model::Gr1Outputs, t: usize) -> Result<([f32; 6], f32),
         .get(0)?
         .get(t)?
         .to_vec1::<f32>()?[0];
-    Ok((std::array::from_fn(|i| arm[i]), logit))
+    Ok((arm, logit))
 }

@@ -34,7 +34,7 @@ use rmpv::Value;
 use tungstenite::protocol::WebSocketConfig;
 use tungstenite::Message;
 
-use crate::policy::{Gr1Policy, Image, InferenceMode, Observation};
+use crate::policy::{Action, Gr1Policy, Image, InferenceMode, Observation};
 use crate::wire::{self, get, ndarray, WireError, WireLimits};
 
 /// Server settings.
@@ -55,6 +55,22 @@ pub struct ServerConfig {
     pub idle_timeout: Duration,
     /// What one message may hold, checked before it is decoded.
     pub limits: WireLimits,
+    /// The units of `observation/state` and `actions` when they are a dataset's rather than
+    /// CALVIN's (a model fine-tuned on a LeRobot dataset); None: CALVIN's.
+    pub units: Option<Arc<dyn StateUnits>>,
+}
+
+/// A robot's own state and action vectors, converted to and from the model's: the arm state
+/// it reads, and the action it predicts (arm values and a ±1 gripper).
+pub trait StateUnits: std::fmt::Debug + Send + Sync {
+    /// The model's arm state and gripper state (±1) of the robot's state vector.
+    fn observe(&self, state: &[f32]) -> Result<(Vec<f32>, f32), String>;
+    /// The robot's action vector for the model's `action`, at the robot's `state`.
+    fn act(&self, action: &Action, state: &[f32]) -> Vec<f32>;
+    /// Values in the robot's action vector.
+    fn action_dim(&self) -> usize;
+    /// What the units are, for the metadata frame (e.g. `lerobot:<dataset>`).
+    fn describe(&self) -> String;
 }
 
 impl Default for ServerConfig {
@@ -67,6 +83,7 @@ impl Default for ServerConfig {
             handshake_timeout: Duration::from_secs(10),
             idle_timeout: Duration::from_secs(60),
             limits: WireLimits::default(),
+            units: None,
         }
     }
 }
@@ -89,6 +106,8 @@ pub struct Request {
     pub prompt: String,
     /// Explicit start of a subtask.
     pub reset: bool,
+    /// `observation/state` as sent.
+    pub state: Vec<f32>,
 }
 
 fn image(v: &Value, field: &'static str) -> Result<Image, WireError> {
@@ -109,8 +128,9 @@ fn image(v: &Value, field: &'static str) -> Result<Image, WireError> {
     })
 }
 
-/// Parses an observation dict of the documented schema.
-pub fn parse_request(v: &Value) -> Result<Request, WireError> {
+/// Parses an observation dict of the documented schema; `units` reads `observation/state`
+/// (None: CALVIN's 15-value `robot_obs` or 7 values, arm 6 and gripper).
+pub fn parse_request(v: &Value, units: Option<&dyn StateUnits>) -> Result<Request, WireError> {
     let missing = |field: &str| WireError {
         field: field.into(),
         message: "missing".into(),
@@ -133,9 +153,13 @@ pub fn parse_request(v: &Value) -> Result<Request, WireError> {
         "observation/state",
     )?
     .to_f32("observation/state")?;
-    let (arm, gripper) = Observation::state_from_slice(&state).map_err(|e| WireError {
+    let (arm, gripper) = match units {
+        Some(u) => u.observe(&state),
+        None => Observation::state_from_slice(&state).map_err(|e| e.to_string()),
+    }
+    .map_err(|message| WireError {
         field: "observation/state".into(),
-        message: e.to_string(),
+        message,
     })?;
     let prompt = match get(v, "prompt") {
         Some(Value::String(s)) => s.as_str().unwrap_or_default().to_string(),
@@ -157,6 +181,7 @@ pub fn parse_request(v: &Value) -> Result<Request, WireError> {
         },
         prompt,
         reset,
+        state,
     })
 }
 
@@ -178,7 +203,18 @@ impl PolicyServer {
         Value::Map(vec![
             ("policy".into(), "gr1".into()),
             ("seq_len".into(), Value::from(cfg.seq_len as u64)),
-            ("action_dim".into(), Value::from(7u64)),
+            (
+                "action_dim".into(),
+                Value::from(self.config.units.as_ref().map_or(7, |u| u.action_dim()) as u64),
+            ),
+            (
+                "units".into(),
+                self.config
+                    .units
+                    .as_ref()
+                    .map_or("calvin".to_string(), |u| u.describe())
+                    .into(),
+            ),
             ("action_horizon".into(), Value::from(1u64)),
             ("image_size".into(), Value::from(cfg.mae.img_size as u64)),
             ("use_wrist_image".into(), Value::from(cfg.use_hand_rgb)),
@@ -385,7 +421,8 @@ impl PolicyServer {
         let start = Instant::now();
         let value =
             wire::from_bytes_within(bytes, &self.config.limits).map_err(|e| e.to_string())?;
-        let req = parse_request(&value).map_err(|e| e.to_string())?;
+        let units = self.config.units.as_deref();
+        let req = parse_request(&value, units).map_err(|e| e.to_string())?;
         if req.reset || policy.instruction() != Some(req.prompt.as_str()) {
             policy.reset(&req.prompt).map_err(|e| e.to_string())?;
         }
@@ -393,7 +430,13 @@ impl PolicyServer {
         let timing = policy.last_timing();
         let infer_ms = start.elapsed().as_secs_f64() * 1e3;
         Ok(Value::Map(vec![
-            ("actions".into(), wire::f32_array(&[1, 7], &action.to_vec())),
+            ("actions".into(), {
+                let a = match units {
+                    Some(u) => u.act(&action, &req.state),
+                    None => action.to_vec(),
+                };
+                wire::f32_array(&[1, a.len()], &a)
+            }),
             (
                 "gripper_logit".into(),
                 wire::f32_array(&[1], &[action.gripper_logit]),

@@ -28,6 +28,10 @@ fn write_file(path: &Path, bytes: &[u8]) -> Result<()> {
     f.sync_all().map_err(|e| err(path, e))
 }
 
+/// The extra model files a checkpoint may carry ([`Trainer::model_files`]) that [`load`] reads
+/// back.
+pub const MODEL_FILES: &[&str] = &["lerobot.json"];
+
 /// The checkpoints folder of a run.
 pub fn checkpoints_dir(run: &Path) -> PathBuf {
     run.join("checkpoints")
@@ -81,7 +85,22 @@ pub fn save(trainer: &Trainer, run: &Path, interrupt_after: Option<usize>) -> Re
             Box::new(|| Ok(serde_json::to_vec_pretty(&trainer.state).expect("state"))),
         ),
     ];
-    for (file, bytes) in files {
+    let known: Vec<&str> = files.iter().map(|f| f.0).collect();
+    for name in trainer.model_files.keys() {
+        if !gr1_io::plain_name(name) || known.contains(&name.as_str()) {
+            return Err(err(
+                &tmp,
+                format!("`{name}` cannot be a model file of a checkpoint"),
+            ));
+        }
+    }
+    let extra = trainer
+        .model_files
+        .iter()
+        .map(|(k, v)| -> (&str, Contents) {
+            (k.as_str(), Box::new(|| Ok(v.clone().into_bytes())))
+        });
+    for (file, bytes) in files.into_iter().chain(extra) {
         if !checkpoint(file, bytes()?)? {
             return Err(TrainError::Checkpoint(format!(
                 "{}: interrupted",
@@ -169,5 +188,12 @@ pub fn load(dir: &Path, tokenizer: gr1_encoders::ClipTokenizer) -> Result<Traine
             .into_iter()
             .collect();
     trainer.restore(&opt, state)?;
+    for name in MODEL_FILES {
+        let p = dir.join(name);
+        if p.is_file() {
+            let text = std::fs::read_to_string(&p).map_err(|e| err(&p, e))?;
+            trainer.model_files.insert(name.to_string(), text);
+        }
+    }
     Ok(trainer)
 }

@@ -1,9 +1,11 @@
-//! The sample source of a training data folder: a CALVIN split or a folder of MCAP robot logs
-//! for fine-tuning (windows over the annotated segments), an Ego4D-style clip folder for
-//! pre-training.
+//! The sample source of a training data folder: a CALVIN split, a folder of MCAP robot logs or
+//! a LeRobot dataset for fine-tuning (windows over the annotated segments), an Ego4D-style clip
+//! folder for pre-training.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
+
+use gr1_data::lerobot::Mapping;
 
 use gr1_data::loader::SampleSource;
 use gr1_data::source::FrameSource;
@@ -32,16 +34,81 @@ impl SampleSource for Clips {
     }
 }
 
+/// The local folder `--data` names: `lerobot:DIR` is DIR, `hf:OWNER/NAME[@REVISION]` a LeRobot
+/// dataset on the Hugging Face hub (fetched into the hub cache unless offline), anything else a
+/// folder.
+pub fn resolve_data(spec: &Path, hub: &gr1_model::hub::HubOptions) -> Result<PathBuf> {
+    let text = spec.to_string_lossy();
+    if let Some(dir) = text.strip_prefix("lerobot:") {
+        return Ok(PathBuf::from(dir));
+    }
+    if let Some(repo) = text.strip_prefix("hf:") {
+        let (repo, revision) = repo.split_once('@').unwrap_or((repo, "main"));
+        if repo.split('/').count() != 2 || repo.split('/').any(str::is_empty) {
+            return Err(DataError::Dataset {
+                path: spec.to_path_buf(),
+                message: "expected hf:OWNER/NAME or hf:OWNER/NAME@REVISION".into(),
+            }
+            .into());
+        }
+        return Ok(gr1_model::hub::fetch_dataset(
+            repo,
+            revision,
+            "meta/info.json",
+            hub,
+        )?);
+    }
+    Ok(spec.to_path_buf())
+}
+
+/// The LeRobot mapping of the dataset at `path` (None when it is no LeRobot dataset): `base`
+/// (a recorded or `--map-file` mapping) or the proposed one, with `overrides` (`KEY=ROLE`)
+/// applied, and the proposal's reasons.
+pub fn lerobot_mapping(
+    path: &Path,
+    base: Option<Mapping>,
+    overrides: &[String],
+) -> Result<Option<(Mapping, Vec<String>)>> {
+    if !gr1_data::lerobot::is_lerobot(path) {
+        if let Some(o) = overrides.first() {
+            return Err(DataError::Dataset {
+                path: path.to_path_buf(),
+                message: format!("--map {o}: the data is not a LeRobot dataset"),
+            }
+            .into());
+        }
+        return Ok(None);
+    }
+    let (info, proposed, mut why) = gr1_data::lerobot::propose(path)?;
+    let mut m = match base {
+        Some(b) => {
+            why = vec!["the mapping given (--map-file or the run's)".into()];
+            b
+        }
+        None => proposed,
+    };
+    let info_path = path.join("meta").join("info.json");
+    m.check(&info)
+        .map_err(|e| DataError::field(&info_path, "<mapping>", e))?;
+    for o in overrides {
+        m.apply(&info, o)
+            .map_err(|e| DataError::field(&info_path, "--map", e))?;
+        why.push(format!("--map {o}"));
+    }
+    Ok(Some((m, why)))
+}
+
 /// Opens `path` as the training data of `stage` for `model` (windows of `model.seq_len`, frames
 /// at the image encoder's size, `cfg.delta_t`, `cfg.augment`); `ten_percent` draws the paper's
-/// 10% split (66 annotations per task) with that seed. Clips without frames are skipped and
-/// counted in the second value.
+/// 10% split (66 annotations per task) with that seed; `mapping` is a LeRobot dataset's. Clips
+/// without frames are skipped and counted in the second value.
 pub fn open_source(
     path: &Path,
     stage: Stage,
     model: &Gr1Config,
     cfg: &TrainConfig,
     ten_percent: Option<u64>,
+    mapping: Option<&Mapping>,
 ) -> Result<(Arc<dyn SampleSource>, usize)> {
     let size = model.mae.img_size;
     match stage {
@@ -58,7 +125,19 @@ pub fn open_source(
             ))
         }
         Stage::Finetune => {
-            let source = open_frames(path)?;
+            let source = open_frames(path, mapping)?;
+            let (arm_s, arm_a) = source.arm_dims();
+            if (arm_s, arm_a) != (model.state.arm_dim, model.action_head.arm_dim) {
+                return Err(DataError::Dataset {
+                    path: path.to_path_buf(),
+                    message: format!(
+                        "the data has {arm_s} arm state and {arm_a} arm action values, the model \
+                         reads {} and predicts {} (state.arm_dim, action_head.arm_dim)",
+                        model.state.arm_dim, model.action_head.arm_dim
+                    ),
+                }
+                .into());
+            }
             let segments: Vec<usize> = match ten_percent {
                 Some(seed) => {
                     gr1_data::split::per_task_subset(
@@ -99,11 +178,21 @@ pub fn open_source(
     }
 }
 
-/// The robot frames of a data folder: a CALVIN split (it has `ep_start_end_ids.npy`) or a
-/// folder of MCAP robot logs.
-pub fn open_frames(path: &Path) -> Result<Box<dyn FrameSource>> {
+/// The robot frames of a data folder: a CALVIN split (it has `ep_start_end_ids.npy`), a LeRobot
+/// dataset (`meta/info.json`; `mapping`, or the proposed one) or a folder of MCAP robot logs.
+pub fn open_frames(path: &Path, mapping: Option<&Mapping>) -> Result<Box<dyn FrameSource>> {
+    let lerobot = path
+        .to_string_lossy()
+        .strip_prefix("lerobot:")
+        .map(PathBuf::from);
+    let path = lerobot.as_deref().unwrap_or(path);
     Ok(if path.join("ep_start_end_ids.npy").exists() {
         Box::new(gr1_data::calvin::CalvinSplit::open(path)?)
+    } else if lerobot.is_some() || gr1_data::lerobot::is_lerobot(path) {
+        Box::new(gr1_data::lerobot::LeRobotDataset::open(
+            path,
+            mapping.cloned(),
+        )?)
     } else {
         Box::new(gr1_data::mcap_log::RobotLogs::open(path, 20_000_000)?)
     })

@@ -206,9 +206,10 @@ pub(crate) fn standardise(trainer: &mut Trainer, samples: &[Sample]) -> Result<I
             stats.folded.push("embed_arm_state".into());
         }
         if fresh(trainer, "embed_state") {
-            let k = inputs.arm.len() / 6;
+            let d = inputs.arm_dim.max(1);
+            let k = inputs.arm.len() / d;
             let state = gr1_model::RobotState {
-                arm: Tensor::from_vec(inputs.arm.clone(), (k, 1, 6), &trainer.device())?,
+                arm: Tensor::from_vec(inputs.arm.clone(), (k, 1, d), &trainer.device())?,
                 gripper: Tensor::from_vec(inputs.gripper.clone(), (k, 1, 2), &trainer.device())?,
             };
             let out = trainer.model.core.embed_state(&state)?.squeeze(1)?;

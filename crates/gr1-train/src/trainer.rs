@@ -96,6 +96,10 @@ pub struct Trainer {
     fresh: BTreeSet<String>,
     /// Frozen-encoder outputs read instead of computed ([`Trainer::use_feature_cache`]).
     cache: Option<std::sync::Arc<FeatureCache>>,
+    /// More files of the model folder, written into every checkpoint beside the weights (name
+    /// -> contents), such as `lerobot.json`: what `gr1 serve` needs to answer in a dataset's
+    /// units.
+    pub model_files: BTreeMap<String, String>,
 }
 
 impl Trainer {
@@ -189,6 +193,7 @@ impl Trainer {
             tokenizer,
             fresh,
             cache: None,
+            model_files: BTreeMap::new(),
         })
     }
 
@@ -281,6 +286,7 @@ impl Trainer {
             tokenizer,
             fresh,
             cache,
+            model_files,
         } = self;
         let mut all: std::collections::HashMap<String, Tensor> = frozen.into_iter().collect();
         for (k, v) in &opt.vars {
@@ -297,6 +303,7 @@ impl Trainer {
         moved.state = state;
         moved.fresh = fresh;
         moved.cache = cache;
+        moved.model_files = model_files;
         Ok(moved)
     }
 

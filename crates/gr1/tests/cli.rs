@@ -621,3 +621,201 @@ fn a_torchrun_launch_needs_the_nccl_build_beyond_one_rank() {
     let (ok, text) = finetune("x", "bad");
     assert!(!ok && text.contains("WORLD_SIZE=x"), "{text}");
 }
+
+/// Whether ffmpeg is there for the LeRobot videos (CI sets GR1_REQUIRE_FFMPEG=1: then a
+/// missing one fails the test).
+fn have_ffmpeg() -> bool {
+    match gr1_data::lerobot::video::ffmpeg() {
+        Ok(_) => true,
+        Err(e) => {
+            assert!(std::env::var_os("GR1_REQUIRE_FFMPEG").is_none(), "{e}");
+            eprintln!("skipped: {e}");
+            false
+        }
+    }
+}
+
+/// The losses of a run's metrics.jsonl, in step order.
+fn losses(run: &std::path::Path) -> Vec<f64> {
+    std::fs::read_to_string(run.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+        .filter_map(|v| v["loss"]["total"].as_f64())
+        .collect()
+}
+
+#[test]
+fn finetune_on_lerobot_learns_and_serve_answers_in_its_units() {
+    if !have_ffmpeg() {
+        return;
+    }
+    let data = format!("lerobot:{}", gr1_testkit::fixture("lerobot/v30").display());
+    let cfg = gr1_testkit::repo_root().join("models/gr1-demo.json");
+    let dir = tempfile::tempdir().unwrap();
+    // Three seeds: the mean loss of the last 5 steps is below that of the first 5 in each.
+    let mut drops = Vec::new();
+    for seed in ["1", "2", "3"] {
+        let out = dir.path().join(format!("run{seed}"));
+        let (ok, text) = gr1(&[
+            "finetune",
+            "--data",
+            &data,
+            "--config",
+            cfg.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--epochs",
+            "3",
+            "--batch-size",
+            "8",
+            "--seed",
+            seed,
+            "--train-image-encoder",
+            "--train-text-encoder",
+            "--map",
+            "observation.state[0:5]=arm",
+        ]);
+        assert!(ok, "{text}");
+        assert!(text.contains("state.arm_dim 6 -> 5"), "{text}");
+        let l = losses(&out);
+        let mean = |s: &[f64]| s.iter().sum::<f64>() / s.len() as f64;
+        drops.push(mean(&l[..5]) - mean(&l[l.len() - 5..]));
+    }
+    assert!(
+        drops.iter().all(|&d| d > 0.1),
+        "loss drops per seed: {drops:?}"
+    );
+
+    // The checkpoint answers in the dataset's units: 7 action values, the gripper at the
+    // dataset's open or closed value, the arm un-normalised as the model folder says.
+    let model = dir.path().join("run1/checkpoints/last");
+    let units: gr1_data::lerobot::ActionUnits =
+        serde_json::from_str(&std::fs::read_to_string(model.join("lerobot.json")).unwrap())
+            .unwrap();
+    /// Stops the server however the test ends.
+    struct Killed(std::process::Child);
+    impl Drop for Killed {
+        fn drop(&mut self) {
+            self.0.kill().ok();
+            self.0.wait().ok();
+        }
+    }
+    let mut server = Killed(
+        Command::new(env!("CARGO_BIN_EXE_gr1"))
+            .args(["serve", "--model", model.to_str().unwrap(), "--port", "0"])
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .unwrap(),
+    );
+    let mut err = std::io::BufReader::new(server.0.stderr.take().unwrap());
+    let url = loop {
+        let mut line = String::new();
+        assert!(
+            std::io::BufRead::read_line(&mut err, &mut line).unwrap() > 0,
+            "serve ended"
+        );
+        if let Some(rest) = line.split("on ws://").nth(1) {
+            break format!("ws://{}", rest.split_whitespace().next().unwrap());
+        }
+    };
+    let ds = gr1_data::lerobot::LeRobotDataset::open(
+        &gr1_testkit::fixture("lerobot/v30"),
+        Some(units.mapping.clone()),
+    )
+    .unwrap();
+    let step = {
+        use gr1_data::source::FrameSource;
+        ds.read_step(12).unwrap()
+    };
+    let state = ds.raw_state(12).unwrap().to_vec();
+    let mut client = gr1_policy::PolicyClient::connect(&url).unwrap();
+    assert_eq!(client.metadata()["action_dim"].as_u64(), Some(7));
+    let obs = gr1_policy::client::observation(
+        &step.rgb_static,
+        step.rgb_gripper.as_ref(),
+        &state,
+        "open the drawer",
+        true,
+    );
+    let got = gr1_policy::client::action_vector(&client.infer(&obs).unwrap()).unwrap();
+    // The same step in process, through the model and the units.
+    let (m, _) =
+        gr1_model::load_model_dir(&model, &candle_core::Device::Cpu, Default::default()).unwrap();
+    let tok = gr1_model::sources::load_tokenizer(&gr1_model::hub::HubOptions {
+        cache_dir: dir.path().join("no-hub"),
+        endpoint: None,
+        offline: true,
+        token: None,
+        progress: false,
+    });
+    let mut policy = gr1_policy::Gr1Policy::new(
+        std::sync::Arc::new(m),
+        std::sync::Arc::new(tok),
+        gr1_policy::InferenceMode::Cached,
+    );
+    policy.reset("open the drawer").unwrap();
+    let (arm, gripper) = units.observe(&state).unwrap();
+    let a = policy
+        .step(&gr1_policy::Observation {
+            rgb_static: step.rgb_static.clone(),
+            rgb_gripper: step.rgb_gripper.clone(),
+            arm,
+            gripper,
+        })
+        .unwrap();
+    let want = units.action(&a.arm, a.gripper, &state);
+    assert_eq!(got.len(), 7);
+    for (g, w) in got.iter().zip(&want) {
+        assert!((*g as f64 - w).abs() < 1e-4, "{got:?} vs {want:?}");
+    }
+    let (open, closed) = units.gripper_open_closed.unwrap();
+    assert!(got[6] as f64 == open as f32 as f64 || got[6] as f64 == closed as f32 as f64);
+    // A state of the wrong width is refused, naming the field.
+    let bad = gr1_policy::client::observation(
+        &step.rgb_static,
+        step.rgb_gripper.as_ref(),
+        &state[..6],
+        "open the drawer",
+        false,
+    );
+    let e = client.infer(&bad).unwrap_err().to_string();
+    assert!(
+        e.contains("observation/state") && e.contains("has 7"),
+        "{e}"
+    );
+}
+
+#[test]
+fn a_lerobot_dataset_loads_from_the_hub_cache_offline() {
+    let dir = tempfile::tempdir().unwrap();
+    let cache = dir.path().join("hub");
+    gr1_model::hub::write_dataset_cache_entry(
+        &cache,
+        "gr1/tiny_v30_images",
+        "main",
+        "0123456789abcdef0123456789abcdef01234567",
+        &gr1_testkit::fixture("lerobot/v30_images"),
+    )
+    .unwrap();
+    let env = [
+        ("HF_HUB_CACHE", cache.to_str().unwrap()),
+        ("HF_HUB_OFFLINE", "1"),
+    ];
+    let (ok, text) = gr1_with(
+        &["data", "inspect", "hf:gr1/tiny_v30_images", "--json"],
+        &env,
+    );
+    assert!(ok, "{text}");
+    let v: serde_json::Value = serde_json::from_str(text.lines().last().unwrap()).unwrap();
+    assert_eq!(v["inspection"]["frames"], 19);
+    assert_eq!(
+        v["lerobot"]["mapping"]["static_camera"],
+        "observation.images.image"
+    );
+    let (ok, text) = gr1_with(&["data", "inspect", "hf:gr1/not_there@v1", "--json"], &env);
+    assert!(
+        !ok && text.contains("HF_HUB_OFFLINE") && text.contains("gr1/not_there@v1"),
+        "{text}"
+    );
+}

@@ -10,6 +10,7 @@ pub mod mapping;
 pub mod meta;
 pub mod table;
 pub mod video;
+pub mod writer;
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -64,14 +65,17 @@ impl Normalization {
     }
 }
 
-/// What `gr1 serve` needs to answer in a LeRobot dataset's units, stored beside a model
-/// trained on it (`lerobot.json` in the model folder).
+/// The conversion between a LeRobot dataset's state and action vectors and GR-1's inputs and
+/// targets, both ways: what training reads and what `gr1 serve` answers with. Stored beside a
+/// model trained on the dataset (`lerobot.json` in the model folder).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ActionUnits {
     /// The mapping training used.
     pub mapping: Mapping,
     /// The standardisation training used.
     pub normalization: Normalization,
+    /// Width of the dataset's state vector.
+    pub state_width: usize,
     /// Width of the dataset's action vector.
     pub action_width: usize,
     /// The action's gripper value that means open and the one that means closed (the max and
@@ -81,19 +85,74 @@ pub struct ActionUnits {
     pub fps: f64,
 }
 
+/// The regressed action values of a raw `(state, action)` before standardisation:
+/// [`Mapping::regressed_action_dims`] of `action`, minus the paired state values with
+/// `actions=minus_state`.
+fn regressed(m: &Mapping, state: &[f32], action: &[f32]) -> Vec<f64> {
+    m.regressed_action_dims()
+        .iter()
+        .enumerate()
+        .map(|(j, &d)| {
+            let mut v = action[d] as f64;
+            if m.actions == ActionMode::MinusState && j < m.action_arm.len() {
+                v -= state[m.state_arm[j]] as f64;
+            }
+            v
+        })
+        .collect()
+}
+
 impl ActionUnits {
+    /// The model's arm state (standardised) and gripper state (±1) of a raw state vector.
+    pub fn observe(&self, state: &[f32]) -> std::result::Result<(Vec<f32>, f32), String> {
+        if state.len() != self.state_width {
+            return Err(format!(
+                "{} values, the dataset's {} has {}",
+                state.len(),
+                self.mapping.state,
+                self.state_width
+            ));
+        }
+        let (m, n) = (&self.mapping, &self.normalization);
+        let arm = m
+            .state_arm
+            .iter()
+            .enumerate()
+            .map(|(j, &d)| {
+                ((state[d] as f64 - n.state_mean[j]) / (n.state_std[j] + NORM_EPS)) as f32
+            })
+            .collect();
+        let gripper = m.state_gripper.map_or(-1.0, |g| {
+            m.gripper.sign(state[g] as f64, m.gripper.state_threshold)
+        });
+        Ok((arm, gripper))
+    }
+
+    /// The model's arm action target (standardised) and gripper target (±1) of a raw
+    /// `(state, action)`.
+    pub fn target(&self, state: &[f32], action: &[f32]) -> (Vec<f32>, f32) {
+        let (m, n) = (&self.mapping, &self.normalization);
+        let arm = regressed(m, state, action)
+            .iter()
+            .enumerate()
+            .map(|(j, &v)| ((v - n.action_mean[j]) / (n.action_std[j] + NORM_EPS)) as f32)
+            .collect();
+        let gripper = m.action_gripper.map_or(-1.0, |g| {
+            m.gripper.sign(action[g] as f64, m.gripper.action_threshold)
+        });
+        (arm, gripper)
+    }
+
     /// The dataset's action vector for a predicted arm (model space) and gripper (±1), with
-    /// the current state's raw vector (`actions=minus_state` adds it back).
-    pub fn action(&self, arm: &[f32], gripper: f32, state: Option<&[f32]>) -> Vec<f64> {
+    /// the current raw state vector (`actions=minus_state` adds it back).
+    pub fn action(&self, arm: &[f32], gripper: f32, state: &[f32]) -> Vec<f64> {
         let m = &self.mapping;
         let arm = self.normalization.unnormalize_action(arm);
         let mut out = vec![0.0; self.action_width];
         for (j, &d) in m.regressed_action_dims().iter().enumerate() {
             let mut v = arm[j];
             if m.actions == ActionMode::MinusState && j < m.action_arm.len() {
-                if let Some(s) = state.and_then(|s| s.get(m.state_arm[j])) {
-                    v += *s as f64;
-                }
+                v += state.get(m.state_arm[j]).copied().unwrap_or(0.0) as f64;
             }
             out[d] = v;
         }
@@ -132,8 +191,8 @@ pub struct LeRobotDataset {
     pub stats_source: &'static str,
     /// The mapping in use.
     pub mapping: Mapping,
-    /// The standardisation in use.
-    pub normalization: Normalization,
+    /// The conversion of its state and action vectors (mapping and standardisation).
+    pub units: ActionUnits,
     episodes: Vec<(u64, u64)>,
     segments: Vec<Segment>,
     frames: Vec<FrameRow>,
@@ -383,7 +442,14 @@ impl LeRobotDataset {
 
         let mut ds = Self {
             root: root.to_path_buf(),
-            normalization: Normalization::identity(0, 0),
+            units: ActionUnits {
+                normalization: Normalization::identity(0, 0),
+                mapping: mapping.clone(),
+                state_width: info.features[&mapping.state].width(),
+                action_width: info.features[&mapping.action].width(),
+                gripper_open_closed: None,
+                fps: info.fps,
+            },
             info,
             episode_table,
             tasks,
@@ -398,7 +464,8 @@ impl LeRobotDataset {
             tables,
             ffmpeg,
         };
-        ds.normalization = ds.measure_normalization()?;
+        ds.units.normalization = ds.measure_normalization()?;
+        ds.units.gripper_open_closed = ds.gripper_open_closed();
         Ok(ds)
     }
 
@@ -432,18 +499,18 @@ impl LeRobotDataset {
                 .map(|v| v.into_iter().unzip())
         };
         let (state_mean, state_std) = pick(&m.state, &m.state_arm)?;
-        let regressed = m.regressed_action_dims();
+        let dims = m.regressed_action_dims();
         let (action_mean, action_std, source) = if m.actions == ActionMode::AsStored {
-            let (a, b) = pick(&m.action, &regressed)?;
+            let (a, b) = pick(&m.action, &dims)?;
             (a, b, self.stats_source.to_string())
         } else {
             // action - state has no entry in stats.json: measured over every frame.
             let n = self.frames.len().max(1) as f64;
-            let mut mean = vec![0.0; regressed.len()];
-            let mut sq = vec![0.0; regressed.len()];
+            let mut mean = vec![0f64; dims.len()];
+            let mut sq = vec![0f64; dims.len()];
             for i in 0..self.frames.len() {
-                let v = self.raw_action(i);
-                for j in 0..regressed.len() {
+                let v = regressed(m, self.raw_state_at(i), self.raw_action_at(i));
+                for j in 0..dims.len() {
                     mean[j] += v[j] / n;
                     sq[j] += v[j] * v[j] / n;
                 }
@@ -471,23 +538,14 @@ impl LeRobotDataset {
         })
     }
 
-    /// The regressed action values of frame `i` before standardisation.
-    fn raw_action(&self, i: usize) -> Vec<f64> {
-        let m = &self.mapping;
-        let (ws, wa) = (self.state_width(), self.action_width());
-        let a = &self.action[i * wa..(i + 1) * wa];
-        let s = &self.state[i * ws..(i + 1) * ws];
-        m.regressed_action_dims()
-            .iter()
-            .enumerate()
-            .map(|(j, &d)| {
-                let mut v = a[d] as f64;
-                if m.actions == ActionMode::MinusState && j < m.action_arm.len() {
-                    v -= s[m.state_arm[j]] as f64;
-                }
-                v
-            })
-            .collect()
+    fn raw_state_at(&self, i: usize) -> &[f32] {
+        let w = self.state_width();
+        &self.state[i * w..(i + 1) * w]
+    }
+
+    fn raw_action_at(&self, i: usize) -> &[f32] {
+        let w = self.action_width();
+        &self.action[i * w..(i + 1) * w]
     }
 
     fn state_width(&self) -> usize {
@@ -524,24 +582,15 @@ impl LeRobotDataset {
         self.frames.get(index as usize).map(|f| f.timestamp)
     }
 
-    /// What `gr1 serve` needs to answer in the dataset's units.
-    pub fn action_units(&self) -> ActionUnits {
+    fn gripper_open_closed(&self) -> Option<(f64, f64)> {
         let m = &self.mapping;
-        let gripper_open_closed = m.action_gripper.and_then(|g| {
-            let s = self.stats.get(&m.action)?;
-            let (lo, hi) = (*s.min.get(g)?, *s.max.get(g)?);
-            Some(match m.gripper.open_when {
-                OpenWhen::Above => (hi, lo),
-                OpenWhen::Below => (lo, hi),
-            })
-        });
-        ActionUnits {
-            mapping: m.clone(),
-            normalization: self.normalization.clone(),
-            action_width: self.action_width(),
-            gripper_open_closed,
-            fps: self.info.fps,
-        }
+        let g = m.action_gripper?;
+        let s = self.stats.get(&m.action)?;
+        let (lo, hi) = (*s.min.get(g)?, *s.max.get(g)?);
+        Some(match m.gripper.open_when {
+            OpenWhen::Above => (hi, lo),
+            OpenWhen::Below => (lo, hi),
+        })
     }
 
     /// The images of camera `key` for frames `first..first + count` (one episode).
@@ -556,24 +605,9 @@ impl LeRobotDataset {
             DataError::field(&self.root.join("meta/info.json"), key, "no such feature")
         })?;
         let size = feature.image_size().expect("checked at open");
-        if feature.dtype == "video" {
-            let ep = &self.episode_table[f0.episode as usize];
-            let (file, from) = ep.videos.get(key).ok_or_else(|| {
-                DataError::field(
-                    &self.root.join("meta"),
-                    key,
-                    format!("episode {} lists no video for it", ep.index),
-                )
-            })?;
+        if let Some((file, time)) = self.video_at(key, first)? {
             let ffmpeg = self.ffmpeg.as_ref().expect("found at open");
-            video::decode_frames(
-                ffmpeg,
-                file,
-                from + f0.timestamp,
-                count as usize,
-                self.info.fps,
-                size,
-            )
+            video::decode_frames(ffmpeg, file, time, count as usize, self.info.fps, size)
         } else {
             let t = &self.tables[f0.table as usize];
             let rows = f0.row as usize..f0.row as usize + count as usize;
@@ -589,6 +623,116 @@ impl LeRobotDataset {
         }
     }
 
+    /// Where frame `index` of camera `key` lies: its mp4 and the time in it, or `None` for a
+    /// camera stored in the parquet.
+    fn video_at(&self, key: &str, index: u64) -> Result<Option<(&Path, f64)>> {
+        let f0 = self.frame(index)?;
+        let feature = self.info.features.get(key).ok_or_else(|| {
+            DataError::field(&self.root.join("meta/info.json"), key, "no such feature")
+        })?;
+        if feature.dtype != "video" {
+            return Ok(None);
+        }
+        let ep = &self.episode_table[f0.episode as usize];
+        let (file, from) = ep.videos.get(key).ok_or_else(|| {
+            DataError::field(
+                &self.root.join("meta"),
+                key,
+                format!("episode {} lists no video for it", ep.index),
+            )
+        })?;
+        Ok(Some((file.as_path(), from + f0.timestamp)))
+    }
+
+    /// Camera `key`'s frames of several runs `(first, count)`; video runs are decoded many
+    /// per ffmpeg process ([`video::decode_runs`]).
+    fn camera_runs(
+        &self,
+        key: &str,
+        runs: &[(u64, u64)],
+    ) -> Vec<Result<Vec<gr1_preprocess::Image>>> {
+        use rayon::prelude::*;
+        let located: Vec<Result<Option<(&Path, f64)>>> = runs
+            .iter()
+            .map(|&(first, _)| self.video_at(key, first))
+            .collect();
+        let video: Vec<video::Run<'_>> = located
+            .iter()
+            .zip(runs)
+            .filter_map(|(l, &(_, count))| match l {
+                Ok(Some((file, time))) => Some(video::Run {
+                    file,
+                    time: *time,
+                    count: count as usize,
+                }),
+                _ => None,
+            })
+            .collect();
+        let mut decoded = if video.is_empty() {
+            Vec::new()
+        } else {
+            let size = self.info.features[key]
+                .image_size()
+                .expect("checked at open");
+            let ffmpeg = self.ffmpeg.as_ref().expect("found at open");
+            video::decode_runs(ffmpeg, &video, self.info.fps, size)
+        }
+        .into_iter();
+        let results: Vec<Option<Result<Vec<gr1_preprocess::Image>>>> = located
+            .into_iter()
+            .map(|l| match l {
+                Ok(Some(_)) => Some(decoded.next().expect("one result per video run")),
+                Ok(None) => None,
+                Err(e) => Some(Err(e)),
+            })
+            .collect();
+        results
+            .into_par_iter()
+            .zip(runs)
+            .map(|(r, &(first, count))| r.unwrap_or_else(|| self.camera_frames(key, first, count)))
+            .collect()
+    }
+
+    /// Checks that frames `first..first + count` lie in one episode; the count, at least 1.
+    fn check_run(&self, first: u64, count: u64) -> Result<u64> {
+        let f0 = self.frame(first)?;
+        let last = first + count.max(1) - 1;
+        let fl = self.frame(last)?;
+        if fl.episode != f0.episode {
+            return Err(DataError::Dataset {
+                path: self.root.clone(),
+                message: format!("frames {first}..={last} span two episodes"),
+            });
+        }
+        Ok(count.max(1))
+    }
+
+    /// The steps of frames `first..` from their decoded camera frames.
+    fn steps(
+        &self,
+        first: u64,
+        st: Vec<gr1_preprocess::Image>,
+        wr: Option<Vec<gr1_preprocess::Image>>,
+    ) -> Vec<Step> {
+        let mut wr = wr.map(|w| w.into_iter());
+        st.into_iter()
+            .enumerate()
+            .map(|(k, rgb_static)| {
+                let i = first as usize + k;
+                let (arm_state, gripper_state, arm_action, gripper_action) = self.robot_values(i);
+                Step {
+                    index: i as u64,
+                    rgb_static,
+                    rgb_gripper: wr.as_mut().and_then(|w| w.next()),
+                    arm_state,
+                    gripper_state,
+                    arm_action,
+                    gripper_action,
+                }
+            })
+            .collect()
+    }
+
     fn frame(&self, index: u64) -> Result<FrameRow> {
         self.frames
             .get(index as usize)
@@ -601,32 +745,10 @@ impl LeRobotDataset {
 
     /// Frame `i`'s step values (no images) in model units.
     fn robot_values(&self, i: usize) -> (Vec<f32>, f32, Vec<f32>, f32) {
-        let m = &self.mapping;
-        let n = &self.normalization;
-        let (ws, wa) = (self.state_width(), self.action_width());
-        let s = &self.state[i * ws..(i + 1) * ws];
-        let a = &self.action[i * wa..(i + 1) * wa];
-        let arm_state = m
-            .state_arm
-            .iter()
-            .enumerate()
-            .map(|(j, &d)| ((s[d] as f64 - n.state_mean[j]) / (n.state_std[j] + NORM_EPS)) as f32)
-            .collect();
-        let arm_action = self
-            .raw_action(i)
-            .iter()
-            .enumerate()
-            .map(|(j, &v)| ((v - n.action_mean[j]) / (n.action_std[j] + NORM_EPS)) as f32)
-            .collect();
-        let g = |v: &[f32], dim: Option<usize>, thr: f64| {
-            dim.map_or(-1.0, |d| m.gripper.sign(v[d] as f64, thr))
-        };
-        (
-            arm_state,
-            g(s, m.state_gripper, m.gripper.state_threshold),
-            arm_action,
-            g(a, m.action_gripper, m.gripper.action_threshold),
-        )
+        let (s, a) = (self.raw_state_at(i), self.raw_action_at(i));
+        let (arm_state, gripper_state) = self.units.observe(s).expect("widths checked at open");
+        let (arm_action, gripper_action) = self.units.target(s, a);
+        (arm_state, gripper_state, arm_action, gripper_action)
     }
 }
 
@@ -644,16 +766,7 @@ impl FrameSource for LeRobotDataset {
         Ok(self.read_steps(index, 1)?.remove(0))
     }
     fn read_steps(&self, first: u64, count: u64) -> Result<Vec<Step>> {
-        let f0 = self.frame(first)?;
-        let last = first + count.max(1) - 1;
-        let fl = self.frame(last)?;
-        if fl.episode != f0.episode {
-            return Err(DataError::Dataset {
-                path: self.root.clone(),
-                message: format!("frames {first}..={last} span two episodes"),
-            });
-        }
-        let count = count.max(1);
+        let count = self.check_run(first, count)?;
         let (st, wr) = rayon::join(
             || self.camera_frames(&self.mapping.static_camera, first, count),
             || {
@@ -664,24 +777,37 @@ impl FrameSource for LeRobotDataset {
                     .transpose()
             },
         );
-        let (st, wr) = (st?, wr?);
-        Ok(st
+        Ok(self.steps(first, st?, wr?))
+    }
+    fn read_windows(&self, runs: &[(u64, u64)]) -> Vec<Result<Vec<Step>>> {
+        let checked: Vec<Result<(u64, u64)>> = runs
+            .iter()
+            .map(|&(first, count)| self.check_run(first, count).map(|c| (first, c)))
+            .collect();
+        let ok: Vec<(u64, u64)> = checked
+            .iter()
+            .filter_map(|r| r.as_ref().ok().copied())
+            .collect();
+        let (st, wr) = rayon::join(
+            || self.camera_runs(&self.mapping.static_camera, &ok),
+            || {
+                self.mapping
+                    .wrist_camera
+                    .as_ref()
+                    .map(|k| self.camera_runs(k, &ok))
+            },
+        );
+        let mut st = st.into_iter();
+        let mut wr = wr.map(|w| w.into_iter());
+        checked
             .into_iter()
-            .enumerate()
-            .map(|(k, rgb_static)| {
-                let i = first as usize + k;
-                let (arm_state, gripper_state, arm_action, gripper_action) = self.robot_values(i);
-                Step {
-                    index: i as u64,
-                    rgb_static,
-                    rgb_gripper: wr.as_ref().map(|w| w[k].clone()),
-                    arm_state,
-                    gripper_state,
-                    arm_action,
-                    gripper_action,
-                }
+            .map(|r| {
+                let (first, _) = r?;
+                let s = st.next().expect("one result per run");
+                let w = wr.as_mut().map(|w| w.next().expect("one result per run"));
+                Ok(self.steps(first, s?, w.transpose()?))
             })
-            .collect())
+            .collect()
     }
     fn arm_dims(&self) -> (usize, usize) {
         (self.mapping.state_arm_dim(), self.mapping.action_arm_dim())

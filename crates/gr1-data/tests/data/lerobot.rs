@@ -157,7 +157,7 @@ fn steps_are_normalised_with_the_dataset_statistics() {
         return;
     }
     let ds = LeRobotDataset::open(&v30(), None).unwrap();
-    let n = &ds.normalization;
+    let n = &ds.units.normalization;
     assert_eq!(n.source, "meta/stats.json");
     let raw = ds.raw_state(12).unwrap().to_vec();
     let act = ds.raw_action_vector(12).unwrap().to_vec();
@@ -172,8 +172,8 @@ fn steps_are_normalised_with_the_dataset_statistics() {
         if act[6] as f64 > thr { 1.0 } else { -1.0 }
     );
     // Back in the dataset's units.
-    let units = ds.action_units();
-    let back = units.action(&s.arm_action, s.gripper_action, Some(&raw));
+    let units = &ds.units;
+    let back = units.action(&s.arm_action, s.gripper_action, &raw);
     for j in 0..6 {
         assert!(
             (back[j] - act[j] as f64).abs() < 1e-5,
@@ -197,23 +197,25 @@ fn v21_per_episode_files_read_as_lerobot_does() {
     let ds = check_against_lerobot(&fixture("lerobot/v21"), CODEC_LEVELS);
     // v2.1 has no stats.json: the per-episode statistics are pooled.
     assert_eq!(
-        ds.normalization.source,
+        ds.units.normalization.source,
         "meta/episodes_stats.jsonl (pooled)"
     );
     let v30 = LeRobotDataset::open(&v30(), None).unwrap();
     for (a, b) in ds
+        .units
         .normalization
         .state_mean
         .iter()
-        .zip(&v30.normalization.state_mean)
+        .zip(&v30.units.normalization.state_mean)
     {
         assert!((a - b).abs() < 1e-6, "{a} vs {b}");
     }
     for (a, b) in ds
+        .units
         .normalization
         .state_std
         .iter()
-        .zip(&v30.normalization.state_std)
+        .zip(&v30.units.normalization.state_std)
     {
         assert!((a - b).abs() < 1e-4 * b.max(1e-3), "{a} vs {b}");
     }
@@ -322,4 +324,189 @@ fn broken_datasets_get_errors_naming_file_and_field() {
         e.contains("not a LeRobot dataset (no meta/info.json)"),
         "{e}"
     );
+}
+
+/// The largest and the mean absolute difference of two frames, in uint8 levels.
+fn frame_diff(a: &gr1_preprocess::Image, b: &gr1_preprocess::Image) -> (u8, f64) {
+    assert_eq!((a.height, a.width), (b.height, b.width));
+    let d: Vec<u8> = a
+        .pixels
+        .iter()
+        .zip(&b.pixels)
+        .map(|(x, y)| x.abs_diff(*y))
+        .collect();
+    let mean = d.iter().map(|&x| x as f64).sum::<f64>() / d.len() as f64;
+    (*d.iter().max().unwrap(), mean)
+}
+
+#[test]
+fn calvin_written_as_lerobot_reads_back() {
+    if !have_ffmpeg() {
+        return;
+    }
+    use gr1_data::lerobot::writer::{write_v30, WriteOptions};
+    let split = gr1_data::calvin::CalvinSplit::open(&fixture("calvin/training")).unwrap();
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("calvin_lerobot");
+    let opts = WriteOptions {
+        fps: 30,
+        robot_type: "panda".into(),
+        ffmpeg: gr1_data::lerobot::video::ffmpeg().unwrap(),
+        crf: 30,
+        gop: 2,
+    };
+    let w = write_v30(&split, &out, &opts, |_, _| {}).unwrap();
+    assert_eq!(w.episodes, split.segments.len());
+    assert!(!tmp.path().join("calvin_lerobot.tmp").exists());
+    // Writing over a dataset is refused.
+    let e = write_v30(&split, &out, &opts, |_, _| {})
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("exists already"), "{e}");
+
+    let mut m = gr1_data::lerobot::propose(&out).unwrap().1;
+    m.normalize = false;
+    let ds = LeRobotDataset::open(&out, Some(m)).unwrap();
+    assert_eq!(ds.segments().len(), split.segments.len());
+    let (mut worst, mut mean) = (0u8, 0f64);
+    let mut n = 0;
+    for (e, seg) in split.segments.iter().enumerate() {
+        let (start, end) = ds.episodes()[e];
+        assert_eq!(end - start, seg.end - seg.start);
+        assert_eq!(ds.segments()[e].instruction, seg.instruction);
+        for k in [0, (end - start) / 2, end - start] {
+            let want = split.read_step(seg.start + k).unwrap();
+            let got = ds.read_step(start + k).unwrap();
+            // Values are written as f32 and read back exactly; the gripper stays +-1.
+            assert_eq!(got.arm_state, want.arm_state);
+            assert_eq!(got.arm_action, want.arm_action);
+            assert_eq!(
+                (got.gripper_state, got.gripper_action),
+                (want.gripper_state, want.gripper_action)
+            );
+            for (a, b) in [
+                (&got.rgb_static, &want.rgb_static),
+                (
+                    got.rgb_gripper.as_ref().unwrap(),
+                    want.rgb_gripper.as_ref().unwrap(),
+                ),
+            ] {
+                let (w, m) = frame_diff(a, b);
+                worst = worst.max(w);
+                mean += m;
+                n += 1;
+            }
+        }
+    }
+    // Each decoded frame is its own frame, not a neighbour: closer to frame k than to k + 1.
+    let (start, _) = ds.episodes()[0];
+    let seg = &split.segments[0];
+    for k in 1..4 {
+        let got = ds.read_step(start + k).unwrap().rgb_static;
+        let own = frame_diff(&got, &split.read_step(seg.start + k).unwrap().rgb_static).1;
+        let next = frame_diff(
+            &got,
+            &split.read_step(seg.start + k + 1).unwrap().rgb_static,
+        )
+        .1;
+        assert!(
+            own < next,
+            "frame {k}: {own} to its own, {next} to the next"
+        );
+    }
+    mean /= n as f64;
+    eprintln!("AV1 (crf 30) round trip of the CALVIN fixture: max {worst} levels, mean {mean:.2}");
+    assert!(mean < 4.0, "mean {mean}");
+
+    // What is written now is what LeRobot read when the round trip was recorded
+    // (`gr1_written`): the same features in info.json and the same values, frame by frame.
+    let recorded = fixture("lerobot/gr1_written");
+    let info = |d: &Path| -> serde_json::Value {
+        serde_json::from_str(&std::fs::read_to_string(d.join("meta/info.json")).unwrap()).unwrap()
+    };
+    assert_eq!(info(&out)["features"], info(&recorded)["features"]);
+    let exp = expected(&recorded);
+    let frames = exp["frames"].as_array().unwrap();
+    assert_eq!(frames.len() as u64, ds.num_frames());
+    for f in frames {
+        let i = f["index"].as_u64().unwrap();
+        assert_eq!(ds.raw_state(i).unwrap(), floats(&f["observation.state"]));
+        assert_eq!(ds.raw_action_vector(i).unwrap(), floats(&f["action"]));
+        assert_eq!(ds.task_of(i), f["task"].as_str());
+    }
+}
+
+#[test]
+fn a_dataset_gr1_wrote_reads_as_lerobot_read_it() {
+    if !have_ffmpeg() {
+        return;
+    }
+    // Written by `gr1 data convert --calvin ... --to-lerobot`, opened by lerobot 0.4.4's
+    // LeRobotDataset (every frame's values recorded, the frames of three of them).
+    let ds = check_against_lerobot(&fixture("lerobot/gr1_written"), CODEC_LEVELS);
+    assert_eq!(ds.episodes().len(), 5);
+}
+
+#[test]
+fn windows_decoded_together_are_the_frames_decoded_one_by_one() {
+    if !have_ffmpeg() {
+        return;
+    }
+    let ds = LeRobotDataset::open(&v30(), None).unwrap();
+    // Runs in several episodes (episodes share one mp4 per camera), more than one ffmpeg
+    // process holds, one of them across an episode boundary, one a single frame.
+    let eps = ds.episodes().to_vec();
+    let mut runs: Vec<(u64, u64)> = Vec::new();
+    let per_process = gr1_data::lerobot::video::runs_per_process((48, 64));
+    assert_eq!(per_process, gr1_data::lerobot::video::RUNS_PER_PROCESS);
+    for k in 0..per_process + 3 {
+        let (s, e) = eps[k % eps.len()];
+        let first = s + (k as u64 * 3) % (e - s);
+        runs.push((first, (e - first + 1).min(5)));
+    }
+    runs.push((eps[0].1 - 1, 4)); // spans episodes 0 and 1
+    runs.push((eps[1].0, 1));
+    let together = ds.read_windows(&runs);
+    assert_eq!(together.len(), runs.len());
+    for (&(first, count), got) in runs.iter().zip(together) {
+        match ds.read_steps(first, count) {
+            Ok(want) => {
+                let got = got.unwrap();
+                assert_eq!(got.len(), want.len());
+                for (g, w) in got.iter().zip(&want) {
+                    assert_eq!(g.index, w.index);
+                    assert_eq!(
+                        g.rgb_static.pixels, w.rgb_static.pixels,
+                        "frame {}",
+                        w.index
+                    );
+                    assert_eq!(
+                        g.rgb_gripper.as_ref().unwrap().pixels,
+                        w.rgb_gripper.as_ref().unwrap().pixels
+                    );
+                    assert_eq!(g.arm_state, w.arm_state);
+                }
+            }
+            Err(e) => {
+                let g = got.unwrap_err().to_string();
+                assert_eq!(g, e.to_string());
+                assert!(g.contains("span two episodes"), "{g}");
+            }
+        }
+    }
+
+    // A missing video: every run of the batch names the file, none decodes as zeros.
+    let tmp = tempfile::tempdir().unwrap();
+    let copy = tmp.path().join("v30");
+    copy_dir(&v30(), &copy);
+    std::fs::remove_file(copy.join("videos/observation.images.wrist/chunk-000/file-000.mp4"))
+        .unwrap();
+    let ds = LeRobotDataset::open(&copy, None).unwrap();
+    for r in ds.read_windows(&runs[..3]) {
+        let e = r.unwrap_err().to_string();
+        assert!(
+            e.contains("observation.images.wrist") && e.contains("file-000.mp4"),
+            "{e}"
+        );
+    }
 }

@@ -48,7 +48,7 @@ fn two_clients_interleaved_get_the_library_actions() {
         for (i, prompt) in prompts.iter().enumerate() {
             let got = actions(&clients[i].infer(&request(step, i, prompt)).unwrap()).unwrap();
             let want = local[i].step(&observation(step, i)).unwrap().to_vec();
-            for (g, w) in got.iter().zip(want) {
+            for (g, w) in got.iter().zip(&want) {
                 assert!(
                     (g - w).abs() <= 1e-5,
                     "client {i} step {step}: {got:?} vs {want:?}"

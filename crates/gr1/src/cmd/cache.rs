@@ -44,7 +44,7 @@ pub fn run(args: Args) -> Result<ExitCode> {
     };
     let cfg = model.config().clone();
     let fingerprint = encoder_fingerprint(&loaded.tensors.into_iter().collect())?;
-    let source = gr1_train::sources::open_frames(&args.data)
+    let source = gr1_train::sources::open_frames(&args.data, None)
         .with_context(|| format!("opening {}", args.data.display()))?;
     let wc = frame_config(&cfg);
     let bar = indicatif::ProgressBar::new(0);

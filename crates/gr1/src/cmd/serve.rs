@@ -5,7 +5,48 @@ use std::process::ExitCode;
 use std::sync::Arc;
 
 use anyhow::{Context, Result};
-use gr1_policy::{InferenceMode, PolicyServer, ServerConfig};
+use gr1_data::lerobot::ActionUnits;
+use gr1_policy::server::StateUnits;
+use gr1_policy::{Action, InferenceMode, PolicyServer, ServerConfig};
+
+/// A LeRobot dataset's state and action vectors (`lerobot.json` of a model fine-tuned on it).
+#[derive(Debug)]
+struct LeRobotUnits(ActionUnits);
+
+impl StateUnits for LeRobotUnits {
+    fn observe(&self, state: &[f32]) -> Result<(Vec<f32>, f32), String> {
+        self.0.observe(state)
+    }
+    fn act(&self, action: &Action, state: &[f32]) -> Vec<f32> {
+        self.0
+            .action(&action.arm, action.gripper, state)
+            .into_iter()
+            .map(|v| v as f32)
+            .collect()
+    }
+    fn action_dim(&self) -> usize {
+        self.0.action_width
+    }
+    fn describe(&self) -> String {
+        let m = &self.0.mapping;
+        format!(
+            "lerobot: state {} ({} values), actions {} ({} values)",
+            m.state, self.0.state_width, m.action, self.0.action_width
+        )
+    }
+}
+
+/// The units of the model folder `dir`: a LeRobot dataset's when it has `lerobot.json`.
+fn units_of(dir: &std::path::Path) -> Result<Option<Arc<dyn StateUnits>>> {
+    let p = dir.join("lerobot.json");
+    if !p.is_file() {
+        return Ok(None);
+    }
+    let text = std::fs::read_to_string(&p).with_context(|| format!("reading {}", p.display()))?;
+    let units: ActionUnits = serde_json::from_str(&text)
+        .with_context(|| format!("{}: not a LeRobot units file", p.display()))?;
+    Ok(Some(Arc::new(LeRobotUnits(units))))
+}
 
 #[derive(Debug, clap::Args)]
 pub struct Args {
@@ -57,8 +98,15 @@ pub fn run(args: Args) -> Result<ExitCode> {
         max_connections: args.max_connections.max(args.max_sessions),
         handshake_timeout: std::time::Duration::from_secs(args.handshake_timeout_s.max(1)),
         idle_timeout: std::time::Duration::from_secs(args.idle_timeout_s.max(1)),
+        units: units_of(&args.model)?,
         ..ServerConfig::default()
     };
+    if let Some(u) = &config.units {
+        eprintln!(
+            "observation/state and actions in the dataset's units: {}",
+            u.describe()
+        );
+    }
     let server = PolicyServer::new(Arc::new(model), Arc::new(tokenizer), config);
     let addr = format!("{}:{}", args.host, args.port);
     let listener =

@@ -5,15 +5,25 @@ use std::process::ExitCode;
 
 use anyhow::{Context, Result};
 use candle_core::Device;
-use gr1_train::sources::{open_source, validation_batches};
+use gr1_train::sources::{lerobot_mapping, open_source, resolve_data, validation_batches};
 use gr1_train::{checkpoint, run, Stage, TrainConfig, Trainer};
 
 #[derive(Debug, clap::Args)]
 pub struct Args {
-    /// Training data: a CALVIN split folder or a folder of MCAP robot logs (finetune), or an
+    /// Training data: a CALVIN split folder, a folder of MCAP robot logs, a LeRobot dataset
+    /// (`lerobot:DIR`, or `hf:OWNER/NAME[@REVISION]` from the Hugging Face hub) (finetune), or an
     /// Ego4D-style clip folder (pretrain). A resumed run reads it from the run (`run.json`).
     #[arg(long, required_unless_present = "resume")]
     data: Option<PathBuf>,
+    /// LeRobot data: set one part of the feature mapping, `KEY=ROLE` (repeatable), e.g.
+    /// `observation.images.wrist=none`, `observation.state[0:5]=arm`, `action[5]=gripper`,
+    /// `gripper=arm`, `gripper.open=below`, `actions=minus_state`; see `gr1 data inspect`.
+    #[arg(long = "map", value_name = "KEY=ROLE")]
+    map: Vec<String>,
+    /// LeRobot data: the whole feature mapping as JSON (`gr1 data inspect --json` prints one);
+    /// `--map` applies on top.
+    #[arg(long)]
+    map_file: Option<PathBuf>,
     /// Where the run goes: metrics.jsonl, checkpoints/, images/.
     #[arg(long)]
     out: PathBuf,
@@ -91,6 +101,9 @@ struct RunInputs {
     val: Option<PathBuf>,
     feature_cache: Option<PathBuf>,
     ten_percent: Option<u64>,
+    /// A LeRobot dataset's feature mapping, as the run started with it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    mapping: Option<gr1_data::lerobot::Mapping>,
 }
 
 const RUN_FILE: &str = "run.json";
@@ -112,6 +125,8 @@ fn ignored_on_resume(args: &Args) -> Vec<&'static str> {
         ("--no-augment", args.no_augment),
         ("--ten-percent", args.ten_percent.is_some()),
         ("--seed", args.seed.is_some()),
+        ("--map", !args.map.is_empty()),
+        ("--map-file", args.map_file.is_some()),
     ];
     flags
         .iter()
@@ -122,14 +137,37 @@ fn ignored_on_resume(args: &Args) -> Vec<&'static str> {
 
 /// The run's inputs: from the flags for a new run (recorded in `run.json`), from `run.json`
 /// for a resumed one (where flags that name other inputs are refused).
-fn run_inputs(args: &Args) -> Result<RunInputs> {
+fn run_inputs(args: &Args, hub: &gr1_model::hub::HubOptions) -> Result<RunInputs> {
     let path = args.out.join(RUN_FILE);
     if !args.resume {
+        let data = args.data.clone().context("--data is required")?;
+        let local = resolve_data(&data, hub)?;
+        let base = match &args.map_file {
+            Some(p) => Some(
+                serde_json::from_str(
+                    &std::fs::read_to_string(p)
+                        .with_context(|| format!("--map-file {}", p.display()))?,
+                )
+                .with_context(|| format!("--map-file {}: not a LeRobot mapping", p.display()))?,
+            ),
+            None => None,
+        };
+        let mapping = match lerobot_mapping(&local, base, &args.map)? {
+            Some((m, why)) => {
+                eprintln!("LeRobot mapping of {}:", local.display());
+                for w in why {
+                    eprintln!("  {w}");
+                }
+                Some(m)
+            }
+            None => None,
+        };
         let inputs = RunInputs {
-            data: args.data.clone().context("--data is required")?,
+            data,
             val: args.val.clone(),
             feature_cache: args.feature_cache.clone(),
             ten_percent: args.ten_percent,
+            mapping,
         };
         std::fs::create_dir_all(&args.out).with_context(|| {
             format!("--out {}: cannot create the run folder", args.out.display())
@@ -165,6 +203,7 @@ fn run_inputs(args: &Args) -> Result<RunInputs> {
                 val: args.val.clone(),
                 feature_cache: args.feature_cache.clone(),
                 ten_percent: None,
+                mapping: None,
             }),
             None => Err(e),
         })?;
@@ -190,8 +229,13 @@ fn run_inputs(args: &Args) -> Result<RunInputs> {
 }
 
 pub fn run(args: Args, stage: Stage) -> Result<ExitCode> {
-    let tok = gr1_model::sources::load_tokenizer(&super::hub_options());
-    let inputs = run_inputs(&args)?;
+    let hub = super::hub_options();
+    let tok = gr1_model::sources::load_tokenizer(&hub);
+    let inputs = run_inputs(&args, &hub)?;
+    let data = resolve_data(&inputs.data, &hub)?;
+    let mapping = inputs.mapping.as_ref();
+    // The arm widths of a LeRobot dataset set the model's (state.arm_dim, action_head.arm_dim).
+    let arm_dims = mapping.map(|m| (m.state_arm_dim(), m.action_arm_dim()));
     let mut trainer = if args.resume {
         let last = checkpoint::last(&args.out)
             .with_context(|| format!("{}: no checkpoint to resume", args.out.display()))?;
@@ -243,24 +287,27 @@ pub fn run(args: Args, stage: Stage) -> Result<ExitCode> {
         cfg.augment &= !args.no_augment;
         match (&args.init, &args.config) {
             (Some(dir), _) => {
-                let model_cfg = gr1_model::io::read_config(&dir.join("config.json"))?;
+                let mut model_cfg = gr1_model::io::read_config(&dir.join("config.json"))?;
+                let resized = fit_arm_dims(&mut model_cfg, arm_dims);
                 let tensors = candle_core::safetensors::load(
                     dir.join("model.safetensors"),
                     &candle_core::Device::Cpu,
                 )?
                 .into_iter()
                 .collect();
-                let reinit = if stage == Stage::Finetune && dir.join("train_config.json").exists() {
-                    let prev: TrainConfig = serde_json::from_str(&std::fs::read_to_string(
-                        dir.join("train_config.json"),
-                    )?)?;
-                    if prev.stage == Stage::Pretrain {
-                        gr1_train::trainer::fresh_for_finetuning
-                    } else {
-                        |_: &str| false
-                    }
-                } else {
-                    |_: &str| false
+                let after_pretraining =
+                    stage == Stage::Finetune && dir.join("train_config.json").exists() && {
+                        let prev: TrainConfig = serde_json::from_str(&std::fs::read_to_string(
+                            dir.join("train_config.json"),
+                        )?)?;
+                        prev.stage == Stage::Pretrain
+                    };
+                let reinit: fn(&str) -> bool = match (after_pretraining, resized) {
+                    (true, _) => gr1_train::trainer::fresh_for_finetuning,
+                    (false, true) => |n: &str| {
+                        n.starts_with("embed_arm_state.") || n.starts_with("pred_arm_act.")
+                    },
+                    (false, false) => |_: &str| false,
                 };
                 let (t, fresh) = Trainer::from_tensors(&model_cfg, tensors, reinit, cfg, tok)?;
                 eprintln!(
@@ -270,7 +317,11 @@ pub fn run(args: Args, stage: Stage) -> Result<ExitCode> {
                 );
                 t
             }
-            (None, Some(p)) => Trainer::fresh(&gr1_model::io::read_config(p)?, cfg, tok)?,
+            (None, Some(p)) => {
+                let mut model_cfg = gr1_model::io::read_config(p)?;
+                fit_arm_dims(&mut model_cfg, arm_dims);
+                Trainer::fresh(&model_cfg, cfg, tok)?
+            }
             (None, None) => {
                 anyhow::bail!("give --init MODEL_DIR, --config CONFIG.json or --resume")
             }
@@ -278,18 +329,35 @@ pub fn run(args: Args, stage: Stage) -> Result<ExitCode> {
     };
     let model_cfg = trainer.model.config().clone();
     let (src, skipped) = open_source(
-        &inputs.data,
+        &data,
         trainer.cfg.stage,
         &model_cfg,
         &trainer.cfg,
         inputs.ten_percent,
+        mapping,
     )?;
+    if let Some(m) = mapping {
+        // What `gr1 serve` needs to answer in the dataset's units, in every checkpoint.
+        let ds = gr1_data::lerobot::LeRobotDataset::open(&data, Some(m.clone()))?;
+        trainer.model_files.insert(
+            "lerobot.json".into(),
+            serde_json::to_string_pretty(&ds.units)?,
+        );
+    }
     if skipped > 0 {
         eprintln!("skipped {skipped} clips without frames");
     }
     let val = match &inputs.val {
         Some(p) => {
-            let (vs, _) = open_source(p, trainer.cfg.stage, &model_cfg, &trainer.cfg, None)?;
+            let p = resolve_data(p, &hub)?;
+            let (vs, _) = open_source(
+                &p,
+                trainer.cfg.stage,
+                &model_cfg,
+                &trainer.cfg,
+                None,
+                mapping,
+            )?;
             validation_batches(vs.as_ref(), 4, trainer.cfg.batch_size)?
         }
         None => Vec::new(),
@@ -298,7 +366,7 @@ pub fn run(args: Args, stage: Stage) -> Result<ExitCode> {
         let cache = gr1_train::feature_cache::FeatureCache::open(dir)?;
         let (a, b) = (
             std::fs::canonicalize(&cache.manifest.data).ok(),
-            std::fs::canonicalize(&inputs.data).ok(),
+            std::fs::canonicalize(&data).ok(),
         );
         if a.is_none() || a != b {
             anyhow::bail!(
@@ -360,6 +428,25 @@ pub fn run(args: Args, stage: Stage) -> Result<ExitCode> {
         checkpoint::checkpoints_dir(&args.out).display()
     );
     Ok(ExitCode::SUCCESS)
+}
+
+/// Sets `cfg`'s arm widths to `dims` (a LeRobot dataset's); true when they changed (the arm
+/// state embedding and the arm action head then start fresh).
+fn fit_arm_dims(cfg: &mut gr1_model::Gr1Config, dims: Option<(usize, usize)>) -> bool {
+    let Some((state, action)) = dims else {
+        return false;
+    };
+    let changed = (cfg.state.arm_dim, cfg.action_head.arm_dim) != (state, action);
+    if changed {
+        eprintln!(
+            "the data's arm widths set state.arm_dim {} -> {state} and action_head.arm_dim {} \
+             -> {action}",
+            cfg.state.arm_dim, cfg.action_head.arm_dim
+        );
+        cfg.state.arm_dim = state;
+        cfg.action_head.arm_dim = action;
+    }
+    changed
 }
 
 /// The collective of this process and the device it trains on: one rank on `--device`, or,
