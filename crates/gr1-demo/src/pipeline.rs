@@ -122,6 +122,7 @@ fn cache_features(trainer: &mut Trainer, data: &Path, dir: &Path, ui: &mut dyn U
             &frame_config(trainer.model.config()),
             &trainer.model,
             &fingerprint,
+            None,
             &cache_dir,
             |done, _| ui.progress(done, "frames"),
         )?;

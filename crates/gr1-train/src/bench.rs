@@ -113,6 +113,7 @@ fn cache_batch(trainer: &mut Trainer, batch: &mut Batch, dir: &std::path::Path) 
         extra_crc32: crate::feature_cache::file_crc(&dir.join("extra.safetensors"))?,
         shards: vec![shard],
         instructions: batch.instructions[..1].to_vec(),
+        mapping: None,
     };
     manifest.write(dir)?;
     let cache = crate::feature_cache::FeatureCache::open(dir)?;

@@ -65,6 +65,10 @@ pub struct CacheManifest {
     pub extra_crc32: u32,
     /// The instructions whose features `extra.safetensors` holds, in row order.
     pub instructions: Vec<String>,
+    /// For a LeRobot dataset, the feature mapping the frames were read with (its cameras are
+    /// the ones cached; `gr1 finetune` checks them against its own).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub mapping: Option<gr1_data::lerobot::Mapping>,
 }
 
 /// The CRC-32 of a file of the cache being written.
@@ -116,6 +120,7 @@ pub fn build(
     wc: &WindowConfig,
     model: &Gr1,
     fingerprint: &str,
+    mapping: Option<&gr1_data::lerobot::Mapping>,
     out: &Path,
     mut progress: impl FnMut(u64, u64),
 ) -> Result<CacheManifest> {
@@ -175,6 +180,7 @@ pub fn build(
         shard_crc32,
         extra_crc32: file_crc(&tmp.join("extra.safetensors"))?,
         instructions,
+        mapping: mapping.cloned(),
     };
     manifest.write(&tmp)?;
     std::fs::rename(&tmp, out).map_err(|e| err(out, e))?;

@@ -592,9 +592,15 @@ fn training_from_the_feature_cache_gives_the_same_losses_and_weights() {
     let mut cached = trainer(cfg());
     let fp = encoder_fingerprint(&plain.frozen_tensors()).unwrap();
     let mut shards = 0;
-    let m = build(&split, &window_cfg(), &plain.model, &fp, &at, |_, _| {
-        shards += 1
-    })
+    let m = build(
+        &split,
+        &window_cfg(),
+        &plain.model,
+        &fp,
+        None,
+        &at,
+        |_, _| shards += 1,
+    )
     .unwrap();
     assert_eq!((m.frames, shards), (frames, m.shards.len()));
     assert!(!m.instructions.is_empty() && m.hand);
@@ -616,10 +622,18 @@ fn training_from_the_feature_cache_gives_the_same_losses_and_weights() {
         assert!(max_diff(&got[k], w) < 1e-5, "{k}");
     }
     // A second build into the same folder is refused; nothing is overwritten.
-    let e = build(&split, &window_cfg(), &plain.model, &fp, &at, |_, _| {})
-        .err()
-        .unwrap()
-        .to_string();
+    let e = build(
+        &split,
+        &window_cfg(),
+        &plain.model,
+        &fp,
+        None,
+        &at,
+        |_, _| {},
+    )
+    .err()
+    .unwrap()
+    .to_string();
     assert!(e.contains("already exists"), "{e}");
     // Trained encoders, augmentation and other encoder weights are refused, with the reason.
     for (c, want) in [
@@ -769,7 +783,7 @@ fn a_damaged_feature_cache_is_refused_at_open_naming_the_shard() {
     let at = dir.path().join("cache");
     let t = trainer(cfg());
     let fp = encoder_fingerprint(&t.frozen_tensors()).unwrap();
-    let m = build(&split, &window_cfg(), &t.model, &fp, &at, |_, _| {}).unwrap();
+    let m = build(&split, &window_cfg(), &t.model, &fp, None, &at, |_, _| {}).unwrap();
     FeatureCache::open(&at).unwrap();
     // One flipped byte in the middle of the first shard.
     let shard = at.join(&m.shards[0]);

@@ -682,6 +682,7 @@ fn finetune_on_lerobot_learns_and_serve_answers_in_its_units() {
         let mean = |s: &[f64]| s.iter().sum::<f64>() / s.len() as f64;
         drops.push(mean(&l[..5]) - mean(&l[l.len() - 5..]));
     }
+    eprintln!("loss drop, mean of the first 5 steps minus the last 5, seeds 1-3: {drops:?}");
     assert!(
         drops.iter().all(|&d| d > 0.1),
         "loss drops per seed: {drops:?}"
@@ -818,4 +819,61 @@ fn a_lerobot_dataset_loads_from_the_hub_cache_offline() {
         !ok && text.contains("HF_HUB_OFFLINE") && text.contains("gr1/not_there@v1"),
         "{text}"
     );
+}
+
+#[test]
+fn a_lerobot_feature_cache_holds_the_cameras_of_its_mapping() {
+    if !have_ffmpeg() {
+        return;
+    }
+    let data = format!("lerobot:{}", gr1_testkit::fixture("lerobot/v30").display());
+    let cfg = gr1_testkit::repo_root().join("models/gr1-demo.json");
+    let dir = tempfile::tempdir().unwrap();
+    let cache = dir.path().join("cache");
+    let swap = "observation.images.wrist=static";
+    let (ok, text) = gr1(&[
+        "cache-features",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--data",
+        &data,
+        "--map",
+        swap,
+        "--out",
+        cache.to_str().unwrap(),
+    ]);
+    assert!(ok, "{text}");
+    assert!(
+        text.contains("--map observation.images.wrist=static"),
+        "{text}"
+    );
+    let finetune = |extra: &[&str], out: &str| {
+        let out = dir.path().join(out);
+        let mut args = vec![
+            "finetune",
+            "--data",
+            &data,
+            "--config",
+            cfg.to_str().unwrap(),
+            "--feature-cache",
+            cache.to_str().unwrap(),
+            "--no-augment",
+            "--max-steps",
+            "2",
+            "--batch-size",
+            "2",
+            "--out",
+            out.to_str().unwrap(),
+        ];
+        args.extend_from_slice(extra);
+        gr1(&args)
+    };
+    // Fine-tuning with the proposed mapping would read features of the other camera.
+    let (ok, text) = finetune(&[], "a");
+    assert!(
+        !ok && text.contains("the feature cache holds the cameras"),
+        "{text}"
+    );
+    let (ok, text) = finetune(&["--map", swap], "b");
+    assert!(ok, "{text}");
 }

@@ -10,9 +10,13 @@ use gr1_train::feature_cache::{build, encoder_fingerprint, frame_config};
 
 #[derive(Debug, clap::Args)]
 pub struct Args {
-    /// Robot data: a CALVIN split folder or a folder of MCAP robot logs.
+    /// Robot data: a CALVIN split folder, a folder of MCAP robot logs, or a LeRobot dataset
+    /// (`lerobot:DIR`, `hf:OWNER/NAME[@REVISION]`).
     #[arg(long)]
     data: PathBuf,
+    /// The LeRobot mapping: give the same as `gr1 finetune`, whose cameras must match.
+    #[command(flatten)]
+    mapping: super::MapArgs,
     /// The model folder whose encoders training will use (a converted official model, a
     /// pre-training checkpoint).
     #[arg(long, conflicts_with = "config")]
@@ -44,7 +48,9 @@ pub fn run(args: Args) -> Result<ExitCode> {
     };
     let cfg = model.config().clone();
     let fingerprint = encoder_fingerprint(&loaded.tensors.into_iter().collect())?;
-    let source = gr1_train::sources::open_frames(&args.data, None)
+    let local = gr1_train::sources::resolve_data(&args.data, &super::hub_options())?;
+    let mapping = args.mapping.mapping(&local)?;
+    let source = gr1_train::sources::open_frames(&local, mapping.as_ref())
         .with_context(|| format!("opening {}", args.data.display()))?;
     let wc = frame_config(&cfg);
     let bar = indicatif::ProgressBar::new(0);
@@ -59,6 +65,7 @@ pub fn run(args: Args) -> Result<ExitCode> {
         &wc,
         &model,
         &fingerprint,
+        mapping.as_ref(),
         &args.out,
         |done, total| {
             bar.set_length(total);

@@ -43,6 +43,53 @@ pub fn hub_options() -> HubOptions {
     }
 }
 
+/// The LeRobot feature mapping flags shared by `finetune` and `cache-features`.
+#[derive(Debug, Clone, Default, clap::Args)]
+pub struct MapArgs {
+    /// LeRobot data: set one part of the feature mapping, `KEY=ROLE` (repeatable), e.g.
+    /// `observation.images.wrist=none`, `observation.state[0:5]=arm`, `action[5]=gripper`,
+    /// `gripper=arm`, `gripper.open=below`, `actions=minus_state`; see `gr1 data inspect`.
+    #[arg(long = "map", value_name = "KEY=ROLE")]
+    pub map: Vec<String>,
+    /// LeRobot data: the whole feature mapping as JSON (`gr1 data inspect --json` prints one);
+    /// `--map` applies on top.
+    #[arg(long)]
+    pub map_file: Option<PathBuf>,
+}
+
+impl MapArgs {
+    /// The mapping of the local dataset `data` (`None` for data that is not LeRobot), printed
+    /// with the reason for each part.
+    pub fn mapping(
+        &self,
+        data: &std::path::Path,
+    ) -> anyhow::Result<Option<gr1_data::lerobot::Mapping>> {
+        use anyhow::Context;
+        let base = match &self.map_file {
+            Some(p) => Some(
+                serde_json::from_str(
+                    &std::fs::read_to_string(p)
+                        .with_context(|| format!("--map-file {}", p.display()))?,
+                )
+                .with_context(|| format!("--map-file {}: not a LeRobot mapping", p.display()))?,
+            ),
+            None => None,
+        };
+        Ok(
+            match gr1_train::sources::lerobot_mapping(data, base, &self.map)? {
+                Some((m, why)) => {
+                    eprintln!("LeRobot mapping of {}:", data.display());
+                    for w in why {
+                        eprintln!("  {w}");
+                    }
+                    Some(m)
+                }
+                None => None,
+            },
+        )
+    }
+}
+
 /// Kernel, precision and device switches shared by the commands that run the model.
 #[derive(Debug, Clone, clap::Args)]
 pub struct SpeedArgs {

@@ -5,7 +5,7 @@ use std::process::ExitCode;
 
 use anyhow::{Context, Result};
 use candle_core::Device;
-use gr1_train::sources::{lerobot_mapping, open_source, resolve_data, validation_batches};
+use gr1_train::sources::{open_source, resolve_data, validation_batches};
 use gr1_train::{checkpoint, run, Stage, TrainConfig, Trainer};
 
 #[derive(Debug, clap::Args)]
@@ -15,15 +15,8 @@ pub struct Args {
     /// Ego4D-style clip folder (pretrain). A resumed run reads it from the run (`run.json`).
     #[arg(long, required_unless_present = "resume")]
     data: Option<PathBuf>,
-    /// LeRobot data: set one part of the feature mapping, `KEY=ROLE` (repeatable), e.g.
-    /// `observation.images.wrist=none`, `observation.state[0:5]=arm`, `action[5]=gripper`,
-    /// `gripper=arm`, `gripper.open=below`, `actions=minus_state`; see `gr1 data inspect`.
-    #[arg(long = "map", value_name = "KEY=ROLE")]
-    map: Vec<String>,
-    /// LeRobot data: the whole feature mapping as JSON (`gr1 data inspect --json` prints one);
-    /// `--map` applies on top.
-    #[arg(long)]
-    map_file: Option<PathBuf>,
+    #[command(flatten)]
+    mapping: super::MapArgs,
     /// Where the run goes: metrics.jsonl, checkpoints/, images/.
     #[arg(long)]
     out: PathBuf,
@@ -125,8 +118,8 @@ fn ignored_on_resume(args: &Args) -> Vec<&'static str> {
         ("--no-augment", args.no_augment),
         ("--ten-percent", args.ten_percent.is_some()),
         ("--seed", args.seed.is_some()),
-        ("--map", !args.map.is_empty()),
-        ("--map-file", args.map_file.is_some()),
+        ("--map", !args.mapping.map.is_empty()),
+        ("--map-file", args.mapping.map_file.is_some()),
     ];
     flags
         .iter()
@@ -142,26 +135,7 @@ fn run_inputs(args: &Args, hub: &gr1_model::hub::HubOptions) -> Result<RunInputs
     if !args.resume {
         let data = args.data.clone().context("--data is required")?;
         let local = resolve_data(&data, hub)?;
-        let base = match &args.map_file {
-            Some(p) => Some(
-                serde_json::from_str(
-                    &std::fs::read_to_string(p)
-                        .with_context(|| format!("--map-file {}", p.display()))?,
-                )
-                .with_context(|| format!("--map-file {}: not a LeRobot mapping", p.display()))?,
-            ),
-            None => None,
-        };
-        let mapping = match lerobot_mapping(&local, base, &args.map)? {
-            Some((m, why)) => {
-                eprintln!("LeRobot mapping of {}:", local.display());
-                for w in why {
-                    eprintln!("  {w}");
-                }
-                Some(m)
-            }
-            None => None,
-        };
+        let mapping = args.mapping.mapping(&local)?;
         let inputs = RunInputs {
             data,
             val: args.val.clone(),
@@ -374,6 +348,20 @@ pub fn run(args: Args, stage: Stage) -> Result<ExitCode> {
                 dir.display(),
                 cache.manifest.data.display(),
                 inputs.data.display()
+            );
+        }
+        let cameras = |m: Option<&gr1_data::lerobot::Mapping>| {
+            m.map(|m| (m.static_camera.clone(), m.wrist_camera.clone()))
+        };
+        let (cached, run) = (
+            cameras(cache.manifest.mapping.as_ref()),
+            cameras(inputs.mapping.as_ref()),
+        );
+        if cached != run {
+            anyhow::bail!(
+                "{}: the feature cache holds the cameras {cached:?} and this run maps {run:?}; \
+                 build it with the same --map flags (gr1 cache-features --map ...)",
+                dir.display()
             );
         }
         trainer.use_feature_cache(std::sync::Arc::new(cache))?;
