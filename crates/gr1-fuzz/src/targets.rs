@@ -38,6 +38,7 @@ pub fn all() -> Vec<Box<dyn Target>> {
         Box::new(Safetensors::default()),
         Box::new(Mcap::default()),
         Box::new(Clips::default()),
+        Box::new(LeRobot::default()),
         Box::new(Wire::default()),
     ]
 }
@@ -645,6 +646,77 @@ impl Target for Clips {
             let (clips, _) = gr1_data::ego4d::ClipDataset::open(root, false).map_err(text)?;
             for c in 0..clips.clips.len().min(2) {
                 clips.load_window(c, 0, 3, 1, 32).map_err(text)?;
+            }
+            Ok(())
+        })
+    }
+}
+
+/// A LeRobot v3.0 dataset with parquet images (no ffmpeg in the loop) with one file replaced:
+/// info.json, stats.json, the task, episode or data table.
+#[derive(Default)]
+pub struct LeRobot {
+    folder: Folder,
+}
+
+impl Target for LeRobot {
+    fn name(&self) -> &'static str {
+        "lerobot"
+    }
+    fn about(&self) -> &'static str {
+        "a LeRobot v3.0 dataset with info.json, stats.json or a parquet table replaced \
+         (LeRobotDataset::open, windows, WindowSource::load_batch)"
+    }
+    fn setup(&mut self, work: &Path) -> Result<(), String> {
+        let root = work.join("lerobot");
+        copy_dir(&fixture("lerobot/v30_images"), &root)?;
+        let names = [
+            "meta/info.json",
+            "meta/stats.json",
+            "meta/tasks.parquet",
+            "meta/episodes/chunk-000/file-000.parquet",
+            "data/chunk-000/file-000.parquet",
+        ];
+        self.folder = Folder::new(root, names.map(String::from))?;
+        Ok(())
+    }
+    fn seeds(&self) -> &[Vec<u8>] {
+        &self.folder.seeds
+    }
+    fn mutate(&self, rng: &mut Rng) -> Vec<u8> {
+        self.folder.mutate(rng, |rng, name, bytes| {
+            if name.ends_with(".json") {
+                mutate::json_text(rng, &String::from_utf8_lossy(bytes), false)
+            } else {
+                let mut v = bytes.to_vec();
+                havoc(rng, &mut v, &[], bytes.len() + 4096);
+                v
+            }
+        })
+    }
+    fn run(&self, input: &[u8]) -> Result<(), String> {
+        use gr1_data::loader::SampleSource as _;
+        use gr1_data::window::{windows, WindowConfig, WindowSource};
+        self.folder.run(input, |root| {
+            let ds = gr1_data::lerobot::LeRobotDataset::open(root, None).map_err(text)?;
+            let cfg = WindowConfig {
+                seq_len: 3,
+                delta_t: 1,
+                image_size: 32,
+                ..WindowConfig::calvin()
+            };
+            use gr1_data::source::FrameSource as _;
+            let all: Vec<usize> = (0..ds.segments().len()).collect();
+            let w = windows(&ds, &all, &cfg);
+            let picked = [w.first().cloned(), w.last().cloned()];
+            let src = WindowSource {
+                source: Box::new(ds),
+                windows: picked.into_iter().flatten().collect(),
+                cfg,
+            };
+            let items: Vec<(usize, u64)> = (0..src.len()).map(|k| (k, 0)).collect();
+            for r in src.load_batch(&items) {
+                r.map_err(text)?;
             }
             Ok(())
         })

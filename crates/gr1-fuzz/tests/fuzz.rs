@@ -136,6 +136,7 @@ fn a_bounded_run_of_every_target_finds_nothing() {
         "safetensors",
         "mcap",
         "clips",
+        "lerobot",
         "wire",
     ] {
         let line = text

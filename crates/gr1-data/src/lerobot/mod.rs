@@ -281,13 +281,38 @@ impl LeRobotDataset {
         }
         let ws = info.features[&mapping.state].width();
         let wa = info.features[&mapping.action].width();
+        // The episode table's lengths must be rows the data files hold, and their values
+        // must fit the reader's limit, before anything of that size is allocated.
+        let opened: Vec<Table> = files
+            .iter()
+            .map(|f| Table::open(f))
+            .collect::<Result<_>>()?;
+        let rows: u64 = opened.iter().map(|t| t.rows() as u64).sum();
+        if total > rows {
+            return Err(DataError::Dataset {
+                path: root.join("meta/episodes"),
+                message: format!(
+                    "the episodes' lengths add up to {total} frames; their data files hold {rows} rows"
+                ),
+            });
+        }
+        let bytes = total.saturating_mul((ws + wa) as u64 * 4 + 64);
+        let limit = gr1_io::Limits::default().max_bytes;
+        if bytes > limit {
+            return Err(DataError::Dataset {
+                path: root.to_path_buf(),
+                message: format!(
+                    "{total} frames of {ws} state and {wa} action values take {bytes} bytes; \
+                     gr1 reads at most {limit}"
+                ),
+            });
+        }
         let mut frames: Vec<Option<FrameRow>> = vec![None; total as usize];
         let mut task_of = vec![0i64; total as usize];
         let mut state = vec![0f32; total as usize * ws];
         let mut action = vec![0f32; total as usize * wa];
         let mut tables = Vec::new();
-        for (ti, f) in files.iter().enumerate() {
-            let t = Table::open(f)?;
+        for (ti, (t, f)) in opened.into_iter().zip(&files).enumerate() {
             let index = t.integers("index")?;
             let episode = t.integers("episode_index")?;
             let frame_index = t.integers("frame_index")?;

@@ -8,7 +8,8 @@ use arrow_array::cast::AsArray;
 use arrow_array::{Array, ArrayRef, RecordBatch};
 use arrow_schema::DataType;
 use parquet::arrow::arrow_reader::{
-    ArrowReaderMetadata, ParquetRecordBatchReaderBuilder, RowSelection, RowSelector,
+    ArrowReaderMetadata, ArrowReaderOptions, ParquetRecordBatchReaderBuilder, RowSelection,
+    RowSelector,
 };
 use parquet::arrow::ProjectionMask;
 
@@ -54,13 +55,50 @@ pub struct Numbers {
     pub width: usize,
 }
 
+/// Every column chunk's pages must lie inside the file: the parquet crate asserts this
+/// rather than returning an error.
+fn check_chunks(
+    path: &Path,
+    meta: &parquet::file::metadata::ParquetMetaData,
+    size: u64,
+) -> Result<()> {
+    for (g, rg) in meta.row_groups().iter().enumerate() {
+        for c in rg.columns() {
+            let start = c.dictionary_page_offset().unwrap_or(c.data_page_offset());
+            let (start, len) = (start.min(c.data_page_offset()), c.compressed_size());
+            let inside = start >= 0
+                && c.data_page_offset() >= 0
+                && len >= 0
+                && (start as u64)
+                    .checked_add(len as u64)
+                    .is_some_and(|end| end <= size);
+            if !inside {
+                return Err(DataError::field(
+                    path,
+                    c.column_path().string(),
+                    format!(
+                        "row group {g}: the column chunk claims bytes {start}..+{len} of a file \
+                         of {size}"
+                    ),
+                ));
+            }
+        }
+    }
+    Ok(())
+}
+
 impl Table {
     /// Opens `path` and reads its footer.
     pub fn open(path: &Path) -> Result<Self> {
         let file = File::open(path).map_err(|e| DataError::io(path, e))?;
+        let size = file.metadata().map_err(|e| DataError::io(path, e))?.len();
+        // The column types come from the parquet schema, not from the IPC-encoded
+        // `ARROW:schema` copy in the footer, whose decoder panics on a damaged one.
+        let options = ArrowReaderOptions::new().with_skip_arrow_metadata(true);
         let meta = guarded(path, || {
-            ArrowReaderMetadata::load(&file, Default::default()).map_err(|e| pq_err(path, e))
+            ArrowReaderMetadata::load(&file, options).map_err(|e| pq_err(path, e))
         })?;
+        check_chunks(path, meta.metadata(), size)?;
         Ok(Self {
             path: path.to_path_buf(),
             meta,
