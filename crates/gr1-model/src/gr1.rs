@@ -444,6 +444,11 @@ impl Gr1 {
         self.core.kernels()
     }
 
+    /// The device its weights live on.
+    pub fn device(&self) -> &candle_core::Device {
+        self.core.embed_timestep.device()
+    }
+
     /// The configuration.
     pub fn config(&self) -> &Gr1Config {
         self.core.config()

@@ -197,17 +197,22 @@ pub(crate) fn write_shard(
     model: &Gr1,
     s: usize,
 ) -> Result<()> {
-    let (n, dev) = (ids.len(), Device::Cpu);
+    // Encoded on the model's device, stored from the CPU.
+    let (n, dev) = (ids.len(), model.device().clone());
     let mut tensors = HashMap::from([(
         "frame_index".to_string(),
-        Tensor::from_vec(ids.iter().map(|&f| f as i64).collect::<Vec<_>>(), n, &dev)?,
+        Tensor::from_vec(
+            ids.iter().map(|&f| f as i64).collect::<Vec<_>>(),
+            n,
+            &Device::Cpu,
+        )?,
     )]);
     let mut put = |cam: &str, px: Vec<f32>| -> Result<()> {
         let f = model
             .encoders
             .encode_images(&Tensor::from_vec(px, (n, 3, s, s), &dev)?)?;
-        tensors.insert(format!("{cam}.cls"), f.cls);
-        tensors.insert(format!("{cam}.patches"), f.patches);
+        tensors.insert(format!("{cam}.cls"), f.cls.to_device(&Device::Cpu)?);
+        tensors.insert(format!("{cam}.patches"), f.patches.to_device(&Device::Cpu)?);
         Ok(())
     };
     put("static", static_px)?;
@@ -226,13 +231,14 @@ pub(crate) fn write_extra(
     s: usize,
     instructions: &[String],
 ) -> Result<()> {
-    let dev = Device::Cpu;
+    let dev = model.device().clone();
+    let cpu = |t: Tensor| t.to_device(&Device::Cpu);
     let pad = model
         .encoders
         .encode_images(&Tensor::zeros((1, 3, s, s), DType::F32, &dev)?)?;
     let mut extra = HashMap::from([
-        ("pad.cls".to_string(), pad.cls),
-        ("pad.patches".to_string(), pad.patches),
+        ("pad.cls".to_string(), cpu(pad.cls)?),
+        ("pad.patches".to_string(), cpu(pad.patches)?),
     ]);
     if !instructions.is_empty() {
         let tok = gr1_encoders::ClipTokenizer::embedded();
@@ -241,7 +247,10 @@ pub(crate) fn write_extra(
             ids.extend(tok.encode(t, true)?);
         }
         let ids = Tensor::from_vec(ids, (instructions.len(), 77), &dev)?;
-        extra.insert("language".into(), model.encoders.encode_language(&ids)?);
+        extra.insert(
+            "language".into(),
+            cpu(model.encoders.encode_language(&ids)?)?,
+        );
     }
     candle_core::safetensors::save(&extra, dir.join("extra.safetensors"))?;
     Ok(())

@@ -597,6 +597,26 @@ fn a_device_this_build_cannot_open_is_an_error_naming_it() {
     assert!(ok, "{text}");
     let (ok, text) = gr1(&["bench", "train", "--device", "cuda"]);
     assert!(!ok && text.contains("runs on the CPU only"), "{text}");
+    // The feature cache's encoders take --device too; nothing is written on refusal.
+    let cache = dir.path().join("cache");
+    let tiny = gr1_testkit::repo_root().join("models/gr1-tiny.json");
+    let calvin = gr1_testkit::fixture("calvin/training");
+    let (ok, text) = gr1(&[
+        "cache-features",
+        "--config",
+        tiny.to_str().unwrap(),
+        "--data",
+        calvin.to_str().unwrap(),
+        "--out",
+        cache.to_str().unwrap(),
+        "--device",
+        "cuda:7",
+    ]);
+    assert!(
+        !ok && text.contains("cuda:7") && text.contains("`cuda` feature"),
+        "{text}"
+    );
+    assert!(!cache.exists());
 }
 
 /// Under torchrun's variables a build without `nccl` runs one rank, and refuses more.

@@ -5,7 +5,7 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 use anyhow::{Context, Result};
-use gr1_model::{Kernels, WeightStore};
+use gr1_model::WeightStore;
 use gr1_train::feature_cache::{build, encoder_fingerprint, frame_config};
 
 #[derive(Debug, clap::Args)]
@@ -31,18 +31,22 @@ pub struct Args {
     /// The cache folder to create.
     #[arg(long)]
     out: PathBuf,
+    #[command(flatten)]
+    speed: super::SpeedArgs,
 }
 
 pub fn run(args: Args) -> Result<ExitCode> {
-    let dev = candle_core::Device::Cpu;
+    // The encoders run on --device; the cache is written from the CPU.
+    let dev = args.speed.device()?;
+    let kernels = args.speed.kernels()?;
     let (model, loaded) = match (&args.model, &args.config) {
-        (Some(dir), _) => gr1_model::io::load_model_dir(dir, &dev, Kernels::FAST)
+        (Some(dir), _) => gr1_model::io::load_model_dir(dir, &dev, kernels)
             .with_context(|| format!("loading {}", dir.display()))?,
         (None, Some(p)) => gr1_model::build_model(
             &gr1_model::io::read_config(p)?,
             &WeightStore::seeded(args.seed),
             &dev,
-            Kernels::FAST,
+            kernels,
         )?,
         (None, None) => anyhow::bail!("give --model MODEL_DIR or --config CONFIG.json"),
     };
