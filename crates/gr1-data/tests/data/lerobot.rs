@@ -510,3 +510,47 @@ fn windows_decoded_together_are_the_frames_decoded_one_by_one() {
         );
     }
 }
+
+#[test]
+fn mcap_logs_written_as_lerobot_keep_their_values() {
+    if !have_ffmpeg() {
+        return;
+    }
+    use gr1_data::lerobot::writer::{write_v30, WriteOptions};
+    // CALVIN -> MCAP robot logs -> LeRobot: the values of every frame survive both steps.
+    let split = gr1_data::calvin::CalvinSplit::open(&fixture("calvin/training")).unwrap();
+    let tmp = tempfile::tempdir().unwrap();
+    let logs_dir = tmp.path().join("logs");
+    gr1_data::mcap_log::convert_calvin(&split, &logs_dir, |_, _| {}).unwrap();
+    let logs = gr1_data::mcap_log::RobotLogs::open(&logs_dir, 20_000_000).unwrap();
+    let out = tmp.path().join("from_mcap");
+    let opts = WriteOptions {
+        fps: 30,
+        robot_type: "unknown".into(),
+        ffmpeg: gr1_data::lerobot::video::ffmpeg().unwrap(),
+        crf: 30,
+        gop: 2,
+    };
+    let w = write_v30(&logs, &out, &opts, |_, _| {}).unwrap();
+    assert_eq!(w.episodes, logs.segments().len());
+    let mut m = gr1_data::lerobot::propose(&out).unwrap().1;
+    m.normalize = false;
+    let ds = LeRobotDataset::open(&out, Some(m)).unwrap();
+    for (e, seg) in logs.segments().iter().enumerate() {
+        let (start, end) = ds.episodes()[e];
+        assert_eq!(end - start, seg.end - seg.start);
+        assert_eq!(ds.segments()[e].instruction, seg.instruction);
+        let got = ds.read_steps(start, end - start + 1).unwrap();
+        let want = logs.read_steps(seg.start, seg.end - seg.start + 1).unwrap();
+        for (g, w) in got.iter().zip(&want) {
+            assert_eq!(g.arm_state, w.arm_state);
+            assert_eq!(g.arm_action, w.arm_action);
+            assert_eq!(
+                (g.gripper_state, g.gripper_action),
+                (w.gripper_state, w.gripper_action)
+            );
+            let (_, mean) = frame_diff(&g.rgb_static, &w.rgb_static);
+            assert!(mean < 6.0, "frame {}: mean {mean}", w.index);
+        }
+    }
+}
