@@ -25,6 +25,32 @@ pub struct SegmentSubset {
 /// Draws up to `per_task` segments of every task (all of a task with fewer), uniformly, from
 /// `seed`. The same seed and annotations give the same subset.
 pub fn per_task_subset(segments: &[Segment], per_task: usize, seed: u64) -> SegmentSubset {
+    SegmentSubset {
+        seed,
+        per_task,
+        segments: draw_per_task(segments, seed, |_| per_task),
+    }
+}
+
+/// Draws the same `fraction` of every task's segments (rounded up, at least one), uniformly,
+/// from `seed`: the paper's 10% setting for data with other counts than CALVIN's. `per_task`
+/// records the largest count drawn.
+pub fn per_task_fraction(segments: &[Segment], fraction: f64, seed: u64) -> SegmentSubset {
+    let count = |n: usize| ((fraction.clamp(0.0, 1.0) * n as f64).ceil() as usize).max(1);
+    let chosen = draw_per_task(segments, seed, count);
+    let mut by_task: BTreeMap<&str, usize> = BTreeMap::new();
+    for s in segments {
+        *by_task.entry(s.task.as_str()).or_default() += 1;
+    }
+    SegmentSubset {
+        seed,
+        per_task: by_task.values().map(|&n| count(n)).max().unwrap_or(0),
+        segments: chosen,
+    }
+}
+
+/// Indices of `count(n)` segments of each task of `n`, shuffled by `seed`, ascending.
+fn draw_per_task(segments: &[Segment], seed: u64, count: impl Fn(usize) -> usize) -> Vec<usize> {
     let mut by_task: BTreeMap<&str, Vec<usize>> = BTreeMap::new();
     for (i, s) in segments.iter().enumerate() {
         by_task.entry(s.task.as_str()).or_default().push(i);
@@ -33,15 +59,11 @@ pub fn per_task_subset(segments: &[Segment], per_task: usize, seed: u64) -> Segm
     let mut chosen = Vec::new();
     for (_, mut idx) in by_task {
         rng.shuffle(&mut idx);
-        idx.truncate(per_task);
+        idx.truncate(count(idx.len()));
         chosen.extend(idx);
     }
     chosen.sort_unstable();
-    SegmentSubset {
-        seed,
-        per_task,
-        segments: chosen,
-    }
+    chosen
 }
 
 /// Replaces each segment's instruction by one of the paraphrases of its task (chosen by

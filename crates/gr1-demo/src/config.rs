@@ -60,6 +60,10 @@ pub struct DemoConfig {
     pub phrasing: Phrasing,
     /// Also train and evaluate Table 4's ablations (no pre-training; no video prediction).
     pub ablation: bool,
+    /// Fine-tune on this share of every task's annotated segments (drawn with `seed`): the
+    /// paper's 10% data setting at 0.1. `None` takes them all.
+    #[serde(default)]
+    pub data_fraction: Option<f64>,
 }
 
 fn yes() -> bool {
@@ -90,6 +94,7 @@ impl DemoConfig {
             max_steps: 90,
             phrasing: Phrasing::Eval,
             ablation: false,
+            data_fraction: None,
         }
     }
 

@@ -204,12 +204,18 @@ pub fn run_demo(cfg: &DemoConfig, out: &Path, ui: &mut dyn Ui) -> Result<DemoRep
     // The windows do not depend on the step count or the ablation switches: opened once, shared
     // by every fine-tuning run, like the validation batches.
     let ft_cfg = train_config(cfg, Stage::Finetune, cfg.finetune_steps, 1);
+    let subset = cfg
+        .data_fraction
+        .map(|fraction| gr1_train::sources::Subset::Fraction {
+            fraction,
+            seed: cfg.seed,
+        });
     let (windows, _) = open_source(
         &data.calvin_training,
         Stage::Finetune,
         &model_cfg,
         &ft_cfg,
-        None,
+        subset,
         None,
     )?;
     let (val_source, _) = open_source(

@@ -61,7 +61,7 @@ pub struct DemoReport {
 /// What the demo's setting changes against the paper's, recorded in the report.
 pub fn notes(cfg: &DemoConfig) -> Vec<String> {
     let scenes: String = cfg.train_scenes.iter().map(|s| s.letter()).collect();
-    vec![
+    let mut notes = vec![
         "No CLIP or MAE weights are downloaded. The small image encoder (MAE ViT layout, 48 px, patch 8) is trained from scratch during pre-training on the clips, then frozen for fine-tuning, which reads its outputs from a feature cache (the paper freezes a pre-trained MAE). The CLIP text tower (width 128, 2 layers) stays frozen at a bag-of-words initialisation (gr1_encoders::bag_of_words_init: no positions, uniform attention), so evaluation phrasings that reuse training words land near them; the paper freezes pre-trained CLIP.".into(),
         "Pre-training is language-conditioned video prediction on gr1-sim clips of a human hand seen from other viewpoints, in all four desks, with Ego4D-style narrations and no robot state or actions (the paper: Ego4D).".into(),
         format!(
@@ -86,7 +86,15 @@ pub fn notes(cfg: &DemoConfig) -> Vec<String> {
             TaskSet::All => format!("Tasks: all {} of the world's CALVIN tasks, block tasks included, in the data and the chains.", TaskSet::All.tasks().len()),
             TaskSet::Articulated => format!("Tasks: the {} tasks of the desk's articulated parts (sliding door, drawer, LED button, lightbulb switch) in the data and the chains, no block tasks (`--tasks all` for all {}): a policy given the true state and trained on this much data completes few block tasks (docs/DEMO.md).", TaskSet::Articulated.tasks().len(), TaskSet::All.tasks().len()),
         },
-    ]
+    ];
+    if let Some(f) = cfg.data_fraction {
+        notes.push(format!(
+            "Data: fine-tuning uses {:.0}% of each task's annotated segments, drawn with seed {} (the paper's 10% setting takes 66 of CALVIN's annotations per task).",
+            100.0 * f,
+            cfg.seed
+        ));
+    }
+    notes
 }
 
 /// The model card of the trained checkpoint.

@@ -93,3 +93,30 @@ fn the_same_seed_gives_the_same_data_losses_and_evaluation() {
         rc.training["finetune"].first_loss
     );
 }
+
+#[test]
+fn a_data_fraction_fine_tunes_on_part_of_each_task() {
+    let (a, b) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+    let all = run_demo(&tiny(), a.path(), &mut Quiet).unwrap();
+    let part_cfg = DemoConfig {
+        data_fraction: Some(0.5),
+        ..tiny()
+    };
+    let part = run_demo(&part_cfg, b.path(), &mut Quiet).unwrap();
+    // The same data is generated; fine-tuning draws other windows from half of it.
+    assert_eq!(all.data.train_segments, part.data.train_segments);
+    assert_eq!(
+        all.training["pretrain"].first_loss,
+        part.training["pretrain"].first_loss
+    );
+    assert_ne!(
+        all.training["finetune"].first_loss,
+        part.training["finetune"].first_loss
+    );
+    assert!(
+        part.notes.iter().any(|n| n.contains("50% of each task")),
+        "{:?}",
+        part.notes
+    );
+    assert_eq!(part.config.data_fraction, Some(0.5));
+}

@@ -98,16 +98,33 @@ pub fn lerobot_mapping(
     Ok(Some((m, why)))
 }
 
+/// Which annotated segments of a robot split train: the paper's data-efficiency settings.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Subset {
+    /// The paper's 10% split of CALVIN: 66 annotations per task, drawn with `seed`.
+    TenPercent {
+        /// Seed of the draw.
+        seed: u64,
+    },
+    /// The same fraction of every task's annotations (rounded up), drawn with `seed`.
+    Fraction {
+        /// Share of each task's annotations, in (0, 1].
+        fraction: f64,
+        /// Seed of the draw.
+        seed: u64,
+    },
+}
+
 /// Opens `path` as the training data of `stage` for `model` (windows of `model.seq_len`, frames
-/// at the image encoder's size, `cfg.delta_t`, `cfg.augment`); `ten_percent` draws the paper's
-/// 10% split (66 annotations per task) with that seed; `mapping` is a LeRobot dataset's. Clips
+/// at the image encoder's size, `cfg.delta_t`, `cfg.augment`); `subset` draws part of the
+/// annotations ([`Subset`]); `mapping` is a LeRobot dataset's. Clips
 /// without frames are skipped and counted in the second value.
 pub fn open_source(
     path: &Path,
     stage: Stage,
     model: &Gr1Config,
     cfg: &TrainConfig,
-    ten_percent: Option<u64>,
+    subset: Option<Subset>,
     mapping: Option<&Mapping>,
 ) -> Result<(Arc<dyn SampleSource>, usize)> {
     let size = model.mae.img_size;
@@ -138,14 +155,17 @@ pub fn open_source(
                 }
                 .into());
             }
-            let segments: Vec<usize> = match ten_percent {
-                Some(seed) => {
+            let segments: Vec<usize> = match subset {
+                Some(Subset::TenPercent { seed }) => {
                     gr1_data::split::per_task_subset(
                         source.segments(),
                         gr1_data::split::TEN_PERCENT_PER_TASK,
                         seed,
                     )
                     .segments
+                }
+                Some(Subset::Fraction { fraction, seed }) => {
+                    gr1_data::split::per_task_fraction(source.segments(), fraction, seed).segments
                 }
                 None => (0..source.segments().len()).collect(),
             };

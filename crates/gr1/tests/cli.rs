@@ -897,3 +897,22 @@ fn a_lerobot_feature_cache_holds_the_cameras_of_its_mapping() {
     let (ok, text) = finetune(&["--map", swap], "b");
     assert!(ok, "{text}");
 }
+
+#[test]
+fn demo_refuses_a_data_fraction_outside_0_to_1() {
+    let dir = tempfile::tempdir().unwrap();
+    for f in ["0", "1.5", "-0.1"] {
+        let (ok, text) = gr1(&[
+            "demo",
+            "--quick",
+            "--out",
+            dir.path().join("d").to_str().unwrap(),
+            &format!("--data-fraction={f}"),
+        ]);
+        assert!(
+            !ok && text.contains("expected a share in (0, 1]"),
+            "{f}: {text}"
+        );
+    }
+    assert!(!dir.path().join("d").exists());
+}

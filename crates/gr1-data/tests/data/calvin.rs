@@ -157,6 +157,33 @@ fn seg(task: &str) -> Segment {
 }
 
 #[test]
+fn a_fraction_per_task_takes_the_same_share_of_every_task() {
+    use gr1_data::split::per_task_fraction;
+    let segments: Vec<Segment> = [("a", 120), ("b", 55), ("c", 7)]
+        .iter()
+        .flat_map(|&(t, n)| (0..n).map(move |_| seg(t)))
+        .collect();
+    let a = per_task_fraction(&segments, 0.1, 3);
+    let mut counts = std::collections::BTreeMap::new();
+    for &i in &a.segments {
+        *counts.entry(segments[i].task.as_str()).or_insert(0) += 1;
+    }
+    assert_eq!(
+        counts,
+        [("a", 12), ("b", 6), ("c", 1)].into_iter().collect()
+    );
+    assert_eq!(a.per_task, 12);
+    assert_eq!(a, per_task_fraction(&segments, 0.1, 3));
+    assert_ne!(a.segments, per_task_fraction(&segments, 0.1, 4).segments);
+    // The whole of every task at 1.0; the subset draws with the same rule as the 66.
+    assert_eq!(per_task_fraction(&segments, 1.0, 0).segments.len(), 182);
+    assert_eq!(
+        per_task_fraction(&segments, 0.5, 9).segments.len(),
+        60 + 28 + 4
+    );
+}
+
+#[test]
 fn the_ten_percent_split_takes_66_per_task() {
     let segments: Vec<Segment> = (0..34)
         .flat_map(|t| (0..100 + t).map(move |_| seg(&format!("task_{t}"))))

@@ -49,6 +49,10 @@ pub struct Args {
     /// Training episodes to generate.
     #[arg(long)]
     episodes: Option<usize>,
+    /// Fine-tune on this share of every task's annotations, in (0, 1] (the paper's 10% data
+    /// setting: 0.1).
+    #[arg(long)]
+    data_fraction: Option<f64>,
     /// Tasks of the data and the chains: `all` (23, the default run's) or `articulated` (the 8
     /// of the door, drawer, button and switch, --quick's).
     #[arg(long)]
@@ -177,6 +181,13 @@ pub fn run(args: Args) -> Result<ExitCode> {
     }
     if let Some(v) = args.episodes {
         cfg.episodes = v
+    }
+    if let Some(f) = args.data_fraction {
+        anyhow::ensure!(
+            f > 0.0 && f <= 1.0,
+            "--data-fraction {f}: expected a share in (0, 1], e.g. 0.1"
+        );
+        cfg.data_fraction = Some(f);
     }
     if let Some(t) = &args.tasks {
         cfg.tasks = TaskSet::from_name(t)

@@ -307,7 +307,9 @@ pub fn run(args: Args, stage: Stage) -> Result<ExitCode> {
         trainer.cfg.stage,
         &model_cfg,
         &trainer.cfg,
-        inputs.ten_percent,
+        inputs
+            .ten_percent
+            .map(|seed| gr1_train::sources::Subset::TenPercent { seed }),
         mapping,
     )?;
     if let Some(m) = mapping {
