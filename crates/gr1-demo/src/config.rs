@@ -64,6 +64,14 @@ pub struct DemoConfig {
     /// paper's 10% data setting at 0.1. `None` takes them all.
     #[serde(default)]
     pub data_fraction: Option<f64>,
+    /// Desks the pre-training clips show (all four by default; ABC->D without D keeps the
+    /// evaluation desk out of them, as Ego4D holds no CALVIN desk).
+    #[serde(default = "all_desks")]
+    pub clip_desks: Vec<Scene>,
+}
+
+fn all_desks() -> Vec<Scene> {
+    Scene::ALL.to_vec()
 }
 
 fn yes() -> bool {
@@ -95,6 +103,7 @@ impl DemoConfig {
             phrasing: Phrasing::Eval,
             ablation: false,
             data_fraction: None,
+            clip_desks: all_desks(),
         }
     }
 

@@ -143,7 +143,12 @@ pub fn generate(cfg: &DemoConfig, root: &Path, ui: &mut dyn Ui) -> Result<DataSu
     for chunk_start in (0..cfg.videos).step_by(32) {
         let videos: Vec<_> = (chunk_start..(chunk_start + 32).min(cfg.videos))
             .into_par_iter()
-            .map(|v| (v, record_video(cfg.seed, v as u64, frames_per_clip, size)))
+            .map(|v| {
+                (
+                    v,
+                    record_video(cfg.seed, v as u64, frames_per_clip, size, &cfg.clip_desks),
+                )
+            })
             .collect();
         for (v, clips) in videos {
             for (c, clip) in clips.iter().enumerate() {

@@ -63,7 +63,10 @@ pub fn notes(cfg: &DemoConfig) -> Vec<String> {
     let scenes: String = cfg.train_scenes.iter().map(|s| s.letter()).collect();
     let mut notes = vec![
         "No CLIP or MAE weights are downloaded. The small image encoder (MAE ViT layout, 48 px, patch 8) is trained from scratch during pre-training on the clips, then frozen for fine-tuning, which reads its outputs from a feature cache (the paper freezes a pre-trained MAE). The CLIP text tower (width 128, 2 layers) stays frozen at a bag-of-words initialisation (gr1_encoders::bag_of_words_init: no positions, uniform attention), so evaluation phrasings that reuse training words land near them; the paper freezes pre-trained CLIP.".into(),
-        "Pre-training is language-conditioned video prediction on gr1-sim clips of a human hand seen from other viewpoints, in all four desks, with Ego4D-style narrations and no robot state or actions (the paper: Ego4D).".into(),
+        format!(
+            "Pre-training is language-conditioned video prediction on gr1-sim clips of a human hand seen from other viewpoints, on desk(s) {}, with Ego4D-style narrations and no robot state or actions (the paper: Ego4D, which shows no CALVIN desk).",
+            cfg.clip_desks.iter().map(|s| s.letter()).collect::<String>()
+        ),
         format!(
             "Training data from desk(s) {scenes}, evaluation on desk {} ({scenes}->{}); windows of 4 steps (the paper: 10); no random-shift augmentation (48-pixel frames).",
             cfg.eval_scene.letter(),

@@ -30,11 +30,24 @@ pub struct Clip {
     pub scene: Scene,
 }
 
-/// Records the clips of one "video" `index` of the seeded set: a person doing one task, cut
-/// into clips of `frames_per_clip` frames (overlapping by half) at `size` pixels.
-pub fn record_video(seed: u64, index: u64, frames_per_clip: usize, size: usize) -> Vec<Clip> {
+/// Records the clips of one "video" `index` of the seeded set: a person doing one task on one
+/// of `desks` (drawn; none means all four), cut into clips of `frames_per_clip` frames
+/// (overlapping by half) at `size` pixels. With all four desks in order, a video is the same
+/// whichever way they are named.
+pub fn record_video(
+    seed: u64,
+    index: u64,
+    frames_per_clip: usize,
+    size: usize,
+    desks: &[Scene],
+) -> Vec<Clip> {
+    let desks = if desks.is_empty() {
+        &Scene::ALL[..]
+    } else {
+        desks
+    };
     let mut rng = SimRng::derive(seed ^ 0xe6_04d, index);
-    let scene = Scene::ALL[rng.below(4)];
+    let scene = desks[rng.below(desks.len())];
     let mut w = World::random(scene, &mut rng);
     let Some(task) = draw_task(&w, TaskSet::All, &[], true, &mut rng) else {
         return Vec::new();

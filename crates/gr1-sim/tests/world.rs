@@ -309,3 +309,24 @@ fn dart_labels_are_the_noiseless_experts_actions_on_the_noisy_path() {
     assert_eq!(label, executed);
     w2.step(&executed);
 }
+
+#[test]
+fn clips_show_only_the_desks_asked_for() {
+    use gr1_sim::clips::record_video;
+    use gr1_sim::Scene;
+    let mut seen = std::collections::BTreeSet::new();
+    for v in 0..12 {
+        for c in record_video(5, v, 4, 16, &[Scene::A, Scene::C]) {
+            seen.insert(c.scene.letter());
+        }
+        // Naming all four desks in order is the default.
+        let a = record_video(5, v, 4, 16, &[]);
+        let b = record_video(5, v, 4, 16, &Scene::ALL);
+        assert_eq!(a.len(), b.len());
+        for (x, y) in a.iter().zip(&b) {
+            assert_eq!((x.scene, &x.narration), (y.scene, &y.narration));
+            assert_eq!(x.frames[0].pixels, y.frames[0].pixels);
+        }
+    }
+    assert_eq!(seen.into_iter().collect::<String>(), "AC");
+}

@@ -53,6 +53,9 @@ pub struct Args {
     /// setting: 0.1).
     #[arg(long)]
     data_fraction: Option<f64>,
+    /// Desks the pre-training clips show, e.g. `ABC` (default all four, `ABCD`).
+    #[arg(long)]
+    clip_desks: Option<String>,
     /// Tasks of the data and the chains: `all` (23, the default run's) or `articulated` (the 8
     /// of the door, drawer, button and switch, --quick's).
     #[arg(long)]
@@ -188,6 +191,9 @@ pub fn run(args: Args) -> Result<ExitCode> {
             "--data-fraction {f}: expected a share in (0, 1], e.g. 0.1"
         );
         cfg.data_fraction = Some(f);
+    }
+    if let Some(d) = &args.clip_desks {
+        cfg.clip_desks = Scene::parse_set(d).with_context(|| format!("--clip-desks {d}"))?;
     }
     if let Some(t) = &args.tasks {
         cfg.tasks = TaskSet::from_name(t)
