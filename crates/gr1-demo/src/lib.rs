@@ -26,6 +26,7 @@ pub mod eval;
 pub mod generate;
 pub mod pipeline;
 pub mod report;
+pub mod stats;
 
 pub use error::{DemoError, Result};
 
