@@ -81,6 +81,13 @@ fn text<E: std::fmt::Display>(e: E) -> String {
     e.to_string()
 }
 
+/// `bytes` with byte havoc, up to 4 KiB longer.
+fn havoc_copy(rng: &mut Rng, bytes: &[u8]) -> Vec<u8> {
+    let mut v = bytes.to_vec();
+    havoc(rng, &mut v, &[], bytes.len() + 4096);
+    v
+}
+
 /// Byte havoc on a seed, for the share of inputs no format mutation makes.
 fn raw(rng: &mut Rng, seeds: &[Vec<u8>]) -> Vec<u8> {
     let mut v = rng.pick(seeds).clone();
@@ -104,9 +111,7 @@ fn npz_mutation(rng: &mut Rng, members: &[(String, Vec<u8>)]) -> Vec<u8> {
         if rng.chance(0.7) {
             mutate::npy(rng, bytes)
         } else {
-            let mut v = bytes.to_vec();
-            havoc(rng, &mut v, &[], bytes.len() + 4096);
-            v
+            havoc_copy(rng, bytes)
         }
     })
 }
@@ -295,6 +300,29 @@ impl Folder {
     }
 }
 
+/// The first and the last window of `source` (3 steps, 1 target frame, frames at
+/// `image_size`), ready to load.
+fn first_and_last_windows(
+    source: Box<dyn gr1_data::source::FrameSource>,
+    image_size: usize,
+) -> gr1_data::window::WindowSource {
+    use gr1_data::window::{windows, WindowConfig, WindowSource};
+    let cfg = WindowConfig {
+        seq_len: 3,
+        delta_t: 1,
+        image_size,
+        ..WindowConfig::calvin()
+    };
+    let all: Vec<usize> = (0..source.segments().len()).collect();
+    let w = windows(source.as_ref(), &all, &cfg);
+    let picked = [w.first().cloned(), w.last().cloned()];
+    WindowSource {
+        source,
+        windows: picked.into_iter().flatten().collect(),
+        cfg,
+    }
+}
+
 impl Target for Calvin {
     fn name(&self) -> &'static str {
         "calvin"
@@ -345,22 +373,9 @@ impl Target for Calvin {
     }
     fn run(&self, input: &[u8]) -> Result<(), String> {
         use gr1_data::loader::SampleSource as _;
-        use gr1_data::window::{windows, WindowConfig, WindowSource};
         self.folder.run(input, |root| {
             let split = gr1_data::calvin::CalvinSplit::open(root).map_err(text)?;
-            let cfg = WindowConfig {
-                seq_len: 3,
-                delta_t: 1,
-                ..WindowConfig::calvin()
-            };
-            let all: Vec<usize> = (0..split.segments.len()).collect();
-            let w = windows(&split, &all, &cfg);
-            let picked = [w.first().cloned(), w.last().cloned()];
-            let src = WindowSource {
-                source: Box::new(split),
-                windows: picked.into_iter().flatten().collect(),
-                cfg,
-            };
+            let src = first_and_last_windows(Box::new(split), 224);
             for k in 0..src.len() {
                 src.load(k, 0).map_err(text)?;
             }
@@ -627,9 +642,7 @@ impl Target for Clips {
     fn mutate(&self, rng: &mut Rng) -> Vec<u8> {
         self.folder.mutate(rng, |rng, name, bytes| {
             if name.ends_with(".png") {
-                let mut v = bytes.to_vec();
-                havoc(rng, &mut v, &[], bytes.len() + 4096);
-                v
+                havoc_copy(rng, bytes)
             } else {
                 mutate::json_text(
                     rng,
@@ -688,32 +701,15 @@ impl Target for LeRobot {
             if name.ends_with(".json") {
                 mutate::json_text(rng, &String::from_utf8_lossy(bytes), false)
             } else {
-                let mut v = bytes.to_vec();
-                havoc(rng, &mut v, &[], bytes.len() + 4096);
-                v
+                havoc_copy(rng, bytes)
             }
         })
     }
     fn run(&self, input: &[u8]) -> Result<(), String> {
         use gr1_data::loader::SampleSource as _;
-        use gr1_data::window::{windows, WindowConfig, WindowSource};
         self.folder.run(input, |root| {
             let ds = gr1_data::lerobot::LeRobotDataset::open(root, None).map_err(text)?;
-            let cfg = WindowConfig {
-                seq_len: 3,
-                delta_t: 1,
-                image_size: 32,
-                ..WindowConfig::calvin()
-            };
-            use gr1_data::source::FrameSource as _;
-            let all: Vec<usize> = (0..ds.segments().len()).collect();
-            let w = windows(&ds, &all, &cfg);
-            let picked = [w.first().cloned(), w.last().cloned()];
-            let src = WindowSource {
-                source: Box::new(ds),
-                windows: picked.into_iter().flatten().collect(),
-                cfg,
-            };
+            let src = first_and_last_windows(Box::new(ds), 32);
             let items: Vec<(usize, u64)> = (0..src.len()).map(|k| (k, 0)).collect();
             for r in src.load_batch(&items) {
                 r.map_err(text)?;

@@ -373,6 +373,33 @@ fn data_inspect_prints_the_dataset_as_json() {
     assert!(!ok && text.contains("/nonexistent"), "{text}");
 }
 
+/// Two fine-tuning steps of `config` on `data` from the feature cache `cache`, into `out`.
+fn finetune_from_cache(
+    data: &str,
+    config: &std::path::Path,
+    cache: &std::path::Path,
+    out: &std::path::Path,
+    extra: &[&str],
+) -> (bool, String) {
+    let mut args = vec![
+        "finetune",
+        "--data",
+        data,
+        "--config",
+        config.to_str().unwrap(),
+        "--feature-cache",
+        cache.to_str().unwrap(),
+        "--max-steps",
+        "2",
+        "--batch-size",
+        "2",
+        "--out",
+        out.to_str().unwrap(),
+    ];
+    args.extend_from_slice(extra);
+    gr1(&args)
+}
+
 #[test]
 fn cache_features_then_finetune_from_the_cache() {
     let dir = tempfile::tempdir().unwrap();
@@ -395,23 +422,10 @@ fn cache_features_then_finetune_from_the_cache() {
     );
     let finetune = |extra: &[&str], out: &str| {
         let out = dir.path().join(out);
-        let mut args = vec![
-            "finetune",
-            "--data",
-            data.to_str().unwrap(),
-            "--config",
-            tiny.to_str().unwrap(),
-            "--feature-cache",
-            cache.to_str().unwrap(),
-            "--max-steps",
-            "2",
-            "--batch-size",
-            "2",
-            "--out",
-            out.to_str().unwrap(),
-        ];
-        args.extend_from_slice(extra);
-        (gr1(&args), out.clone())
+        (
+            finetune_from_cache(data.to_str().unwrap(), &tiny, &cache, &out, extra),
+            out,
+        )
     };
     // Augmentation (the fine-tuning default) is refused, with the way out named.
     let ((ok, text), _) = finetune(&[], "a");
@@ -868,25 +882,8 @@ fn a_lerobot_feature_cache_holds_the_cameras_of_its_mapping() {
         "{text}"
     );
     let finetune = |extra: &[&str], out: &str| {
-        let out = dir.path().join(out);
-        let mut args = vec![
-            "finetune",
-            "--data",
-            &data,
-            "--config",
-            cfg.to_str().unwrap(),
-            "--feature-cache",
-            cache.to_str().unwrap(),
-            "--no-augment",
-            "--max-steps",
-            "2",
-            "--batch-size",
-            "2",
-            "--out",
-            out.to_str().unwrap(),
-        ];
-        args.extend_from_slice(extra);
-        gr1(&args)
+        let extra = [&["--no-augment"], extra].concat();
+        finetune_from_cache(&data, &cfg, &cache, &dir.path().join(out), &extra)
     };
     // Fine-tuning with the proposed mapping would read features of the other camera.
     let (ok, text) = finetune(&[], "a");

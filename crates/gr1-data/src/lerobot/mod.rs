@@ -626,10 +626,7 @@ impl LeRobotDataset {
         count: u64,
     ) -> Result<Vec<gr1_preprocess::Image>> {
         let f0 = self.frame(first)?;
-        let feature = self.info.features.get(key).ok_or_else(|| {
-            DataError::field(&self.root.join("meta/info.json"), key, "no such feature")
-        })?;
-        let size = feature.image_size().expect("checked at open");
+        let size = self.feature(key)?.image_size().expect("checked at open");
         if let Some((file, time)) = self.video_at(key, first)? {
             let ffmpeg = self.ffmpeg.as_ref().expect("found at open");
             video::decode_frames(ffmpeg, file, time, count as usize, self.info.fps, size)
@@ -648,14 +645,18 @@ impl LeRobotDataset {
         }
     }
 
+    /// The feature `key` of info.json.
+    fn feature(&self, key: &str) -> Result<&meta::Feature> {
+        self.info.features.get(key).ok_or_else(|| {
+            DataError::field(&self.root.join("meta/info.json"), key, "no such feature")
+        })
+    }
+
     /// Where frame `index` of camera `key` lies: its mp4 and the time in it, or `None` for a
     /// camera stored in the parquet.
     fn video_at(&self, key: &str, index: u64) -> Result<Option<(&Path, f64)>> {
         let f0 = self.frame(index)?;
-        let feature = self.info.features.get(key).ok_or_else(|| {
-            DataError::field(&self.root.join("meta/info.json"), key, "no such feature")
-        })?;
-        if feature.dtype != "video" {
+        if self.feature(key)?.dtype != "video" {
             return Ok(None);
         }
         let ep = &self.episode_table[f0.episode as usize];

@@ -41,6 +41,20 @@ pub struct WriteOptions {
     pub gop: u32,
 }
 
+impl WriteOptions {
+    /// LeRobot's defaults (30 fps, AV1 at crf 30, a keyframe every 2 frames) for `robot_type`,
+    /// encoded by `ffmpeg`.
+    pub fn new(robot_type: impl Into<String>, ffmpeg: PathBuf) -> Self {
+        Self {
+            fps: 30,
+            robot_type: robot_type.into(),
+            ffmpeg,
+            crf: 30,
+            gop: 2,
+        }
+    }
+}
+
 /// What was written.
 #[derive(Debug, Clone, PartialEq, serde::Serialize)]
 pub struct Written {

@@ -348,13 +348,7 @@ fn calvin_written_as_lerobot_reads_back() {
     let split = gr1_data::calvin::CalvinSplit::open(&fixture("calvin/training")).unwrap();
     let tmp = tempfile::tempdir().unwrap();
     let out = tmp.path().join("calvin_lerobot");
-    let opts = WriteOptions {
-        fps: 30,
-        robot_type: "panda".into(),
-        ffmpeg: gr1_data::lerobot::video::ffmpeg().unwrap(),
-        crf: 30,
-        gop: 2,
-    };
+    let opts = WriteOptions::new("panda", gr1_data::lerobot::video::ffmpeg().unwrap());
     let w = write_v30(&split, &out, &opts, |_, _| {}).unwrap();
     assert_eq!(w.episodes, split.segments.len());
     assert!(!tmp.path().join("calvin_lerobot.tmp").exists());
@@ -524,13 +518,7 @@ fn mcap_logs_written_as_lerobot_keep_their_values() {
     gr1_data::mcap_log::convert_calvin(&split, &logs_dir, |_, _| {}).unwrap();
     let logs = gr1_data::mcap_log::RobotLogs::open(&logs_dir, 20_000_000).unwrap();
     let out = tmp.path().join("from_mcap");
-    let opts = WriteOptions {
-        fps: 30,
-        robot_type: "unknown".into(),
-        ffmpeg: gr1_data::lerobot::video::ffmpeg().unwrap(),
-        crf: 30,
-        gop: 2,
-    };
+    let opts = WriteOptions::new("unknown", gr1_data::lerobot::video::ffmpeg().unwrap());
     let w = write_v30(&logs, &out, &opts, |_, _| {}).unwrap();
     assert_eq!(w.episodes, logs.segments().len());
     let mut m = gr1_data::lerobot::propose(&out).unwrap().1;

@@ -254,19 +254,20 @@ fn convert(a: ConvertArgs) -> Result<ExitCode> {
             (None, Some(m)) => Box::new(gr1_data::mcap_log::RobotLogs::open(m, 20_000_000)?),
             (None, None) => anyhow::bail!("give --calvin DIR or --mcap DIR"),
         };
+        let robot_type = a.robot_type.clone().unwrap_or_else(|| {
+            if a.calvin.is_some() {
+                "panda"
+            } else {
+                "unknown"
+            }
+            .into()
+        });
         let opts = gr1_data::lerobot::writer::WriteOptions {
             fps: a.fps,
-            robot_type: a.robot_type.clone().unwrap_or_else(|| {
-                if a.calvin.is_some() {
-                    "panda"
-                } else {
-                    "unknown"
-                }
-                .into()
-            }),
-            ffmpeg: gr1_data::lerobot::video::ffmpeg()?,
-            crf: 30,
-            gop: 2,
+            ..gr1_data::lerobot::writer::WriteOptions::new(
+                robot_type,
+                gr1_data::lerobot::video::ffmpeg()?,
+            )
         };
         let b = bar(source.segments().len(), "episodes");
         let w = gr1_data::lerobot::writer::write_v30(source.as_ref(), out, &opts, |i, _| {
