@@ -56,6 +56,8 @@ const GLYPHS: &[(char, [u8; 7])] = &[
     ('!', [0x04, 0x04, 0x04, 0x04, 0x04, 0, 0x04]),
     ('?', [0x0e, 0x11, 0x01, 0x02, 0x04, 0, 0x04]),
     ('#', [0x0a, 0x0a, 0x1f, 0x0a, 0x1f, 0x0a, 0x0a]),
+    ('>', [0x08, 0x04, 0x02, 0x01, 0x02, 0x04, 0x08]),
+    ('&', [0x0c, 0x12, 0x14, 0x08, 0x15, 0x12, 0x0d]),
 ];
 
 /// An RGB canvas.
@@ -89,6 +91,17 @@ impl Canvas {
             let src = &img.pixels[r * img.width * 3..(r * img.width + n) * 3];
             let dst = (ty * w + x) * 3;
             self.image.pixels[dst..dst + n * 3].copy_from_slice(src);
+        }
+    }
+
+    /// Fills the rectangle of `w` x `h` pixels at `(x, y)` with `rgb`, clipped to the canvas.
+    pub fn fill(&mut self, x: usize, y: usize, w: usize, h: usize, rgb: [u8; 3]) {
+        let (cw, ch) = (self.image.width, self.image.height);
+        for py in y..(y + h).min(ch) {
+            for px in x..(x + w).min(cw) {
+                let o = (py * cw + px) * 3;
+                self.image.pixels[o..o + 3].copy_from_slice(&rgb);
+            }
         }
     }
 

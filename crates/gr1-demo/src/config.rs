@@ -1,17 +1,17 @@
 //! The demo's settings: how much data, which tasks, how many steps, how many chains. `quick()`
-//! is sized to finish within 5 minutes on a 2-core machine (77 s measured; 0.022 s per
-//! fine-tuning step of 16 samples from the feature cache without video prediction, 0.11 s per
-//! pre-training step), `full()` within 30 (335 s measured; 0.065 s per fine-tuning step with
-//! video prediction).
+//! is sized to finish within 5 minutes on a 2-core machine, `full()` within 30;
+//! [`DemoConfig::stage_estimates`] says how long each stage takes, from the per-step times in
+//! [`SECONDS`].
 
 use gr1_sim::lang::Phrasing;
 use gr1_sim::{Scene, TaskSet};
 use serde::{Deserialize, Serialize};
 
 /// The model configuration of the demo (`models/gr1-demo.json`): the static camera at 48
-/// pixels, patch 8, no gripper camera, one perceiver latent; a 2-layer image encoder trained
-/// from scratch in pre-training and a frozen 2-layer bag-of-words text tower of width 128 (no
-/// CLIP or MAE weights are downloaded), a 3-layer trunk of width 64 over windows of 4 steps.
+/// pixels, patch 8, no gripper camera, one perceiver latent; a 2-layer image encoder
+/// pre-trained MAE-style on the world's frames and then frozen, and a frozen 2-layer
+/// bag-of-words text tower of width 128 (no CLIP or MAE weights are downloaded), a 3-layer
+/// trunk of width 64 over windows of 4 steps.
 pub const MODEL_JSON: &str = include_str!("../../../models/gr1-demo.json");
 
 /// What the demo does.
@@ -34,6 +34,14 @@ pub struct DemoConfig {
     pub tasks: TaskSet,
     /// Pre-training videos (each cut into several clips).
     pub videos: usize,
+    /// Steps of the image encoder's own MAE-style pre-training (masked-patch reconstruction
+    /// on still frames of all four desks; the encoder is then frozen for every later stage).
+    #[serde(default = "default_encoder_steps")]
+    pub encoder_steps: u64,
+    /// Worlds whose still frames the image encoder pre-trains on (each a task done by the
+    /// robot's expert, three views every 10 steps: about 60 frames).
+    #[serde(default = "default_encoder_worlds")]
+    pub encoder_worlds: usize,
     /// Pre-training optimiser steps.
     pub pretrain_steps: u64,
     /// Fine-tuning optimiser steps.
@@ -68,6 +76,70 @@ pub struct DemoConfig {
     /// evaluation desk out of them, as Ego4D holds no CALVIN desk).
     #[serde(default = "all_desks")]
     pub clip_desks: Vec<Scene>,
+    /// Where the pre-training clips are filmed from (a person's hand from free viewpoints by
+    /// default; `robot`: the robot from its static camera, a probe).
+    #[serde(default, skip_serializing_if = "is_free")]
+    pub clip_view: gr1_sim::clips::ClipView,
+    /// Fine-tuning runs to do, by name (`gr1`, `no_pretraining`, `no_video_prediction`);
+    /// empty: GR-1, and with `ablation` Table 4's ablations.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub arms: Vec<String>,
+}
+
+/// Seconds per unit of the demo's stages, measured on a 2-core AMD EPYC (Zen 3).
+pub struct StageSeconds {
+    /// Fixed cost of a run (folders, opening the data).
+    pub start: f64,
+    /// Writing one episode (and caching its features).
+    pub episode: f64,
+    /// Rendering one pre-training video.
+    pub video: f64,
+    /// Rendering one world's still frames.
+    pub still_world: f64,
+    /// One step of the image encoder's pre-training (64 images).
+    pub encoder_step: f64,
+    /// One step of video pre-training.
+    pub pretrain_step: f64,
+    /// One fine-tuning step from the feature cache, without video prediction.
+    pub finetune_step: f64,
+    /// One fine-tuning step from the feature cache, with video prediction.
+    pub finetune_step_video: f64,
+    /// One evaluation chain of one policy.
+    pub chain: f64,
+}
+
+/// What [`DemoConfig::stage_estimates`] assumes.
+pub const SECONDS: StageSeconds = StageSeconds {
+    start: 5.0,
+    episode: 0.03,
+    video: 0.004,
+    still_world: 0.002,
+    encoder_step: 0.04,
+    pretrain_step: 0.06,
+    finetune_step: 0.016,
+    finetune_step_video: 0.045,
+    chain: 0.07,
+};
+
+/// What the progress bar calls the fine-tuning run `name`.
+pub fn finetune_label(name: &str) -> &'static str {
+    match name {
+        "gr1" => "fine-tuning on robot data",
+        "no_pretraining" => "ablation: no pre-training",
+        _ => "ablation: no video prediction",
+    }
+}
+
+fn is_free(v: &gr1_sim::clips::ClipView) -> bool {
+    *v == gr1_sim::clips::ClipView::Free
+}
+
+fn default_encoder_steps() -> u64 {
+    1000
+}
+
+fn default_encoder_worlds() -> usize {
+    200
 }
 
 fn all_desks() -> Vec<Scene> {
@@ -79,7 +151,7 @@ fn yes() -> bool {
 }
 
 impl DemoConfig {
-    /// About 3 minutes on a 2-core machine (183 s measured): the 8 articulated-part tasks,
+    /// About 2 minutes on a 2-core machine: the 8 articulated-part tasks,
     /// 3,000 fine-tuning steps without video prediction.
     pub fn quick() -> Self {
         Self {
@@ -91,6 +163,8 @@ impl DemoConfig {
             tasks_per_episode: 4,
             tasks: TaskSet::Articulated,
             videos: 120,
+            encoder_steps: 600,
+            encoder_worlds: 100,
             pretrain_steps: 60,
             finetune_steps: 3000,
             finetune_video: false,
@@ -104,16 +178,20 @@ impl DemoConfig {
             ablation: false,
             data_fraction: None,
             clip_desks: all_desks(),
+            clip_view: Default::default(),
+            arms: Vec::new(),
         }
     }
 
-    /// The default run: about 15 minutes on a 2-core machine (909 s measured): 4 times the
+    /// The default run: about 5 minutes on a 2-core machine: 4 times the
     /// data, 4,000 fine-tuning steps with video prediction, as GR-1 fine-tunes.
     pub fn full() -> Self {
         Self {
             episodes: 240,
             val_episodes: 10,
             videos: 500,
+            encoder_steps: 1000,
+            encoder_worlds: 200,
             pretrain_steps: 400,
             finetune_steps: 4000,
             finetune_video: true,
@@ -128,30 +206,81 @@ impl DemoConfig {
     /// GR-1's fine-tuning predicts video; otherwise it is the same run as no pre-training).
     pub fn finetunes(&self) -> Vec<(&'static str, bool, bool)> {
         let mut runs = vec![("gr1", self.finetune_video, true)];
-        if self.ablation {
+        if self.ablation || !self.arms.is_empty() {
             runs.push(("no_pretraining", self.finetune_video, false));
             if self.finetune_video {
                 runs.push(("no_video_prediction", false, false));
             }
         }
+        if !self.arms.is_empty() {
+            runs.retain(|r| self.arms.iter().any(|a| a == r.0));
+        }
         runs
     }
 
-    /// About how long the demo takes on a 2-core machine, in seconds, from the per-step times
-    /// measured there (pre-training 0.11 s; fine-tuning from the feature cache 0.065 s with video
-    /// prediction, 0.022 s without; 0.085 s per evaluated chain and policy; data and caching
-    /// about 5 s plus 0.03 s an episode).
+    /// Whether a fine-tuning run starts from video pre-training (so that the stage runs).
+    pub fn pretrains(&self) -> bool {
+        self.finetunes().iter().any(|r| r.2)
+    }
+
+    /// The demo's stages as its progress bars name them, each with about how long it takes on
+    /// a 2-core machine, in seconds, from the per-unit times measured there (`SECONDS`). The
+    /// image encoder's stage is left out when `encoder_cached`.
+    pub fn stage_estimates(&self, encoder_cached: bool) -> Vec<(String, f64)> {
+        let s = &SECONDS;
+        let mut stages = vec![
+            (
+                "writing the CALVIN training split".to_string(),
+                s.start + s.episode * self.episodes as f64,
+            ),
+            (
+                "writing the CALVIN validation split".into(),
+                s.episode * self.val_episodes as f64,
+            ),
+            (
+                "rendering pre-training clips".into(),
+                s.video * self.videos as f64,
+            ),
+        ];
+        if !encoder_cached {
+            stages.push((
+                "rendering still frames".into(),
+                s.still_world * self.encoder_worlds as f64,
+            ));
+            stages.push((
+                "pre-training the image encoder".into(),
+                s.encoder_step * self.encoder_steps as f64,
+            ));
+        }
+        if self.pretrains() {
+            stages.push((
+                "pre-training on clips".into(),
+                s.pretrain_step * self.pretrain_steps as f64,
+            ));
+        }
+        stages.push((
+            "caching encoder features".into(),
+            s.episode * self.episodes as f64,
+        ));
+        for (name, video, _) in self.finetunes() {
+            let step = if video {
+                s.finetune_step_video
+            } else {
+                s.finetune_step
+            };
+            stages.push((
+                finetune_label(name).to_string(),
+                step * self.finetune_steps as f64,
+            ));
+            stages.push((format!("evaluating `{name}`"), s.chain * self.chains as f64));
+        }
+        stages.push(("evaluating `zero`".into(), s.chain * self.chains as f64));
+        stages
+    }
+
+    /// About how long the demo takes on a 2-core machine, in seconds ([`Self::stage_estimates`]).
     pub fn estimated_seconds(&self) -> f64 {
-        let runs = self.finetunes();
-        let step = |video: bool| if video { 0.065 } else { 0.022 };
-        let finetune: f64 = runs
-            .iter()
-            .map(|r| step(r.1) * self.finetune_steps as f64)
-            .sum();
-        5.0 + 0.03 * (self.episodes + self.val_episodes) as f64
-            + 0.11 * self.pretrain_steps as f64
-            + finetune
-            + (runs.len() + 1) as f64 * 0.085 * self.chains as f64
+        self.stage_estimates(false).iter().map(|s| s.1).sum()
     }
 
     /// The demo's model configuration.

@@ -25,6 +25,9 @@ pub enum DemoError {
         /// The cause.
         source: std::io::Error,
     },
+    /// Settings that do not fit together.
+    #[error("{0}")]
+    Config(String),
     /// The served policy failed during evaluation.
     #[error("evaluating `{policy}`: {source}")]
     Eval {

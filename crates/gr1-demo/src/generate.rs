@@ -6,7 +6,7 @@
 use std::path::{Path, PathBuf};
 
 use gr1_data::calvin_writer::{CalvinFrame, CalvinWriter};
-use gr1_sim::clips::record_video;
+use gr1_sim::clips::record_video_from;
 use gr1_sim::episode::{record_episode, CameraSizes, Episode};
 use gr1_sim::expert::ExpertConfig;
 use rayon::prelude::*;
@@ -146,7 +146,14 @@ pub fn generate(cfg: &DemoConfig, root: &Path, ui: &mut dyn Ui) -> Result<DataSu
             .map(|v| {
                 (
                     v,
-                    record_video(cfg.seed, v as u64, frames_per_clip, size, &cfg.clip_desks),
+                    record_video_from(
+                        cfg.seed,
+                        v as u64,
+                        frames_per_clip,
+                        size,
+                        &cfg.clip_desks,
+                        cfg.clip_view,
+                    ),
                 )
             })
             .collect();

@@ -27,6 +27,7 @@ pub mod generate;
 pub mod pipeline;
 pub mod report;
 pub mod stats;
+pub mod study;
 
 pub use error::{DemoError, Result};
 

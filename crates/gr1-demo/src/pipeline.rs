@@ -6,17 +6,19 @@ use std::path::Path;
 use std::sync::Arc;
 use std::time::Instant;
 
-use candle_core::Device;
+use candle_core::{Device, Tensor};
 use gr1_data::loader::SampleSource;
 use gr1_encoders::ClipTokenizer;
 use gr1_model::weights::WeightStore;
 use gr1_model::{Gr1, Kernels};
 use gr1_sim::chain::draw_chains;
 use gr1_sim::rollout::{summarize, EvalConfig, EvalSummary, ZeroPolicy};
+use gr1_sim::Scene;
 use gr1_train::sources::{open_source, validation_batches};
 use gr1_train::{run, Stage, TrainConfig, Trainer};
+use rayon::prelude::*;
 
-use crate::config::DemoConfig;
+use crate::config::{finetune_label, DemoConfig};
 use crate::error::{io, Result};
 use crate::eval::{evaluate, ServedPolicy};
 use crate::generate::generate;
@@ -41,9 +43,10 @@ fn train_config(cfg: &DemoConfig, stage: Stage, steps: u64, items: usize) -> Tra
         batch_size: cfg.batch_size,
         grad_accum: 1,
         max_steps: Some(steps),
-        // No MAE weights: pre-training trains the small image encoder on the clips;
-        // fine-tuning keeps it frozen, as the paper keeps MAE, and reads cached features.
-        train_image_encoder: stage == Stage::Pretrain,
+        // No MAE weights: the small image encoder is pre-trained on its own, MAE-style
+        // ([`image_encoder`]), and every later stage keeps it frozen, as the paper keeps MAE;
+        // fine-tuning reads its outputs from a feature cache.
+        train_image_encoder: false,
         // No CLIP weights: a frozen bag-of-words tower stands in (new phrasings of known
         // words land near the known ones, which a random or a from-scratch tower does not do).
         train_text_encoder: false,
@@ -131,6 +134,110 @@ fn cache_features(trainer: &mut Trainer, data: &Path, dir: &Path, ui: &mut dyn U
     Ok(())
 }
 
+/// The image encoder's stage of `cfg`: the recipe (seeded by `cfg.seed`).
+pub fn encoder_recipe(cfg: &DemoConfig) -> gr1_train::encoder_pretraining::MaeTraining {
+    gr1_train::encoder_pretraining::MaeTraining {
+        steps: cfg.encoder_steps,
+        seed: cfg.seed,
+        ..Default::default()
+    }
+}
+
+/// Where [`image_encoder`] keeps the encoder of `cfg` under `dir`: one file per seed and
+/// recipe (what the stage depends on: the seed, the steps, the worlds, the encoder's shape).
+pub fn encoder_path(cfg: &DemoConfig, dir: &Path) -> std::path::PathBuf {
+    let key = serde_json::to_string(&(
+        encoder_recipe(cfg),
+        cfg.encoder_worlds,
+        &DemoConfig::model().mae,
+        gr1_sim::clips::STILL_STRIDE,
+    ))
+    .expect("recipe serialises");
+    // FNV-1a of the recipe.
+    let hash = key.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| {
+        (h ^ b as u64).wrapping_mul(0x0100_0000_01b3)
+    });
+    dir.join(format!(
+        "image-encoder-seed{}-{hash:016x}.safetensors",
+        cfg.seed
+    ))
+}
+
+/// The demo's frozen image encoder (`model_mae.*`): pre-trained MAE-style on still frames of
+/// all four desks from the robot's static camera, its gripper camera and the clips' free
+/// viewpoints, or read from `dir` where this seed's and recipe's encoder was trained before.
+/// It belongs to no arm of an ablation: every arm, and video pre-training, starts from it.
+pub fn image_encoder(
+    cfg: &DemoConfig,
+    dir: &Path,
+    ui: &mut dyn Ui,
+) -> Result<(BTreeMap<String, Tensor>, StageSummary)> {
+    let path = encoder_path(cfg, dir);
+    let summary_path = path.with_extension("json");
+    if path.exists() && summary_path.exists() {
+        let tensors = candle_core::safetensors::load(&path, &Device::Cpu)
+            .map_err(|e| io(&path, std::io::Error::other(e)))?;
+        let text = std::fs::read_to_string(&summary_path).map_err(|e| io(&summary_path, e))?;
+        let summary =
+            serde_json::from_str(&text).map_err(|e| io(&summary_path, std::io::Error::other(e)))?;
+        ui.note(&format!(
+            "image encoder of seed {} from {}",
+            cfg.seed,
+            path.display()
+        ));
+        return Ok((tensors.into_iter().collect(), summary));
+    }
+    let mae = DemoConfig::model().mae;
+    let size = mae.img_size;
+    ui.stage("rendering still frames", cfg.encoder_worlds as u64);
+    let mut pixels: Vec<u8> = Vec::new();
+    for chunk in (0..cfg.encoder_worlds).collect::<Vec<_>>().chunks(32) {
+        let worlds: Vec<Vec<gr1_preprocess::Image>> = chunk
+            .par_iter()
+            .map(|&i| gr1_sim::clips::record_stills(cfg.seed, i as u64, size, &Scene::ALL))
+            .collect();
+        for frame in worlds.iter().flatten() {
+            // HWC -> CHW.
+            for c in 0..3 {
+                pixels.extend(frame.pixels.iter().skip(c).step_by(3));
+            }
+        }
+        ui.progress((chunk[chunk.len() - 1] + 1) as u64, "");
+    }
+    let count = pixels.len() / (3 * size * size);
+    let frames = Tensor::from_vec(pixels, (count, 3, size, size), &Device::Cpu)?;
+    let recipe = encoder_recipe(cfg);
+    ui.stage("pre-training the image encoder", recipe.steps);
+    let (tensors, report) =
+        gr1_train::encoder_pretraining::pretrain_image_encoder(&mae, &frames, &recipe, |s, l| {
+            ui.progress(s, &format!("masked-patch loss {l:.3}"))
+        })?;
+    ui.note(&format!(
+        "image encoder: {count} still frames, masked-patch loss {:.3} -> {:.3}",
+        report.first_loss, report.last_loss
+    ));
+    let summary = StageSummary {
+        steps: report.steps,
+        first_loss: report.first_loss,
+        last_loss: report.last_loss,
+        val_loss: None,
+        seconds: report.seconds,
+        samples_per_s: (report.steps as usize * recipe.batch_size) as f64
+            / report.seconds.max(1e-9),
+    };
+    // Written under temporary names, then renamed: an interrupted run leaves no half file.
+    std::fs::create_dir_all(dir).map_err(|e| io(dir, e))?;
+    let tmp = path.with_extension("safetensors.tmp");
+    candle_core::safetensors::save(&tensors.clone().into_iter().collect(), &tmp)
+        .map_err(|e| io(&tmp, std::io::Error::other(e)))?;
+    crate::report::write_atomically(
+        &summary_path,
+        &serde_json::to_string_pretty(&summary).expect("summary serialises"),
+    )?;
+    std::fs::rename(&tmp, &path).map_err(|e| io(&path, e))?;
+    Ok((tensors, summary))
+}
+
 /// The evaluation chains of `cfg` (the same for every policy and every run with its seed).
 pub fn eval_chains(cfg: &DemoConfig) -> Vec<gr1_sim::chain::Chain> {
     draw_chains(
@@ -152,8 +259,33 @@ fn eval_model(trainer: &Trainer) -> Result<(Gr1, gr1_model::weights::LoadedWeigh
     )?)
 }
 
-/// Runs the demo into `out` and returns (and writes) its report.
+/// One fine-tuning run's outcome, as [`run_demo_with`] hands it over once the run is trained
+/// and evaluated.
+#[derive(Debug, Clone)]
+pub struct ArmResult<'a> {
+    /// `gr1`, `no_pretraining` or `no_video_prediction`.
+    pub name: &'a str,
+    /// Its closed-loop evaluation.
+    pub eval: &'a EvalSummary,
+    /// Its fine-tuning.
+    pub training: &'a StageSummary,
+}
+
+/// Runs the demo into `out` and returns (and writes) its report; the image encoder is kept in
+/// `out/encoder` for the next run with the same seed.
 pub fn run_demo(cfg: &DemoConfig, out: &Path, ui: &mut dyn Ui) -> Result<DemoReport> {
+    run_demo_with(cfg, out, &out.join("encoder"), ui, &mut |_| Ok(()))
+}
+
+/// [`run_demo`] with the image encoders kept in `encoders`, and `on_arm` called as soon as
+/// each fine-tuning run is trained and evaluated (the study writes its rows from it).
+pub fn run_demo_with(
+    cfg: &DemoConfig,
+    out: &Path,
+    encoders: &Path,
+    ui: &mut dyn Ui,
+    on_arm: &mut dyn FnMut(ArmResult) -> Result<()>,
+) -> Result<DemoReport> {
     let t_all = Instant::now();
     let mut stage_seconds = BTreeMap::new();
     let mut training = BTreeMap::new();
@@ -177,8 +309,13 @@ pub fn run_demo(cfg: &DemoConfig, out: &Path, ui: &mut dyn Ui) -> Result<DemoRep
         data.train_frames, data.train_segments, data.val_frames, data.clip_count
     ));
 
-    // Video generative pre-training on the clips.
+    // The image encoder's own pre-training, shared by every arm.
     let t = Instant::now();
+    let (encoder, s) = image_encoder(cfg, encoders, ui)?;
+    training.insert("encoder".to_string(), s);
+    stage_seconds.insert("encoder".into(), t.elapsed().as_secs_f64());
+
+    // Video generative pre-training on the clips, from the frozen encoder.
     let pre_cfg = train_config(cfg, Stage::Pretrain, cfg.pretrain_steps, data.clip_count);
     let (clips, _) = open_source(
         &data.clips,
@@ -188,17 +325,23 @@ pub fn run_demo(cfg: &DemoConfig, out: &Path, ui: &mut dyn Ui) -> Result<DemoRep
         None,
         None,
     )?;
-    let mut pre = Trainer::fresh(&model_cfg, pre_cfg, ClipTokenizer::embedded())?;
-    let s = train(
-        "pre-training on clips",
-        &mut pre,
-        clips.clone(),
-        &[],
-        &out.join("runs").join("pretrain"),
-        ui,
-    )?;
-    training.insert("pretrain".to_string(), s);
-    stage_seconds.insert("pretrain".into(), t.elapsed().as_secs_f64());
+    let mut pre = None;
+    if cfg.pretrains() {
+        let t = Instant::now();
+        let mut trainer =
+            Trainer::fresh_with(&model_cfg, pre_cfg, ClipTokenizer::embedded(), &encoder)?;
+        let s = train(
+            "pre-training on clips",
+            &mut trainer,
+            clips.clone(),
+            &[],
+            &out.join("runs").join("pretrain"),
+            ui,
+        )?;
+        training.insert("pretrain".to_string(), s);
+        stage_seconds.insert("pretrain".into(), t.elapsed().as_secs_f64());
+        pre = Some(trainer);
+    }
 
     // Fine-tuning from the pre-trained weights (state, [ACT] and action head fresh).
     // The windows do not depend on the step count or the ablation switches: opened once, shared
@@ -229,36 +372,27 @@ pub fn run_demo(cfg: &DemoConfig, out: &Path, ui: &mut dyn Ui) -> Result<DemoRep
     let val = validation_batches(val_source.as_ref(), 2, cfg.batch_size)?;
     let ft_cfg = train_config(cfg, Stage::Finetune, cfg.finetune_steps, windows.len());
     let features = out.join("runs").join("features");
-    let finetune = |name: &str,
-                    key: &str,
-                    mut trainer: Trainer,
-                    ui: &mut dyn Ui,
-                    training: &mut BTreeMap<String, StageSummary>,
-                    stage_seconds: &mut BTreeMap<String, f64>|
-     -> Result<Trainer> {
-        let t = Instant::now();
-        cache_features(&mut trainer, &data.calvin_training, &features, ui)?;
-        let s = train(
-            name,
-            &mut trainer,
-            windows.clone(),
-            &val,
-            &out.join("runs").join(key),
-            ui,
-        )?;
-        training.insert(key.to_string(), s);
-        stage_seconds.insert(key.to_string(), t.elapsed().as_secs_f64());
-        Ok(trainer)
+
+    // Closed-loop evaluation on the same chains for every policy.
+    let chains = eval_chains(cfg);
+    let size = model_cfg.mae.img_size;
+    let ecfg = EvalConfig {
+        max_steps: cfg.max_steps,
+        static_size: size,
+        gripper_size: size,
+        phrasing: cfg.phrasing,
     };
-    let mut pre = Some(pre);
-    let mut models = Vec::new();
+    let tok = Arc::new(tokenizer);
+    let mut policies = BTreeMap::new();
     let model_dir = out.join("model");
+    let mut gr1_results = Vec::new();
     for (name, video, pretrained) in cfg.finetunes() {
         let run_cfg = TrainConfig {
             video_prediction: video,
             ..ft_cfg.clone()
         };
-        let trainer = match pre.take().filter(|_| pretrained) {
+        let t = Instant::now();
+        let mut trainer = match pre.take().filter(|_| pretrained) {
             Some(pre) => {
                 if !video {
                     // The pre-trained model's predictions on clips: what images/ shows when
@@ -277,14 +411,19 @@ pub fn run_demo(cfg: &DemoConfig, out: &Path, ui: &mut dyn Ui) -> Result<DemoRep
                 )?
                 .0
             }
-            None => Trainer::fresh(&model_cfg, run_cfg, ClipTokenizer::embedded())?,
+            None => Trainer::fresh_with(&model_cfg, run_cfg, ClipTokenizer::embedded(), &encoder)?,
         };
-        let (label, key) = match name {
-            "gr1" => ("fine-tuning on robot data", "finetune"),
-            "no_pretraining" => ("ablation: no pre-training", "no_pretraining"),
-            _ => ("ablation: no video prediction", "no_video_prediction"),
-        };
-        let trainer = finetune(label, key, trainer, ui, &mut training, &mut stage_seconds)?;
+        let key = if name == "gr1" { "finetune" } else { name };
+        cache_features(&mut trainer, &data.calvin_training, &features, ui)?;
+        let s = train(
+            finetune_label(name),
+            &mut trainer,
+            windows.clone(),
+            &val,
+            &out.join("runs").join(key),
+            ui,
+        )?;
+        stage_seconds.insert(key.to_string(), t.elapsed().as_secs_f64());
         let (model, weights) = eval_model(&trainer)?;
         if name == "gr1" {
             if let (true, Some(b)) = (video, val.first()) {
@@ -297,36 +436,38 @@ pub fn run_demo(cfg: &DemoConfig, out: &Path, ui: &mut dyn Ui) -> Result<DemoRep
                 Some(&crate::report::model_card(cfg)),
             )?;
         }
-        models.push((name.to_string(), Arc::new(model)));
-    }
-    drop(pre);
-
-    // Closed-loop evaluation on the same chains for every policy.
-    let t = Instant::now();
-    let chains = eval_chains(cfg);
-    let size = model_cfg.mae.img_size;
-    let ecfg = EvalConfig {
-        max_steps: cfg.max_steps,
-        static_size: size,
-        gripper_size: size,
-        phrasing: cfg.phrasing,
-    };
-    let mut policies = BTreeMap::new();
-    let tok = Arc::new(tokenizer);
-    let mut gr1_results = Vec::new();
-    for (name, model) in &models {
-        let mut served = ServedPolicy::start(model.clone(), tok.clone()).map_err(|e| io(out, e))?;
+        drop(trainer);
+        let t = Instant::now();
+        let mut served =
+            ServedPolicy::start(Arc::new(model), tok.clone()).map_err(|e| io(out, e))?;
         let keep = if name == "gr1" { 3 } else { 0 };
         let (results, frames) = evaluate(name, &mut served, &chains, &ecfg, keep, ui)?;
         if name == "gr1" {
             write_rollout_strips(out, &chains, &results, &frames)?;
             gr1_results = results.clone();
         }
-        policies.insert(name.clone(), summarize(&results));
+        let summary = summarize(&results);
+        ui.note(&format!(
+            "`{name}`: Avg. Len. {:.2}, first task {:.0}% of {} chains; fine-tuning {:.0} s",
+            summary.avg_len,
+            100.0 * summary.success_in_a_row[0],
+            chains.len(),
+            s.seconds
+        ));
+        *stage_seconds.entry("evaluation".into()).or_insert(0.0) += t.elapsed().as_secs_f64();
+        on_arm(ArmResult {
+            name,
+            eval: &summary,
+            training: &s,
+        })?;
+        training.insert(key.to_string(), s);
+        policies.insert(name.to_string(), summary);
     }
+    drop(pre);
+    let t = Instant::now();
     let (zero, _) = evaluate("zero", &mut ZeroPolicy, &chains, &ecfg, 0, ui)?;
     policies.insert("zero".into(), summarize(&zero));
-    stage_seconds.insert("evaluation".into(), t.elapsed().as_secs_f64());
+    *stage_seconds.entry("evaluation".into()).or_insert(0.0) += t.elapsed().as_secs_f64();
 
     let report = DemoReport {
         policies,
@@ -340,11 +481,11 @@ pub fn run_demo(cfg: &DemoConfig, out: &Path, ui: &mut dyn Ui) -> Result<DemoRep
         notes: crate::report::notes(cfg),
     };
     let json = serde_json::to_string_pretty(&report).expect("report serialises");
-    let p = out.join("report.json");
-    std::fs::write(&p, json).map_err(|e| io(&p, e))?;
-    let chains_json = serde_json::to_string_pretty(&gr1_results).expect("results serialise");
-    let p = out.join("chains_gr1.json");
-    std::fs::write(&p, chains_json).map_err(|e| io(&p, e))?;
+    crate::report::write_atomically(&out.join("report.json"), &json)?;
+    if !gr1_results.is_empty() {
+        let chains_json = serde_json::to_string_pretty(&gr1_results).expect("results serialise");
+        crate::report::write_atomically(&out.join("chains_gr1.json"), &chains_json)?;
+    }
     write_markdown(out, &report)?;
     Ok(report)
 }

@@ -58,13 +58,27 @@ pub struct DemoReport {
     pub notes: Vec<String>,
 }
 
+/// Writes `text` to `path` through a temporary file beside it and a rename: a reader sees the
+/// old file or the new one, never half of one.
+pub fn write_atomically(path: &Path, text: &str) -> Result<()> {
+    let mut tmp = path.as_os_str().to_owned();
+    tmp.push(".tmp");
+    let tmp = PathBuf::from(tmp);
+    std::fs::write(&tmp, text).map_err(|e| io(&tmp, e))?;
+    std::fs::rename(&tmp, path).map_err(|e| io(path, e))
+}
+
 /// What the demo's setting changes against the paper's, recorded in the report.
 pub fn notes(cfg: &DemoConfig) -> Vec<String> {
     let scenes: String = cfg.train_scenes.iter().map(|s| s.letter()).collect();
     let mut notes = vec![
-        "No CLIP or MAE weights are downloaded. The small image encoder (MAE ViT layout, 48 px, patch 8) is trained from scratch during pre-training on the clips, then frozen for fine-tuning, which reads its outputs from a feature cache (the paper freezes a pre-trained MAE). The CLIP text tower (width 128, 2 layers) stays frozen at a bag-of-words initialisation (gr1_encoders::bag_of_words_init: no positions, uniform attention), so evaluation phrasings that reuse training words land near them; the paper freezes pre-trained CLIP.".into(),
+        "No CLIP or MAE weights are downloaded. The small image encoder (MAE ViT layout, 48 px, patch 8) is pre-trained on its own first, as MAE is: masked-patch reconstruction (75% masked) on still frames of all four desks from the static camera, the gripper camera and free viewpoints; it is then frozen for video pre-training and for every fine-tuning run, which reads its outputs from a feature cache (the paper freezes a pre-trained MAE). The CLIP text tower (width 128, 2 layers) stays frozen at a bag-of-words initialisation (gr1_encoders::bag_of_words_init: no positions, uniform attention), so evaluation phrasings that reuse training words land near them; the paper freezes pre-trained CLIP.".into(),
         format!(
-            "Pre-training is language-conditioned video prediction on gr1-sim clips of a human hand seen from other viewpoints, on desk(s) {}, with Ego4D-style narrations and no robot state or actions (the paper: Ego4D, which shows no CALVIN desk).",
+            "Pre-training is language-conditioned video prediction on gr1-sim clips of {}, on desk(s) {}, with Ego4D-style narrations and no robot state or actions (the paper: Ego4D, which shows no CALVIN desk).",
+            match cfg.clip_view {
+                gr1_sim::clips::ClipView::Free => "a human hand seen from other viewpoints",
+                gr1_sim::clips::ClipView::Robot => "the robot seen from its own static camera (a probe: the fine-tuning data's look)",
+            },
             cfg.clip_desks.iter().map(|s| s.letter()).collect::<String>()
         ),
         format!(
@@ -104,7 +118,7 @@ pub fn notes(cfg: &DemoConfig) -> Vec<String> {
 pub fn model_card(cfg: &DemoConfig) -> String {
     format!(
         "# gr1-demo checkpoint\n\nGR-1 (`models/gr1-demo.json`) trained by `gr1 demo` in the gr1-sim tabletop world \
-         (seed {}, {} pre-training and {} fine-tuning steps, tasks: {}). Image encoder trained from scratch on the world's clips, text encoder a frozen bag of words: not for real robots.\n\n\
+         (seed {}, {} pre-training and {} fine-tuning steps, tasks: {}). Image encoder pre-trained MAE-style on the world's frames, text encoder a frozen bag of words: not for real robots.\n\n\
          Serve it with `gr1 serve --model <this folder>`; observations are 48x48 RGB from the static camera \
          (this model does not read the gripper camera) and CALVIN's 15-value `robot_obs`.\n",
         cfg.seed, cfg.pretrain_steps, cfg.finetune_steps, cfg.tasks.name()

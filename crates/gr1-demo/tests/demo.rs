@@ -10,6 +10,8 @@ fn tiny() -> DemoConfig {
         episodes: 3,
         val_episodes: 1,
         videos: 6,
+        encoder_steps: 3,
+        encoder_worlds: 2,
         pretrain_steps: 2,
         finetune_steps: 3,
         batch_size: 4,
@@ -68,12 +70,22 @@ fn the_same_seed_gives_the_same_data_losses_and_evaluation() {
     let (dir, cpu) = (a.path().join("model"), candle_core::Device::Cpu);
     gr1_model::io::load_model_dir(&dir, &cpu, gr1_model::Kernels::FAST).unwrap();
     assert_eq!(ra.data.train_frames, rb.data.train_frames);
-    for k in ["pretrain", "finetune"] {
+    for k in ["encoder", "pretrain", "finetune"] {
         assert_eq!(ra.training[k].first_loss, rb.training[k].first_loss, "{k}");
         assert_eq!(ra.training[k].last_loss, rb.training[k].last_loss, "{k}");
     }
     let split = |d: &std::path::Path| d.join("data/calvin/training");
     assert_eq!(file_digest(&split(a.path())), file_digest(&split(b.path())));
+    // The image encoder is kept by seed and recipe: a second run in the same folder reads it.
+    let again = run_demo(&tiny(), a.path(), &mut Quiet).unwrap();
+    assert_eq!(again.policies, ra.policies);
+    let (e1, e2) = (&again.training["encoder"], &ra.training["encoder"]);
+    assert_eq!((e1.steps, e1.last_loss), (e2.steps, e2.last_loss));
+    assert!(again.stage_seconds["encoder"] < ra.stage_seconds["encoder"]);
+    let encoders: Vec<_> = std::fs::read_dir(a.path().join("encoder"))
+        .unwrap()
+        .collect();
+    assert_eq!(encoders.len(), 2, "one encoder and its summary");
     // A different seed gives different data.
     let c = tempfile::tempdir().unwrap();
     let with_ablation = DemoConfig {

@@ -131,8 +131,7 @@ impl MaeImageEncoder {
         &self.cfg
     }
 
-    /// Encodes ImageNet-normalised images `(n, in_chans, img_size, img_size)`.
-    pub fn forward(&self, images: &Tensor) -> Result<MaeFeatures> {
+    fn check_input(&self, images: &Tensor) -> Result<usize> {
         let (n, c, h, w) = images.dims4()?;
         let cfg = &self.cfg;
         if c != cfg.in_chans || h != cfg.img_size || w != cfg.img_size {
@@ -142,22 +141,67 @@ impl MaeImageEncoder {
                 s = cfg.img_size
             )
         }
-        let (p, g, d) = (cfg.patch_size, cfg.grid(), cfg.embed_dim);
+        Ok(n)
+    }
+
+    /// The patch tokens `(n, num_patches, embed_dim)` of images, with their position embeddings
+    /// added (before any block).
+    fn patch_tokens(&self, images: &Tensor) -> Result<Tensor> {
+        let n = self.check_input(images)?;
+        let cfg = &self.cfg;
+        let (c, p, g) = (cfg.in_chans, cfg.patch_size, cfg.grid());
         // (n, c, g, p, g, p) -> (n, g, g, c, p, p): one row per patch in Conv2d order.
         let patches = images
             .reshape((n, c, g, p, g, p))?
             .permute((0, 2, 4, 1, 3, 5))?
             .reshape((n, g * g, c * p * p))?;
-        let tokens = self.patch_proj.forward(&patches)?;
-        let cls = self.cls_token.broadcast_as((n, 1, d))?;
-        let mut xs = Tensor::cat(&[&cls, &tokens], 1)?.broadcast_add(&self.pos_embed)?;
+        self.patch_proj
+            .forward(&patches)?
+            .broadcast_add(&self.pos_embed.narrow(1, 1, g * g)?)
+    }
+
+    /// `[CLS]` with its position embedding, `(n, 1, embed_dim)`.
+    fn cls_tokens(&self, n: usize) -> Result<Tensor> {
+        let d = self.cfg.embed_dim;
+        self.cls_token
+            .broadcast_add(&self.pos_embed.narrow(1, 0, 1)?)?
+            .broadcast_as((n, 1, d))
+    }
+
+    fn blocks_and_norm(&self, mut xs: Tensor) -> Result<Tensor> {
         for block in &self.blocks {
             xs = block.forward(&xs)?;
         }
-        let xs = self.norm.forward(&xs)?;
+        self.norm.forward(&xs)
+    }
+
+    /// Encodes ImageNet-normalised images `(n, in_chans, img_size, img_size)`.
+    pub fn forward(&self, images: &Tensor) -> Result<MaeFeatures> {
+        let tokens = self.patch_tokens(images)?;
+        let (n, l, _) = tokens.dims3()?;
+        let xs = self.blocks_and_norm(Tensor::cat(&[&self.cls_tokens(n)?, &tokens], 1)?)?;
         Ok(MaeFeatures {
             cls: xs.narrow(1, 0, 1)?.squeeze(1)?,
-            patches: xs.narrow(1, 1, g * g)?,
+            patches: xs.narrow(1, 1, l)?,
         })
+    }
+
+    /// MAE's masked encoding (He et al. 2022, `forward_encoder`): only the patches `keep`
+    /// `(n, k)` (u32 patch indices, row-major) of each image go through the blocks, after
+    /// `[CLS]`; returns the normed tokens `(n, 1 + k, embed_dim)`. With every patch kept in
+    /// order it is [`Self::forward`]'s `[CLS]` and patches.
+    pub fn forward_visible(&self, images: &Tensor, keep: &Tensor) -> Result<Tensor> {
+        let tokens = self.patch_tokens(images)?;
+        let (n, l, d) = tokens.dims3()?;
+        let (kn, k) = keep.dims2()?;
+        if kn != n || k > l {
+            candle_core::bail!(
+                "MAE keep indices {:?} for {n} images of {l} patches",
+                keep.dims()
+            )
+        }
+        let index = keep.unsqueeze(2)?.broadcast_as((n, k, d))?.contiguous()?;
+        let visible = tokens.contiguous()?.gather(&index, 1)?;
+        self.blocks_and_norm(Tensor::cat(&[&self.cls_tokens(n)?, &visible], 1)?)
     }
 }

@@ -28,6 +28,7 @@
 
 pub mod action_head;
 pub mod losses;
+pub mod mae_decoder;
 pub mod sincos;
 pub mod targets;
 pub mod video_decoder;

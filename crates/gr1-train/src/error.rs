@@ -28,6 +28,9 @@ pub enum TrainError {
     /// A checkpoint cannot be read or written.
     #[error("{0}")]
     Checkpoint(String),
+    /// A stage's settings or inputs do not fit.
+    #[error("{0}")]
+    Config(String),
     /// The ranks of a data-parallel run disagree, or one of them stopped.
     #[error("data-parallel run: {0}")]
     Distributed(String),

@@ -25,6 +25,7 @@ pub mod bench;
 pub mod checkpoint;
 pub mod config;
 pub mod dist;
+pub mod encoder_pretraining;
 pub mod error;
 pub mod feature_cache;
 pub mod images;

@@ -52,6 +52,17 @@ pub struct StepReport {
     pub samples: usize,
 }
 
+/// The `Var`s of `varmap` by name.
+pub(crate) fn vars_by_name(varmap: &VarMap) -> BTreeMap<String, Var> {
+    varmap
+        .data()
+        .lock()
+        .expect("varmap")
+        .iter()
+        .map(|(k, v)| (k.clone(), v.clone()))
+        .collect()
+}
+
 fn trainable_with_image_encoder(name: &str) -> bool {
     is_trainable(name) || name.starts_with("model_mae.")
 }
@@ -170,13 +181,7 @@ impl Trainer {
         let (vb, recorder) = store.builder_with(DType::F32, device, Some(&varmap), Some(pick));
         let model = Gr1::new(model_cfg, cfg.kernels, vb)?;
         let loaded = LoadedWeights::check(store, &recorder)?;
-        let vars: BTreeMap<String, Var> = varmap
-            .data()
-            .lock()
-            .expect("varmap")
-            .iter()
-            .map(|(k, v)| (k.clone(), v.clone()))
-            .collect();
+        let vars = vars_by_name(&varmap);
         let frozen = loaded
             .tensors
             .into_iter()
@@ -203,20 +208,45 @@ impl Trainer {
         cfg: TrainConfig,
         tokenizer: ClipTokenizer,
     ) -> Result<Self> {
+        Self::fresh_with(model_cfg, cfg, tokenizer, &BTreeMap::new())
+    }
+
+    /// [`Self::fresh`], except that the tensors in `pretrained` (e.g. an image encoder
+    /// pre-trained on its own, `model_mae.*`) replace their fresh initialisation. Every
+    /// trainable tensor still counts as fresh to [`Self::standardise_inputs`]. A name the
+    /// model lacks, or a shape it does not have, is an error.
+    pub fn fresh_with(
+        model_cfg: &Gr1Config,
+        cfg: TrainConfig,
+        tokenizer: ClipTokenizer,
+        pretrained: &BTreeMap<String, Tensor>,
+    ) -> Result<Self> {
         let seeded = WeightStore::seeded(cfg.seed);
-        match cfg.text_encoder_init {
-            TextEncoderInit::Random => {
-                Self::build(model_cfg, &seeded, cfg, tokenizer, &Device::Cpu)
-            }
-            TextEncoderInit::BagOfWords => {
-                let (_, init) =
-                    gr1_model::build_model(model_cfg, &seeded, &Device::Cpu, cfg.kernels)?;
-                let mut all = init.tensors;
-                gr1_encoders::bag_of_words_init(&mut all, "model_clip.", &model_cfg.clip)?;
-                let store = WeightStore::from_tensors("initial weights", all.into_iter().collect());
-                Self::build(model_cfg, &store, cfg, tokenizer, &Device::Cpu)
-            }
+        if pretrained.is_empty() && cfg.text_encoder_init == TextEncoderInit::Random {
+            return Self::build(model_cfg, &seeded, cfg, tokenizer, &Device::Cpu);
         }
+        let (_, init) = gr1_model::build_model(model_cfg, &seeded, &Device::Cpu, cfg.kernels)?;
+        let mut all = init.tensors;
+        if cfg.text_encoder_init == TextEncoderInit::BagOfWords {
+            gr1_encoders::bag_of_words_init(&mut all, "model_clip.", &model_cfg.clip)?;
+        }
+        for (name, t) in pretrained {
+            let Some(slot) = all.get_mut(name) else {
+                return Err(TrainError::Checkpoint(format!(
+                    "pre-trained tensor `{name}` is not a tensor of this model"
+                )));
+            };
+            if slot.dims() != t.dims() {
+                return Err(TrainError::Checkpoint(format!(
+                    "pre-trained tensor `{name}` has shape {:?}, the configuration wants {:?}",
+                    t.dims(),
+                    slot.dims()
+                )));
+            }
+            *slot = t.to_dtype(DType::F32)?;
+        }
+        let store = WeightStore::from_tensors("initial weights", all.into_iter().collect());
+        Self::build(model_cfg, &store, cfg, tokenizer, &Device::Cpu)
     }
 
     /// A model initialised from `tensors` (a converted official model, a pre-trained checkpoint):

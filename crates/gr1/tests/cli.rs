@@ -913,3 +913,28 @@ fn demo_refuses_a_data_fraction_outside_0_to_1() {
     }
     assert!(!dir.path().join("d").exists());
 }
+
+#[test]
+fn demo_study_refuses_flags_that_its_settings_choose() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("s");
+    for (extra, expected) in [
+        (vec!["--scenes", "ABC"], "--scenes does not go with --study"),
+        (
+            vec!["--data-fraction", "0.1"],
+            "--data-fraction does not go with --study",
+        ),
+        (vec!["--arms", "gr1,gr2"], "unknown arm `gr2`"),
+        (vec!["--settings", "abcd_d"], "unknown setting `abcd_d`"),
+        (vec!["--seeds", "0"], "expected at least 1"),
+    ] {
+        let mut args = vec!["demo", "--study", "--quick", "--out", out.to_str().unwrap()];
+        args.extend(extra);
+        let (ok, text) = gr1(&args);
+        assert!(!ok && text.contains(expected), "{args:?}: {text}");
+    }
+    // The study's own flags need --study.
+    let (ok, text) = gr1(&["demo", "--quick", "--seeds", "2"]);
+    assert!(!ok && text.contains("--study"), "{text}");
+    assert!(!out.exists());
+}

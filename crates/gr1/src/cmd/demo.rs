@@ -78,6 +78,32 @@ pub struct Args {
     /// Weight of the arm loss (the paper: 1).
     #[arg(long)]
     arm_loss_weight: Option<f64>,
+    /// The pre-training study: Table 4's arms (GR-1, w/o video pre-training, w/o video
+    /// prediction & pre-training) in D->D, ABC->D and 10% data over 5 seeds, with intervals
+    /// (study.json, study.md, study.png in --out; about 2 hours on 2 cores). A study stopped
+    /// and started again skips its finished runs. With --quick: a 1-seed smoke run.
+    #[arg(long)]
+    study: bool,
+    /// Study: how many seeds, from --seed on (default 5).
+    #[arg(long, requires = "study")]
+    seeds: Option<u64>,
+    /// Study: settings, comma-separated, of d_d, abc_d, ten_percent and abc_d_clips_abcd
+    /// (ABC->D with clips of all four desks).
+    #[arg(long, requires = "study")]
+    settings: Option<String>,
+    /// Study: arms, comma-separated, of gr1, no_pretraining, no_video_prediction.
+    #[arg(long, requires = "study")]
+    arms: Option<String>,
+    /// Study: stop after this many new runs (the next call goes on from there).
+    #[arg(long, requires = "study")]
+    max_runs: Option<usize>,
+    /// Where the pre-training clips are filmed from: `free` (a person's hand, other
+    /// viewpoints; the default) or `robot` (the robot from its static camera: a probe).
+    #[arg(long)]
+    clip_view: Option<String>,
+    /// Steps of the image encoder's own (MAE-style) pre-training.
+    #[arg(long)]
+    encoder_steps: Option<u64>,
 }
 
 fn print_table(policies: &std::collections::BTreeMap<String, gr1_sim::rollout::EvalSummary>) {
@@ -136,54 +162,22 @@ impl gr1_demo::Ui for Bars {
 }
 
 pub fn run(args: Args) -> Result<ExitCode> {
+    if args.study {
+        return study(args);
+    }
     let mut cfg = if args.quick {
         DemoConfig::quick()
     } else {
         DemoConfig::full()
     };
+    apply_sizes(&args, &mut cfg)?;
     cfg.ablation = args.ablation;
-    if let Some(v) = args.seed {
-        cfg.seed = v
-    }
     if let Some(s) = &args.scenes {
         cfg.train_scenes = Scene::parse_set(s)?;
     }
     if let Some(c) = args.eval_scene {
         cfg.eval_scene = Scene::from_letter(c)
             .with_context(|| format!("--eval-scene {c}: expected A, B, C or D"))?;
-    }
-    if let Some(v) = args.chains {
-        cfg.chains = v
-    }
-    if args.unseen_language {
-        cfg.phrasing = Phrasing::Unseen
-    }
-    if args.train_language {
-        cfg.phrasing = Phrasing::Train
-    }
-    if let Some(v) = args.max_steps {
-        cfg.max_steps = v
-    }
-    if let Some(v) = args.finetune_lr {
-        cfg.finetune_lr = v
-    }
-    if let Some(v) = args.pretrain_lr {
-        cfg.pretrain_lr = v
-    }
-    if let Some(v) = args.arm_loss_weight {
-        cfg.arm_loss_weight = v
-    }
-    if let Some(v) = args.finetune_steps {
-        cfg.finetune_steps = v
-    }
-    if let Some(v) = args.finetune_video {
-        cfg.finetune_video = v
-    }
-    if let Some(v) = args.pretrain_steps {
-        cfg.pretrain_steps = v
-    }
-    if let Some(v) = args.episodes {
-        cfg.episodes = v
     }
     if let Some(f) = args.data_fraction {
         anyhow::ensure!(
@@ -194,10 +188,6 @@ pub fn run(args: Args) -> Result<ExitCode> {
     }
     if let Some(d) = &args.clip_desks {
         cfg.clip_desks = Scene::parse_set(d).with_context(|| format!("--clip-desks {d}"))?;
-    }
-    if let Some(t) = &args.tasks {
-        cfg.tasks = TaskSet::from_name(t)
-            .with_context(|| format!("--tasks {t}: expected `all` or `articulated`"))?;
     }
     let mut ui = Bars {
         bar: None,
@@ -238,4 +228,172 @@ pub fn run(args: Args) -> Result<ExitCode> {
         report.model_dir.display()
     );
     Ok(ExitCode::SUCCESS)
+}
+
+/// The overrides that apply to a demo and to every cell of a study.
+fn apply_sizes(args: &Args, cfg: &mut DemoConfig) -> Result<()> {
+    if let Some(v) = args.seed {
+        cfg.seed = v
+    }
+    if let Some(v) = args.chains {
+        cfg.chains = v
+    }
+    if args.unseen_language {
+        cfg.phrasing = Phrasing::Unseen
+    }
+    if args.train_language {
+        cfg.phrasing = Phrasing::Train
+    }
+    if let Some(v) = args.max_steps {
+        cfg.max_steps = v
+    }
+    if let Some(v) = args.finetune_lr {
+        cfg.finetune_lr = v
+    }
+    if let Some(v) = args.pretrain_lr {
+        cfg.pretrain_lr = v
+    }
+    if let Some(v) = args.arm_loss_weight {
+        cfg.arm_loss_weight = v
+    }
+    if let Some(v) = args.finetune_steps {
+        cfg.finetune_steps = v
+    }
+    if let Some(v) = args.finetune_video {
+        cfg.finetune_video = v
+    }
+    if let Some(v) = args.pretrain_steps {
+        cfg.pretrain_steps = v
+    }
+    if let Some(v) = args.episodes {
+        cfg.episodes = v
+    }
+    if let Some(v) = args.encoder_steps {
+        cfg.encoder_steps = v
+    }
+    if let Some(v) = &args.clip_view {
+        cfg.clip_view = match v.as_str() {
+            "free" => gr1_sim::clips::ClipView::Free,
+            "robot" => gr1_sim::clips::ClipView::Robot,
+            _ => anyhow::bail!("--clip-view {v}: expected `free` or `robot`"),
+        };
+    }
+    if let Some(t) = &args.tasks {
+        cfg.tasks = TaskSet::from_name(t)
+            .with_context(|| format!("--tasks {t}: expected `all` or `articulated`"))?;
+    }
+    Ok(())
+}
+
+fn study(args: Args) -> Result<ExitCode> {
+    use gr1_demo::study::{Setting, StudyConfig, ARMS};
+    for (given, flag) in [
+        (args.scenes.is_some(), "--scenes"),
+        (args.eval_scene.is_some(), "--eval-scene"),
+        (args.data_fraction.is_some(), "--data-fraction"),
+        (args.clip_desks.is_some(), "--clip-desks"),
+        (args.evaluate.is_some(), "--evaluate"),
+        (args.ablation, "--ablation"),
+    ] {
+        anyhow::ensure!(
+            !given,
+            "{flag} does not go with --study: the study's settings choose the desks and the data \
+             (--settings), and every study runs the ablations (--arms)"
+        );
+    }
+    let mut cfg = if args.quick {
+        StudyConfig::quick()
+    } else {
+        StudyConfig::default_study()
+    };
+    apply_sizes(&args, &mut cfg.base)?;
+    let first = cfg.base.seed;
+    if let Some(n) = args.seeds {
+        anyhow::ensure!(n > 0, "--seeds {n}: expected at least 1");
+        cfg.seeds = (first..first + n).collect();
+    } else if args.seed.is_some() {
+        let n = cfg.seeds.len() as u64;
+        cfg.seeds = (first..first + n).collect();
+    }
+    if let Some(list) = &args.settings {
+        cfg.settings = list
+            .split(',')
+            .map(|s| {
+                Setting::parse(s.trim()).with_context(|| {
+                    format!(
+                        "--settings: unknown setting `{s}` (expected d_d, abc_d, ten_percent or \
+                         abc_d_clips_abcd)"
+                    )
+                })
+            })
+            .collect::<Result<_>>()?;
+    }
+    if let Some(list) = &args.arms {
+        cfg.arms = list.split(',').map(|a| a.trim().to_string()).collect();
+        if let Some(a) = cfg.arms.iter().find(|a| !ARMS.contains(&a.as_str())) {
+            anyhow::bail!("--arms: unknown arm `{a}` (expected {})", ARMS.join(", "));
+        }
+    }
+    eprintln!(
+        "gr1 demo --study{}: {} seeds x {} settings x {} arms into {}; on a 2-core machine about \
+         {:.0} minutes for the whole study",
+        if args.quick { " --quick" } else { "" },
+        cfg.seeds.len(),
+        cfg.settings.len(),
+        cfg.arms.len(),
+        args.out.display(),
+        (cfg.estimated_seconds() / 60.0).round().max(1.0)
+    );
+    let bar = indicatif::ProgressBar::new(1);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template(
+            "{bar:30} {percent:>3}% {elapsed_precise} (eta {eta}) {wide_msg}",
+        )
+        .expect("template"),
+    );
+    let mut ui = StudyBar {
+        bar,
+        start: Instant::now(),
+    };
+    let report = gr1_demo::study::run_study(&cfg, &args.out, args.max_runs, &mut ui)
+        .with_context(|| format!("gr1 demo --study into {}", args.out.display()))?;
+    ui.bar.finish();
+    println!("{}", gr1_demo::study::markdown(&report));
+    println!(
+        "{} in {:.0} s; study.json, study.md and study.png in {}",
+        if report.complete {
+            "study complete"
+        } else {
+            "study not complete yet (run the same command again to go on)"
+        },
+        report.wall_s,
+        args.out.display()
+    );
+    Ok(ExitCode::SUCCESS)
+}
+
+/// The study's one bar (its length is the study's estimated work).
+struct StudyBar {
+    bar: indicatif::ProgressBar,
+    start: Instant,
+}
+
+impl gr1_demo::Ui for StudyBar {
+    fn stage(&mut self, _: &str, total: u64) {
+        self.bar.set_length(total.max(1));
+        self.bar.reset_eta();
+    }
+    fn progress(&mut self, done: u64, message: &str) {
+        self.bar.set_position(done);
+        self.bar.set_message(message.to_string());
+    }
+    fn note(&mut self, text: &str) {
+        let line = format!("[{:>5.0} s] {text}", self.start.elapsed().as_secs_f64());
+        // A bar that is not drawn (output to a file) prints nothing: the notes are the log.
+        if self.bar.is_hidden() {
+            eprintln!("{line}");
+        } else {
+            self.bar.println(line);
+        }
+    }
 }
