@@ -39,7 +39,7 @@ pub struct DemoConfig {
     #[serde(default = "default_encoder_steps")]
     pub encoder_steps: u64,
     /// Worlds whose still frames the image encoder pre-trains on (each a task done by the
-    /// robot's expert, three views every 10 steps: about 60 frames).
+    /// robot's expert, three views every 10 steps: about 12 frames).
     #[serde(default = "default_encoder_worlds")]
     pub encoder_worlds: usize,
     /// Pre-training optimiser steps.

@@ -60,6 +60,44 @@ impl Controller for ServedPolicy {
     }
 }
 
+/// A probe of what a policy reads from its cameras: `inner` sees the first frames of each
+/// subtask until the subtask ends (the robot state stays live). A policy that does as well
+/// this way does not use what its cameras show happening.
+pub struct FrozenCameras<C> {
+    /// The policy.
+    pub inner: C,
+    frames: Option<(gr1_preprocess::Image, gr1_preprocess::Image)>,
+}
+
+impl<C> FrozenCameras<C> {
+    /// Wraps `inner`.
+    pub fn new(inner: C) -> Self {
+        Self {
+            inner,
+            frames: None,
+        }
+    }
+}
+
+impl<C: Controller> Controller for FrozenCameras<C> {
+    fn reset(&mut self, instruction: &str) -> std::result::Result<(), ControllerError> {
+        self.frames = None;
+        self.inner.reset(instruction)
+    }
+
+    fn act(&mut self, obs: &Observation) -> std::result::Result<[f32; 7], ControllerError> {
+        let (rgb_static, rgb_gripper) = self
+            .frames
+            .get_or_insert_with(|| (obs.rgb_static.clone(), obs.rgb_gripper.clone()))
+            .clone();
+        self.inner.act(&Observation {
+            rgb_static,
+            rgb_gripper,
+            robot_obs: obs.robot_obs,
+        })
+    }
+}
+
 /// The static-camera frames of one chain, tagged with their subtask.
 pub type ChainFrames = Vec<(usize, gr1_preprocess::Image)>;
 
@@ -110,4 +148,56 @@ pub fn attempts(results: &[ChainResult]) -> BTreeMap<String, usize> {
         }
     }
     m
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use gr1_preprocess::Image;
+
+    /// Records the first pixel of each static frame it is shown, and the arm state.
+    #[derive(Default)]
+    struct Seen(Vec<(u8, f32)>);
+
+    impl Controller for Seen {
+        fn reset(&mut self, _: &str) -> std::result::Result<(), ControllerError> {
+            Ok(())
+        }
+        fn act(&mut self, obs: &Observation) -> std::result::Result<[f32; 7], ControllerError> {
+            self.0.push((obs.rgb_static.pixels[0], obs.robot_obs[0]));
+            Ok([0.0; 7])
+        }
+    }
+
+    fn obs(v: u8) -> Observation {
+        let image = Image {
+            height: 1,
+            width: 1,
+            pixels: vec![v; 3],
+        };
+        let mut robot_obs = [0.0; 15];
+        robot_obs[0] = v as f32;
+        Observation {
+            rgb_static: image.clone(),
+            rgb_gripper: image,
+            robot_obs,
+        }
+    }
+
+    #[test]
+    fn frozen_cameras_hold_each_subtasks_first_frames_and_pass_the_state() {
+        let mut p = FrozenCameras::new(Seen::default());
+        p.reset("open the drawer").unwrap();
+        for v in [1, 2, 3] {
+            p.act(&obs(v)).unwrap();
+        }
+        p.reset("close the drawer").unwrap();
+        for v in [4, 5] {
+            p.act(&obs(v)).unwrap();
+        }
+        assert_eq!(
+            p.inner.0,
+            [(1, 1.0), (1, 2.0), (1, 3.0), (4, 4.0), (4, 5.0)]
+        );
+    }
 }

@@ -492,11 +492,13 @@ pub fn run_demo_with(
 
 /// Evaluates a model folder (e.g. a demo's `model/`) in the world with `cfg`'s chains, step
 /// budget and phrasings, through the policy server running with `kernels`; the zero policy on
-/// the same chains too.
+/// the same chains too, and with `frozen_cameras` the model again with each subtask's first
+/// frames held ([`crate::eval::FrozenCameras`], as `gr1_frozen_cameras`).
 pub fn evaluate_model_dir(
     dir: &Path,
     cfg: &DemoConfig,
     kernels: Kernels,
+    frozen_cameras: bool,
     ui: &mut dyn Ui,
 ) -> Result<BTreeMap<String, EvalSummary>> {
     let (model, _) = gr1_model::io::load_model_dir(dir, &Device::Cpu, kernels)?;
@@ -512,8 +514,15 @@ pub fn evaluate_model_dir(
         .map_err(|e| io(dir, e))?;
     let (results, _) = evaluate("gr1", &mut served, &chains, &ecfg, 0, ui)?;
     let (zero, _) = evaluate("zero", &mut ZeroPolicy, &chains, &ecfg, 0, ui)?;
-    Ok(BTreeMap::from([
+    let mut out = BTreeMap::from([
         ("gr1".to_string(), summarize(&results)),
         ("zero".to_string(), summarize(&zero)),
-    ]))
+    ]);
+    if frozen_cameras {
+        let mut frozen = crate::eval::FrozenCameras::new(served);
+        let name = "gr1_frozen_cameras";
+        let (results, _) = evaluate(name, &mut frozen, &chains, &ecfg, 0, ui)?;
+        out.insert(name.to_string(), summarize(&results));
+    }
+    Ok(out)
 }

@@ -133,15 +133,16 @@ pub struct StudyConfig {
 }
 
 impl StudyConfig {
-    /// The default study: 5 seeds x 3 settings x 3 arms, about an hour on a 2-core machine
-    /// ([`Self::estimated_seconds`]; the budget is 2 hours): the default demo's data
-    /// (240 training episodes, 500 clip videos), 1,000 encoder steps per seed, 400 video
-    /// pre-training steps per cell, 1,500 fine-tuning steps per arm (video prediction in GR-1's
-    /// and the first ablation's), 50 chains per run.
+    /// The default study: 5 seeds x 3 settings x 3 arms, about 100 minutes on a 2-core machine
+    /// ([`Self::estimated_seconds`]; the budget is 2 hours): the default demo's data (240
+    /// training episodes, 500 clip videos), 1,000 encoder steps per seed, 400 video
+    /// pre-training steps per cell, 3,000 fine-tuning steps per arm (video prediction in GR-1's
+    /// and the first ablation's; at 1,500 the full-data settings are not trained enough, see
+    /// docs/DEMO.md), 50 chains per run.
     pub fn default_study() -> Self {
         Self {
             base: DemoConfig {
-                finetune_steps: 1500,
+                finetune_steps: 3000,
                 chains: 50,
                 ..DemoConfig::full()
             },
@@ -690,7 +691,14 @@ pub fn chart(r: &StudyReport) -> Canvas {
         .copied()
         .filter(|a| r.config.arms.iter().any(|b| b == a))
         .collect();
-    let (left, top, plot_h, group_w, bar_w) = (60usize, 40usize, 300usize, 200usize, 44usize);
+    let (left, top, plot_h, bar_w) = (60usize, 40usize, 300usize, 44usize);
+    // Wide enough for the bars and for the setting's name under them.
+    let group_w = settings
+        .iter()
+        .map(|s| 12 * s.label().len() + 24)
+        .max()
+        .unwrap_or(0)
+        .max(20 + 3 * (bar_w + 8) + 20);
     let title = "AVG. LEN.: MEAN, 95% INTERVAL, SEEDS";
     let longest = arms.iter().map(|a| arm_label(a).len()).max().unwrap_or(0);
     let width = (left + group_w * settings.len() + 20)
@@ -766,7 +774,7 @@ mod tests {
         let study = StudyConfig::default_study();
         assert_eq!(study.cells().len(), 15);
         let secs = study.estimated_seconds();
-        assert!(secs < 7200.0 && secs > 1800.0, "{secs}");
+        assert!(secs < 7200.0 && secs > 3600.0, "{secs}");
         assert!(StudyConfig::quick().estimated_seconds() < 60.0);
         // Each seed's encoder is trained once, not once per setting.
         let one = StudyConfig {

@@ -14,7 +14,7 @@ pub struct Args {
     /// Report folder (report.json, report.md, rollouts/, images/, model/, data/, runs/).
     #[arg(long, default_value = "gr1-demo")]
     out: PathBuf,
-    /// The small run (about 1.5 minutes on 2 cores) instead of the default (about 6; 12 with
+    /// The small run (about 2 minutes on 2 cores) instead of the default (about 5; 9 with
     /// --ablation).
     #[arg(long)]
     quick: bool,
@@ -63,6 +63,10 @@ pub struct Args {
     /// Only evaluate this model folder (e.g. an earlier demo's `model/`) in the world.
     #[arg(long)]
     evaluate: Option<PathBuf>,
+    /// With --evaluate: evaluate the model once more with each subtask's first camera frames
+    /// held until the subtask ends (a probe of whether the policy uses what it sees).
+    #[arg(long, requires = "evaluate")]
+    frozen_cameras: bool,
     /// Evaluate with the training phrasings (a check of the policy without language transfer).
     #[arg(long, conflicts_with = "unseen_language")]
     train_language: bool,
@@ -80,7 +84,7 @@ pub struct Args {
     arm_loss_weight: Option<f64>,
     /// The pre-training study: Table 4's arms (GR-1, w/o video pre-training, w/o video
     /// prediction & pre-training) in D->D, ABC->D and 10% data over 5 seeds, with intervals
-    /// (study.json, study.md, study.png in --out; about 2 hours on 2 cores). A study stopped
+    /// (study.json, study.md, study.png in --out; about 100 minutes on 2 cores). A study stopped
     /// and started again skips its finished runs. With --quick: a 1-seed smoke run.
     #[arg(long)]
     study: bool,
@@ -154,9 +158,10 @@ impl gr1_demo::Ui for Bars {
     }
     fn note(&mut self, text: &str) {
         let line = format!("[{:>5.0} s] {text}", self.start.elapsed().as_secs_f64());
+        // A bar that is not drawn (output to a file) prints nothing: the notes are the log.
         match &self.bar {
-            Some(b) => b.println(line),
-            None => eprintln!("{line}"),
+            Some(b) if !b.is_hidden() => b.println(line),
+            _ => eprintln!("{line}"),
         }
     }
 }
@@ -194,9 +199,14 @@ pub fn run(args: Args) -> Result<ExitCode> {
         start: Instant::now(),
     };
     if let Some(dir) = &args.evaluate {
-        let policies =
-            gr1_demo::pipeline::evaluate_model_dir(dir, &cfg, gr1_model::Kernels::FAST, &mut ui)
-                .with_context(|| format!("evaluating {}", dir.display()))?;
+        let policies = gr1_demo::pipeline::evaluate_model_dir(
+            dir,
+            &cfg,
+            gr1_model::Kernels::FAST,
+            args.frozen_cameras,
+            &mut ui,
+        )
+        .with_context(|| format!("evaluating {}", dir.display()))?;
         if let Some(b) = ui.bar.take() {
             b.finish();
         }
