@@ -117,7 +117,7 @@ pub const SECONDS: StageSeconds = StageSeconds {
     encoder_step: 0.04,
     pretrain_step: 0.06,
     finetune_step: 0.016,
-    finetune_step_video: 0.045,
+    finetune_step_video: 0.055,
     chain: 0.07,
 };
 

@@ -136,13 +136,13 @@ impl StudyConfig {
     /// The default study: 5 seeds x 3 settings x 3 arms, about 100 minutes on a 2-core machine
     /// ([`Self::estimated_seconds`]; the budget is 2 hours): the default demo's data (240
     /// training episodes, 500 clip videos), 1,000 encoder steps per seed, 400 video
-    /// pre-training steps per cell, 3,000 fine-tuning steps per arm (video prediction in GR-1's
+    /// pre-training steps per cell, 2,500 fine-tuning steps per arm (video prediction in GR-1's
     /// and the first ablation's; at 1,500 the full-data settings are not trained enough, see
     /// docs/DEMO.md), 50 chains per run.
     pub fn default_study() -> Self {
         Self {
             base: DemoConfig {
-                finetune_steps: 3000,
+                finetune_steps: 2500,
                 chains: 50,
                 ..DemoConfig::full()
             },
@@ -775,6 +775,7 @@ mod tests {
         assert_eq!(study.cells().len(), 15);
         let secs = study.estimated_seconds();
         assert!(secs < 7200.0 && secs > 3600.0, "{secs}");
+        eprintln!("the default study: about {:.0} minutes", secs / 60.0);
         assert!(StudyConfig::quick().estimated_seconds() < 60.0);
         // Each seed's encoder is trained once, not once per setting.
         let one = StudyConfig {
