@@ -225,16 +225,12 @@ pub fn image_encoder(
         samples_per_s: (report.steps as usize * recipe.batch_size) as f64
             / report.seconds.max(1e-9),
     };
-    // Written under temporary names, then renamed: an interrupted run leaves no half file.
+    // Each file is written under a temporary name and renamed, the summary first: an
+    // interrupted run leaves no encoder that looks finished.
     std::fs::create_dir_all(dir).map_err(|e| io(dir, e))?;
-    let tmp = path.with_extension("safetensors.tmp");
-    candle_core::safetensors::save(&tensors.clone().into_iter().collect(), &tmp)
-        .map_err(|e| io(&tmp, std::io::Error::other(e)))?;
-    crate::report::write_atomically(
-        &summary_path,
-        &serde_json::to_string_pretty(&summary).expect("summary serialises"),
-    )?;
-    std::fs::rename(&tmp, &path).map_err(|e| io(&path, e))?;
+    let json = serde_json::to_string_pretty(&summary).expect("summary serialises");
+    gr1_model::weights::write_atomic(&summary_path, json.as_bytes())?;
+    gr1_model::weights::write_safetensors(&path, &tensors, None)?;
     Ok((tensors, summary))
 }
 
@@ -481,10 +477,10 @@ pub fn run_demo_with(
         notes: crate::report::notes(cfg),
     };
     let json = serde_json::to_string_pretty(&report).expect("report serialises");
-    crate::report::write_atomically(&out.join("report.json"), &json)?;
+    gr1_model::weights::write_atomic(&out.join("report.json"), json.as_bytes())?;
     if !gr1_results.is_empty() {
         let chains_json = serde_json::to_string_pretty(&gr1_results).expect("results serialise");
-        crate::report::write_atomically(&out.join("chains_gr1.json"), &chains_json)?;
+        gr1_model::weights::write_atomic(&out.join("chains_gr1.json"), chains_json.as_bytes())?;
     }
     write_markdown(out, &report)?;
     Ok(report)

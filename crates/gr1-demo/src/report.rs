@@ -58,16 +58,6 @@ pub struct DemoReport {
     pub notes: Vec<String>,
 }
 
-/// Writes `text` to `path` through a temporary file beside it and a rename: a reader sees the
-/// old file or the new one, never half of one.
-pub fn write_atomically(path: &Path, text: &str) -> Result<()> {
-    let mut tmp = path.as_os_str().to_owned();
-    tmp.push(".tmp");
-    let tmp = PathBuf::from(tmp);
-    std::fs::write(&tmp, text).map_err(|e| io(&tmp, e))?;
-    std::fs::rename(&tmp, path).map_err(|e| io(path, e))
-}
-
 /// What the demo's setting changes against the paper's, recorded in the report.
 pub fn notes(cfg: &DemoConfig) -> Vec<String> {
     let scenes: String = cfg.train_scenes.iter().map(|s| s.letter()).collect();

@@ -23,9 +23,9 @@ use serde::{Deserialize, Serialize};
 use crate::config::DemoConfig;
 use crate::error::{io, DemoError, Result};
 use crate::pipeline::{encoder_path, run_demo_with};
-use crate::report::write_atomically;
 use crate::stats::{paired, summarize, Summary};
 use crate::Ui;
+use gr1_model::weights::write_atomic;
 
 /// The arms, in Table 4's order.
 pub const ARMS: [&str; 3] = ["gr1", "no_pretraining", "no_video_prediction"];
@@ -449,19 +449,21 @@ pub fn run_study(
     let t0 = Instant::now();
     std::fs::create_dir_all(out).map_err(|e| io(out, e))?;
     let encoders = out.join("encoders");
-    // The work still to do, and its estimate.
+    // The work still to do, at most `max_runs` runs, and its estimate.
     let mut plan = Vec::new();
     let mut finished = 0;
+    let mut budget = max_runs.unwrap_or(usize::MAX);
+    let mut encoder_planned = std::collections::BTreeSet::new();
     for (setting, seed) in cfg.cells() {
-        let cell = cfg.cell(setting, seed);
+        let mut cell = cfg.cell(setting, seed);
+        // What a row records of its cell: the cell without its list of arms.
+        let mut recorded = cell.clone();
+        recorded.arms.clear();
         let mut todo = Vec::new();
         for arm in &cell.arms {
             let path = row_path(out, setting, seed, arm);
             if path.exists() {
-                let row = read_row(&path)?;
-                let mut expected = cell.clone();
-                expected.arms.clear();
-                if row.config != expected {
+                if read_row(&path)?.config != recorded {
                     return Err(DemoError::Config(format!(
                         "{} was run with other settings than this study's; use another --out, \
                          or delete it to run it again",
@@ -469,13 +471,18 @@ pub fn run_study(
                     )));
                 }
                 finished += 1;
-            } else {
+            } else if todo.len() < budget {
                 todo.push(arm.clone());
             }
         }
-        if !todo.is_empty() {
-            plan.push((setting, seed, todo));
+        if todo.is_empty() {
+            continue;
         }
+        budget -= todo.len();
+        cell.arms = todo;
+        let cached = encoder_path(&cell, &encoders).exists() || !encoder_planned.insert(seed);
+        let stages = cell.stage_estimates(cached);
+        plan.push((setting, seed, cell, recorded, stages));
     }
     if finished > 0 {
         ui.note(&format!(
@@ -483,45 +490,26 @@ pub fn run_study(
             out.display()
         ));
     }
-    let mut budget = max_runs.unwrap_or(usize::MAX);
-    let mut estimates = Vec::new();
-    for (setting, seed, todo) in &mut plan {
-        let take = todo.len().min(budget);
-        todo.truncate(take);
-        budget -= take;
-        let mut cell = cfg.cell(*setting, *seed);
-        cell.arms = todo.clone();
-        let cached = encoder_path(&cell, &encoders).exists()
-            || estimates.iter().any(|(s, _): &(u64, f64)| s == seed);
-        let secs: f64 = cell.stage_estimates(cached).iter().map(|s| s.1).sum();
-        estimates.push((*seed, if todo.is_empty() { 0.0 } else { secs }));
-    }
-    let total: f64 = estimates.iter().map(|e| e.1).sum();
+    let seconds = |stages: &[(String, f64)]| stages.iter().map(|s| s.1).sum::<f64>();
+    let total: f64 = plan.iter().map(|p| seconds(&p.4)).sum();
     ui.stage("study", (10.0 * total) as u64);
     let mut done = 0.0;
-    for ((setting, seed, todo), (_, secs)) in plan.iter().zip(&estimates) {
-        if todo.is_empty() {
-            continue;
-        }
-        let mut cell = cfg.cell(*setting, *seed);
-        cell.arms = todo.clone();
-        let cached = encoder_path(&cell, &encoders).exists();
+    for (setting, seed, cell, recorded, stages) in plan {
+        let secs = seconds(&stages);
         let work = out
             .join("work")
             .join(format!("{}-seed{seed}", setting.name()));
         let mut bar = StudyBar {
             ui: &mut *ui,
             done,
-            stages: cell.stage_estimates(cached),
+            stages,
             current: None,
             cell: format!("{} seed {seed}", setting.label()),
         };
-        let mut recorded = cell.clone();
-        recorded.arms.clear();
         let mut on_arm = |arm: crate::pipeline::ArmResult| -> Result<()> {
             let row = RunRow {
                 setting: setting.name().into(),
-                seed: *seed,
+                seed,
                 arm: arm.name.into(),
                 avg_len: arm.eval.avg_len,
                 first_task: arm.eval.success_in_a_row[0],
@@ -531,15 +519,16 @@ pub fn run_study(
                 finetune_seconds: arm.training.seconds,
                 config: recorded.clone(),
             };
-            let path = row_path(out, *setting, *seed, arm.name);
+            let path = row_path(out, setting, seed, arm.name);
             let dir = path.parent().expect("row in a folder");
             std::fs::create_dir_all(dir).map_err(|e| io(dir, e))?;
-            write_atomically(&path, &serde_json::to_string_pretty(&row).expect("row"))
+            let json = serde_json::to_string_pretty(&row).expect("row serialises");
+            Ok(write_atomic(&path, json.as_bytes())?)
         };
         run_demo_with(&cell, &work, &encoders, &mut bar, &mut on_arm)?;
         // The cell's data and checkpoints are not needed again; its report is kept.
         let report = work.join("report.json");
-        let keep = row_path(out, *setting, *seed, "report");
+        let keep = row_path(out, setting, seed, "report");
         std::fs::copy(&report, &keep).map_err(|e| io(&keep, e))?;
         std::fs::remove_dir_all(&work).map_err(|e| io(&work, e))?;
         done += secs;
@@ -568,11 +557,9 @@ pub fn run_study(
         shares: shares(),
         wall_s: t0.elapsed().as_secs_f64(),
     };
-    write_atomically(
-        &out.join("study.json"),
-        &serde_json::to_string_pretty(&report).expect("report serialises"),
-    )?;
-    write_atomically(&out.join("study.md"), &markdown(&report))?;
+    let json = serde_json::to_string_pretty(&report).expect("report serialises");
+    write_atomic(&out.join("study.json"), json.as_bytes())?;
+    write_atomic(&out.join("study.md"), markdown(&report).as_bytes())?;
     chart(&report).save_png(&out.join("study.png"))?;
     Ok(report)
 }

@@ -63,6 +63,20 @@ pub(crate) fn vars_by_name(varmap: &VarMap) -> BTreeMap<String, Var> {
         .collect()
 }
 
+/// `slot` (the fresh tensor `name`) replaced by `src` from `source`, in f32: refused when the
+/// shapes differ.
+fn load_into(slot: &mut Tensor, name: &str, src: &Tensor, source: &str) -> Result<()> {
+    if src.dims() != slot.dims() {
+        return Err(TrainError::Checkpoint(format!(
+            "`{name}` has shape {:?} in {source}, the configuration wants {:?}: the config does not fit {source}",
+            src.dims(),
+            slot.dims()
+        )));
+    }
+    *slot = src.to_dtype(DType::F32)?;
+    Ok(())
+}
+
 fn trainable_with_image_encoder(name: &str) -> bool {
     is_trainable(name) || name.starts_with("model_mae.")
 }
@@ -236,14 +250,7 @@ impl Trainer {
                     "pre-trained tensor `{name}` is not a tensor of this model"
                 )));
             };
-            if slot.dims() != t.dims() {
-                return Err(TrainError::Checkpoint(format!(
-                    "pre-trained tensor `{name}` has shape {:?}, the configuration wants {:?}",
-                    t.dims(),
-                    slot.dims()
-                )));
-            }
-            *slot = t.to_dtype(DType::F32)?;
+            load_into(slot, name, t, "the pre-trained tensors")?;
         }
         let store = WeightStore::from_tensors("initial weights", all.into_iter().collect());
         Self::build(model_cfg, &store, cfg, tokenizer, &Device::Cpu)
@@ -264,16 +271,7 @@ impl Trainer {
         let mut fresh = Vec::new();
         for (name, t) in all.iter_mut() {
             match tensors.get(name) {
-                Some(src) if !reinit(name) => {
-                    if src.dims() != t.dims() {
-                        return Err(TrainError::Checkpoint(format!(
-                            "`{name}` has shape {:?} in the checkpoint, the configuration wants {:?}: the config does not fit the checkpoint",
-                            src.dims(),
-                            t.dims()
-                        )));
-                    }
-                    *t = src.to_dtype(DType::F32)?;
-                }
+                Some(src) if !reinit(name) => load_into(t, name, src, "the checkpoint")?,
                 _ => fresh.push(name.clone()),
             }
         }

@@ -157,12 +157,17 @@ impl gr1_demo::Ui for Bars {
         }
     }
     fn note(&mut self, text: &str) {
-        let line = format!("[{:>5.0} s] {text}", self.start.elapsed().as_secs_f64());
-        // A bar that is not drawn (output to a file) prints nothing: the notes are the log.
-        match &self.bar {
-            Some(b) if !b.is_hidden() => b.println(line),
-            _ => eprintln!("{line}"),
-        }
+        print_note(self.bar.as_ref(), self.start, text)
+    }
+}
+
+/// A note above `bar`, stamped with the seconds since `start`. A bar that is not drawn (output
+/// to a file) prints nothing, so there the note goes to stderr: the notes are the log.
+fn print_note(bar: Option<&indicatif::ProgressBar>, start: Instant, text: &str) {
+    let line = format!("[{:>5.0} s] {text}", start.elapsed().as_secs_f64());
+    match bar {
+        Some(b) if !b.is_hidden() => b.println(line),
+        _ => eprintln!("{line}"),
     }
 }
 
@@ -398,12 +403,6 @@ impl gr1_demo::Ui for StudyBar {
         self.bar.set_message(message.to_string());
     }
     fn note(&mut self, text: &str) {
-        let line = format!("[{:>5.0} s] {text}", self.start.elapsed().as_secs_f64());
-        // A bar that is not drawn (output to a file) prints nothing: the notes are the log.
-        if self.bar.is_hidden() {
-            eprintln!("{line}");
-        } else {
-            self.bar.println(line);
-        }
+        print_note(Some(&self.bar), self.start, text)
     }
 }
