@@ -30,6 +30,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from calvin_collect import ARTICULATED, evaluation_conditions  # noqa: E402
 from gr1_client import Gr1Client, observation  # noqa: E402
 
 EP_LEN = 360
@@ -77,7 +78,8 @@ def import_calvin_helpers():
     return utils
 
 
-def load_sequences(cache, num_chains):
+def load_sequences(cache, start, num_chains):
+    """Chains start..start+num_chains of calvin_agent's `get_sequences(1000)` (cached)."""
     if cache and Path(cache).exists():
         seqs = json.loads(Path(cache).read_text())
     else:
@@ -89,23 +91,74 @@ def load_sequences(cache, num_chains):
         if cache:
             Path(cache).parent.mkdir(parents=True, exist_ok=True)
             Path(cache).write_text(json.dumps(seqs))
-    return seqs[:num_chains]
+    return seqs[start : start + num_chains]
 
 
-def make_env(calvin_env_root, dataset, egl):
+def restricted_sequences(task_list, num_sequences=NUM_SEQUENCES):
+    """Chains of 5 of `task_list` only, drawn as calvin_agent's `get_sequences` draws its own:
+    the same initial conditions, the same share of chains per condition, the same per-condition
+    seeds and final seed-0 shuffle, and its feasibility rules (`valid_task`: each subtask's
+    condition holds in the state the previous ones leave; no subtask twice). CALVIN also wants
+    five different task categories; where `task_list` has fewer than five (the articulated tasks
+    have three: slider, drawer, lights), that rule is relaxed to no category twice in a row."""
+    from calvin_agent.evaluation import multistep_sequences as ms
+
+    unknown = sorted(set(task_list) - set(ms.tasks))
+    if unknown:
+        raise SystemExit(f"--tasks: unknown CALVIN tasks {unknown}; expected names of new_playtable_tasks.yaml")
+    distinct = len({ms.task_categories[t] for t in task_list}) >= 5
+
+    def feasible(state, seq):
+        for i, name in enumerate(seq):
+            states = ms.valid_task(state, ms.tasks[name])
+            if len(states) != 1:
+                return False
+            if not distinct and i and ms.task_categories[name] == ms.task_categories[seq[i - 1]]:
+                return False
+            state = states[0]
+        return not distinct or len({ms.task_categories[n] for n in seq}) == len(seq)
+
+    initial_states = evaluation_conditions()
+    per_state = list(map(len, np.array_split(range(num_sequences), len(initial_states))))
+    results = []
+    with ms.temp_seed(0):
+        for i, (state, n) in enumerate(zip(initial_states, per_state)):
+            np.random.seed(i)
+            found, tries = [], 0
+            while len(found) < n:
+                seq = list(np.random.choice(task_list, size=min(5, len(task_list)), replace=False))
+                tries += 1
+                if feasible(state, seq):
+                    found.append(seq)
+                elif tries > 100000:
+                    raise SystemExit(f"--tasks: no feasible chain of {task_list} from {state}")
+            results += [[state, seq] for seq in found]
+        np.random.shuffle(results)
+    return results
+def make_env(calvin_env_root, dataset, egl, scene="D", depth=False):
+    """The CALVIN environment: from a dataset's merged config, or scene A-D from calvin_env's own
+    `conf/` (no dataset download needed)."""
     import hydra
 
-    obs_space = {"rgb_obs": ["rgb_static", "rgb_gripper"], "depth_obs": [], "state_obs": ["robot_obs"], "actions": ["rel_actions"], "language": ["language"]}
+    obs_space = {"rgb_obs": ["rgb_static", "rgb_gripper"], "depth_obs": ["depth_static", "depth_gripper"] if depth else [], "state_obs": ["robot_obs"], "actions": ["rel_actions"], "language": ["language"]}
     if dataset:
         from calvin_env.envs.play_table_env import get_env
 
         return get_env(Path(dataset) / "validation", obs_space=obs_space, show_gui=False)
-    # Scene D from calvin_env's own configuration (no dataset download needed).
     conf = Path(calvin_env_root) / "conf"
-    overrides = ["scene=calvin_scene_D", "robot=panda_longer_finger", "cameras=static_and_gripper", "use_vr=false", f"env.use_egl={'true' if egl else 'false'}"]
+    overrides = [f"scene=calvin_scene_{scene}", "robot=panda_longer_finger", "cameras=static_and_gripper", "use_vr=false", f"env.use_egl={'true' if egl else 'false'}"]
     with hydra.initialize_config_dir(config_dir=str(conf), version_base=None):
         cfg = hydra.compose("config_data_collection", overrides=overrides)
     return hydra.utils.instantiate(cfg.env, show_gui=False, use_vr=False, use_scene_info=True)
+
+
+def calvin_env_commit(env_root):
+    """The calvin_env commit a score came from (its pinned submodule and its master score
+    `turn_off_led` differently)."""
+    import subprocess
+
+    out = subprocess.run(["git", "-C", str(env_root), "rev-parse", "HEAD"], capture_output=True, text=True)
+    return out.stdout.strip() if out.returncode == 0 else "unknown"
 
 
 def binarize(action):
@@ -127,7 +180,9 @@ def main():
     ap.add_argument("--calvin-root", default=os.environ.get("CALVIN_ROOT"), help="mees/calvin checkout (default $CALVIN_ROOT)")
     ap.add_argument("--calvin-env-root", default=None, help="mees/calvin_env checkout (default: the installed calvin_env)")
     ap.add_argument("--dataset", default=None, help="a CALVIN dataset root (uses validation/.hydra/merged_config.yaml); default: scene D from calvin_env's conf")
-    ap.add_argument("--num-chains", type=int, default=NUM_SEQUENCES, help="the first N of the 1000 evaluation chains")
+    ap.add_argument("--num-chains", type=int, default=NUM_SEQUENCES, help="how many of the 1000 evaluation chains (from --start)")
+    ap.add_argument("--start", type=int, default=0, help="first chain (split the chains across processes: --start 0, --start 50, ...)")
+    ap.add_argument("--tasks", default=None, help="restricted chains: comma-separated tasks (or `articulated`), drawn with CALVIN's feasibility rules instead of the official chains")
     ap.add_argument("--sequences-cache", default="eval/calvin_sequences_1000.json", help="cache of get_sequences(1000) (takes ~2 min to compute)")
     ap.add_argument("--instructions", default=None, help="JSON {task: instruction} replacing the validation instructions (unseen language)")
     ap.add_argument("--videos", type=int, default=0, help="write GIFs of the first K chains")
@@ -153,7 +208,11 @@ def main():
 
     env_root = Path(args.calvin_env_root) if args.calvin_env_root else Path(calvin_env.__file__).resolve().parents[1]
     env = make_env(env_root, args.dataset, args.egl)
-    chains = load_sequences(args.sequences_cache, args.num_chains)
+    if args.tasks:
+        task_list = ARTICULATED if args.tasks == "articulated" else args.tasks.split(",")
+        chains = restricted_sequences(task_list)[args.start : args.start + args.num_chains]
+    else:
+        chains = load_sequences(args.sequences_cache, args.start, args.num_chains)
     client = Gr1Client(args.url)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -198,23 +257,27 @@ def main():
 
     sr = count_success(results)
     report = {
+        "chains": f"restricted to {','.join(task_list)}" if args.tasks else "official get_sequences(1000)",
+        "start": args.start,
         "num_chains": len(results),
         "success_in_a_row": sr,
         "avg_len": float(np.mean(results)),
         "per_task": {t: successes[t] / attempts[t] for t in sorted(attempts)},
+        "successes": dict(successes),
         "attempts": dict(attempts),
         "chain_lengths": results,
         "wall_s": time.time() - start,
         "env_step_ms": 1e3 * env_s / max(steps, 1),
         "policy_step_ms": 1e3 * policy_s / max(steps, 1),
         "steps": steps,
+        "calvin_env_commit": calvin_env_commit(env_root),
         "server": {k: (v.decode() if isinstance(v, bytes) else v) for k, v in client.metadata.items() if not isinstance(v, (list, dict))},
     }
     (out / "results.json").write_text(json.dumps(report, indent=2))
-    md = ["| chains | 1 | 2 | 3 | 4 | 5 | Avg. Len. |", "| --- | --- | --- | --- | --- | --- | --- |"]
+    md = [f"Chains: {report['chains']}, {args.start}..{args.start + len(results) - 1}", "", "| chains | 1 | 2 | 3 | 4 | 5 | Avg. Len. |", "| --- | --- | --- | --- | --- | --- | --- |"]
     md.append(f"| {len(results)} | " + " | ".join(f"{v * 100:.1f}%" for v in sr) + f" | {np.mean(results):.2f} |")
     md += ["", "| task | success | attempts |", "| --- | --- | --- |"]
-    md += [f"| {t} | {successes[t] / attempts[t] * 100:.1f}% | {attempts[t]} |" for t in sorted(attempts)]
+    md += [f"| {t} | {successes[t] / attempts[t] * 100:.1f}% ({successes[t]}/{attempts[t]}) | {attempts[t]} |" for t in sorted(attempts)]
     md += ["", f"{steps} steps: env {report['env_step_ms']:.1f} ms/step, policy (round trip) {report['policy_step_ms']:.1f} ms/step, wall {report['wall_s']:.0f} s"]
     (out / "results.md").write_text("\n".join(md) + "\n")
     print("\n".join(md))

@@ -34,6 +34,27 @@ pub fn tiny(name: &str) -> PathBuf {
     fixture("gr1-tiny").join(name)
 }
 
+/// The Python the tests run (`$GR1_PYTHON`, default `python3`) if it imports every one of
+/// `modules`. Otherwise `None` after a `SKIPPED` note, or a panic where `GR1_REQUIRE_PYTHON=1`
+/// (CI), so a test that needs Python never passes there without running.
+pub fn python_with(modules: &[&str]) -> Option<String> {
+    let python = std::env::var("GR1_PYTHON").unwrap_or_else(|_| "python3".into());
+    let required = std::env::var("GR1_REQUIRE_PYTHON").is_ok_and(|v| v == "1");
+    let probe = std::process::Command::new(&python)
+        .args(["-c", &format!("import {}", modules.join(", "))])
+        .output();
+    if probe.as_ref().is_ok_and(|o| o.status.success()) {
+        return Some(python);
+    }
+    let list = modules.join(", ");
+    assert!(!required, "GR1_REQUIRE_PYTHON=1 but {python} lacks {list}");
+    eprintln!(
+        "SKIPPED: {python} lacks {list} (pip install {})",
+        modules.join(" ")
+    );
+    None
+}
+
 /// Every tensor of a safetensors fixture, on the CPU.
 pub fn load_tensors(path: &std::path::Path) -> HashMap<String, Tensor> {
     candle_core::safetensors::load(path, &Device::Cpu)

@@ -84,17 +84,9 @@ fn written_split_reads_back() {
 
 #[test]
 fn numpy_reads_the_written_split() {
-    let python = std::env::var("GR1_PYTHON").unwrap_or_else(|_| "python3".into());
-    let required = std::env::var("GR1_REQUIRE_PYTHON").is_ok_and(|v| v == "1");
-    if !Command::new(&python)
-        .args(["-c", "import numpy"])
-        .output()
-        .is_ok_and(|o| o.status.success())
-    {
-        assert!(!required, "GR1_REQUIRE_PYTHON=1 but {python} lacks numpy");
-        eprintln!("SKIPPED: {python} lacks numpy");
+    let Some(python) = gr1_testkit::python_with(&["numpy"]) else {
         return;
-    }
+    };
     let dir = tempfile::tempdir().unwrap();
     write_split(dir.path());
     let script = r#"

@@ -146,19 +146,9 @@ fn bounded_load_test_reports_latencies_without_failures() {
 /// message where Python lacks msgpack/numpy/websockets, unless GR1_REQUIRE_PYTHON=1 (CI).
 #[test]
 fn the_python_openpi_style_client_gets_the_library_actions() {
-    let python = std::env::var("GR1_PYTHON").unwrap_or_else(|_| "python3".into());
-    let required = std::env::var("GR1_REQUIRE_PYTHON").is_ok_and(|v| v == "1");
-    let probe = Command::new(&python)
-        .args(["-c", "import msgpack, numpy, websockets"])
-        .output();
-    if !probe.as_ref().is_ok_and(|o| o.status.success()) {
-        assert!(
-            !required,
-            "GR1_REQUIRE_PYTHON=1 but {python} lacks msgpack/numpy/websockets"
-        );
-        eprintln!("SKIPPED: {python} lacks msgpack, numpy or websockets (pip install msgpack numpy websockets)");
+    let Some(python) = gr1_testkit::python_with(&["msgpack", "numpy", "websockets"]) else {
         return;
-    }
+    };
     let (url, _server) = start(ServerConfig::default());
     let script = gr1_testkit::repo_root().join("scripts/gr1_client.py");
     let out = Command::new(&python)
