@@ -9,19 +9,22 @@
 # There (the GPU machine), from the repository root of the carried tree (tracked files, so
 # tests/fixtures, travel with it; carry target/gpu-check):
 #   scripts/gpu-check.sh target/gpu-check             # writes target/gpu-check/report.json
-# The tree that travels is limited to 64 MiB, and the tracked files take 48 MB of it (41 MB
+# The tree that travels is limited to 64 MiB, and the tracked files take 53 MB of it (43 MB
 # of fixtures). The stripped CPU binary is 25 MB and would not fit; compressed with xz it is
 # 6 MB. --stage prints the sizes, and the check unpacks the binary with Python's lzma.
 #
 # It runs, each step with its own time limit, and records every result (or why it failed)
 # in one JSON report:
-#   1. parity: the tiny official checkpoint on cuda:0 against the PyTorch outputs (1e-4);
-#   2. gr1 bench model and gr1 bench step on cuda:0;
-#   3. a fine-tuning run of the tiny model on cuda:0 for at most 2 minutes; its loss must fall;
-#   4. the same run as a 1-rank NCCL job (WORLD_SIZE=1, the nccl build);
-#   5. scripts/bench_torch_train.py on the same GPU, f32 and bf16 autocast, for the ratio.
-# Not yet in gr1, and so reported as missing rather than run: bf16 on the GPU
-# (--precision), gr1 bench train --device cuda.
+#   1. parity: the tiny official checkpoint on cuda:0 against the PyTorch outputs (1e-4), and
+#      the same with bf16 autocast products (--bf16; its differences are recorded);
+#   2. gr1 bench model and gr1 bench step on cuda:0, f32 and bf16;
+#   3. gr1 bench train --device cuda:0 --batch 32, f32 and bf16, encoders in the loop and
+#      from the feature cache (both in one run);
+#   4. a 2-minute fine-tuning run of the demo configuration on cuda:0 (stopped by its time
+#      limit, as planned), whose loss must fall, and a shorter one in bf16;
+#   5. the tiny model as a 1-rank NCCL job (WORLD_SIZE=1, the nccl build);
+#   6. scripts/bench_torch_train.py on the same GPU, f32 and bf16 autocast, for the ratio.
+# Typical time on one H100: well under the limits, which add up to about 13 minutes.
 set -uo pipefail
 cd "$(dirname "$0")/.."
 
@@ -76,14 +79,21 @@ step() {
 }
 
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv >"$out/gpu.txt" 2>&1
-step convert 60 "$gr1" convert --weights "$fx/model.safetensors" --official-config "$fx/config.json" --out "$out/model"
+step convert 30 "$gr1" convert --weights "$fx/model.safetensors" --official-config "$fx/config.json" --out "$out/model"
 step parity 60 bash -c "'$gr1' predict --device cuda:0 --model '$out/model' --inputs '$fx/inputs.safetensors' --out '$out/outputs.safetensors' --trace && '$gr1' compare '$out/outputs.safetensors' '$fx/outputs.safetensors' --atol 1e-4"
-step bench_model 90 "$gr1" bench model --device cuda:0 --preset calvin --repeats 5
-step bench_step 90 "$gr1" bench step --device cuda:0 --preset calvin --repeats 20
-step finetune 150 "$gr1" finetune --device cuda:0 --data tests/fixtures/calvin/training --config models/gr1-tiny.json --max-steps 200 --batch-size 8 --out "$out/ft"
-step nccl_1_rank 120 env WORLD_SIZE=1 RANK=0 LOCAL_RANK=0 MASTER_ADDR=127.0.0.1 MASTER_PORT=29511 "$gr1" finetune --data tests/fixtures/calvin/training --config models/gr1-tiny.json --max-steps 20 --batch-size 8 --out "$out/ft-nccl"
-step torch_f32 150 "$python" scripts/bench_torch_train.py --device cuda --batch 32 --repeats 5
-step torch_bf16 150 "$python" scripts/bench_torch_train.py --device cuda --batch 32 --repeats 5 --autocast
+step parity_bf16 30 bash -c "'$gr1' predict --device cuda:0 --bf16 --model '$out/model' --inputs '$fx/inputs.safetensors' --out '$out/outputs-bf16.safetensors' && '$gr1' compare '$out/outputs-bf16.safetensors' '$fx/outputs.safetensors' --atol 0.05"
+step bench_model 45 "$gr1" bench model --device cuda:0 --preset calvin --repeats 5
+step bench_model_bf16 45 "$gr1" bench model --device cuda:0 --bf16 --preset calvin --repeats 5
+step bench_step 45 "$gr1" bench step --device cuda:0 --preset calvin --repeats 20
+step bench_step_bf16 45 "$gr1" bench step --device cuda:0 --bf16 --preset calvin --repeats 20
+step bench_train 75 "$gr1" bench train --device cuda:0 --preset calvin --batch 32 --repeats 3
+step bench_train_bf16 75 "$gr1" bench train --device cuda:0 --bf16 --preset calvin --batch 32 --repeats 3
+# Stopped by its limit after 2 minutes (rc 124, as planned): the loss must have fallen.
+step finetune 120 "$gr1" finetune --device cuda:0 --data tests/fixtures/calvin/training --config models/gr1-demo.json --train-image-encoder --train-text-encoder --max-steps 100000 --batch-size 32 --out "$out/ft"
+step finetune_bf16 45 "$gr1" finetune --device cuda:0 --precision bf16 --data tests/fixtures/calvin/training --config models/gr1-demo.json --train-image-encoder --train-text-encoder --max-steps 100 --batch-size 32 --out "$out/ft-bf16"
+step nccl_1_rank 60 env WORLD_SIZE=1 RANK=0 LOCAL_RANK=0 MASTER_ADDR=127.0.0.1 MASTER_PORT=29511 "$gr1" finetune --data tests/fixtures/calvin/training --config models/gr1-tiny.json --max-steps 20 --batch-size 8 --out "$out/ft-nccl"
+step torch_f32 90 "$python" scripts/bench_torch_train.py --device cuda --batch 32 --repeats 5
+step torch_bf16 90 "$python" scripts/bench_torch_train.py --device cuda --batch 32 --repeats 5 --autocast
 
 "$python" - "$report" "$out" "${results[@]}" <<'EOF'
 import json, sys, pathlib
@@ -99,10 +109,13 @@ doc = {
     "gpu": pathlib.Path(out, "gpu.txt").read_text(),
     "steps": steps,
     "finetune_loss": losses("ft"),
+    "finetune_bf16_loss": losses("ft-bf16"),
     "nccl_loss": losses("ft-nccl"),
-    "missing": ["bf16 on the GPU (--precision bf16)", "gr1 bench train --device cuda"],
 }
-doc["ok"] = all(s["rc"] == 0 for s in steps) and bool(doc["finetune_loss"] and doc["finetune_loss"]["falls"])
+# The 2-minute fine-tuning run ends at its time limit (124) by design.
+planned = {"finetune": (0, 124)}
+doc["ok"] = all(s["rc"] in planned.get(s["step"], (0,)) for s in steps) and all(
+    bool(doc[k] and doc[k]["falls"]) for k in ("finetune_loss", "finetune_bf16_loss"))
 pathlib.Path(report).write_text(json.dumps(doc, indent=2))
 print(f"wrote {report}: ok={doc['ok']}")
 EOF

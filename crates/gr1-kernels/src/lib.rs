@@ -102,6 +102,25 @@ impl Kernels {
         Ok(Self { precision, ..self })
     }
 
+    /// `self` with matrix products in `precision` for training on a device (`on_cpu` or not).
+    /// bf16 training is autocast on candle's composition ([`matmul`]), what a CUDA device
+    /// runs; gr1's CPU kernels train in f32, so on the CPU bf16 needs [`KernelSet::Candle`]
+    /// (candle's CPU product rounds to bf16 the same way, slowly: for tests).
+    pub fn for_training(
+        self,
+        precision: Precision,
+        on_cpu: bool,
+    ) -> std::result::Result<Self, String> {
+        if precision == Precision::Bf16 && on_cpu && self.set == KernelSet::Fast {
+            return Err(
+                "bf16 training runs on a CUDA device (--device cuda): on the CPU, \
+                        gr1's kernels train in f32"
+                    .into(),
+            );
+        }
+        Ok(Self { precision, ..self })
+    }
+
     /// gr1's kernels are chosen and every one of `xs` is an f32 CPU tensor (tracked or not).
     pub fn apply_to(self, xs: &[&Tensor]) -> bool {
         self.set == KernelSet::Fast
@@ -140,6 +159,20 @@ pub fn linear(
         return None;
     }
     gemm::linear(x, weight, bias, transposed, k.precision, bf16_weight)
+}
+
+/// A matrix product of candle's composition in the precision `k` asks for: f32 as it is, or
+/// with [`Precision::Bf16`] as `torch.autocast` runs a product on a GPU: both f32 operands
+/// rounded to bf16, the product in bf16 (f32 accumulation: cuBLAS on CUDA, candle's CPU
+/// product), the result back to f32 for the norms, softmax and losses that follow.
+/// Differentiable: gradients flow back through the casts to the f32 operands, so master
+/// weights and their AdamW moments stay f32. Reference: `a.matmul(b)`, to bf16 rounding.
+pub fn matmul(k: Kernels, a: &Tensor, b: &Tensor) -> Result<Tensor> {
+    if k.precision == Precision::Bf16 && a.dtype() == DType::F32 && b.dtype() == DType::F32 {
+        let product = a.to_dtype(DType::BF16)?.matmul(&b.to_dtype(DType::BF16)?)?;
+        return product.to_dtype(DType::F32);
+    }
+    a.matmul(b)
 }
 
 /// LayerNorm over the last dimension, `(x - mean) / sqrt(var + eps) * weight + bias` with the

@@ -53,6 +53,7 @@ pub use gr1::{
     Camera, EncodedInputs, FrameTokens, FrozenEncoders, Gr1, Gr1Core, Gr1Inputs, Gr1Outputs,
     RobotState, TokenInputs, Trace,
 };
+pub use gr1_kernels::Precision;
 pub use gr1_transformer::{DropoutStream, KernelSet, Kernels};
 pub use io::{build_model, load_model_dir, read_inputs, save_model_dir};
 pub use weights::{LoadedWeights, WeightStore};

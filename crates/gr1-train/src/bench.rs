@@ -133,17 +133,20 @@ pub fn time_training(
     repeats: usize,
     k: Kernels,
 ) -> Result<TrainTiming> {
-    time_training_with(model, batch_size, repeats, k, None)
+    time_training_with(model, batch_size, repeats, k, None, &Device::Cpu)
 }
 
-/// As [`time_training`]; with `cache_dir`, the encoders' outputs are first written to a feature
-/// cache there and every step reads them from it (memory-mapped) instead of running CLIP/MAE.
+/// As [`time_training`] on `device` (the trainer is built on the CPU and moved; on CUDA each
+/// part is timed to the device's synchronisation). With `cache_dir`, the encoders' outputs are
+/// first written to a feature cache there and every step reads them from it (memory-mapped)
+/// instead of running CLIP/MAE.
 pub fn time_training_with(
     model: &Gr1Config,
     batch_size: usize,
     repeats: usize,
     k: Kernels,
     cache_dir: Option<&std::path::Path>,
+    device: &Device,
 ) -> Result<TrainTiming> {
     let cfg = TrainConfig {
         batch_size,
@@ -157,6 +160,7 @@ pub fn time_training_with(
     if let Some(dir) = cache_dir {
         cache_batch(&mut trainer, &mut batch, dir)?;
     }
+    let mut trainer = trainer.to_device(device)?;
     let mut timing = TrainTiming {
         batch_size,
         forward_backward_ms: Vec::new(),
@@ -168,10 +172,12 @@ pub fn time_training_with(
         let flops = gr1_kernels::flops::product_flops();
         let t = Instant::now();
         let (acc, loss) = trainer.accumulate(&[(batch.clone(), "synthetic".into())])?;
+        device.synchronize()?;
         let fb = t.elapsed().as_secs_f64() * 1e3;
         let flops = gr1_kernels::flops::product_flops() - flops;
         let t = Instant::now();
         trainer.apply(acc, loss, batch_size)?;
+        device.synchronize()?;
         let opt = t.elapsed().as_secs_f64() * 1e3;
         if i > 0 {
             timing.forward_backward_ms.push(fb);

@@ -11,7 +11,7 @@ use gr1_data::Batch;
 use gr1_encoders::ClipTokenizer;
 use gr1_model::weights::{is_trainable, LoadedWeights, WeightStore};
 use gr1_model::{Gr1, Gr1Config, Gr1Inputs, RobotState, TrainingTargets};
-use gr1_transformer::{DropoutStream, KernelSet, TokenLayout};
+use gr1_transformer::{DropoutStream, KernelSet, Kernels, TokenLayout};
 
 use crate::config::{Stage, TextEncoderInit, TrainConfig};
 use crate::dist::{Collective, Single};
@@ -298,6 +298,18 @@ impl Trainer {
         if self.device().same_device(device) {
             return Ok(self);
         }
+        self.rebuilt_on(device)
+    }
+
+    /// The trainer with its layers on `kernels` (bf16 products, say: see
+    /// [`Kernels::for_training`](gr1_kernels::Kernels::for_training)) and on `device`. The
+    /// layers hold their kernels, so a change rebuilds the model from its tensors; the run
+    /// position, the moments and the feature cache stay as they are.
+    pub fn with_kernels_on(mut self, kernels: Kernels, device: &Device) -> Result<Self> {
+        if self.cfg.kernels == kernels {
+            return self.to_device(device);
+        }
+        self.cfg.kernels = kernels;
         self.rebuilt_on(device)
     }
 

@@ -893,13 +893,7 @@ fn n_ranks_at_batch_b_give_the_gradients_of_one_rank_at_batch_n_b() {
             assert_eq!(acc.grads().len(), want.grads().len());
             let mut worst = (0f32, String::new());
             for (k, g) in want.grads() {
-                let scale = g
-                    .abs()
-                    .unwrap()
-                    .max_all()
-                    .unwrap()
-                    .to_scalar::<f32>()
-                    .unwrap();
+                let scale = gr1_testkit::max_abs(g);
                 let d = max_diff(&acc.grads()[k], g) / scale.max(1.0);
                 if d > worst.0 {
                     worst = (d, k.clone());
@@ -1038,4 +1032,94 @@ fn a_trainer_rebuilt_on_a_device_continues_the_same_run() {
         assert_eq!(max_diff(&got[k], w), 0.0, "{k}");
     }
     assert!(moved.device().is_cpu());
+}
+
+/// `--precision bf16` as torch.autocast runs it, on candle's composition (what CUDA runs; on
+/// the CPU it needs `Kernels::CANDLE`): the losses and gradients follow the f32 ones to bf16
+/// rounding, but are not the f32 ones (the products did run in bf16); the gradients and the
+/// master weights stay f32; and the loss falls over a few steps.
+#[test]
+fn bf16_autocast_training_follows_f32_to_bf16_rounding() {
+    use gr1_kernels::{Kernels, Precision};
+    let src = source(8);
+    let b = batch(&src, 0..4);
+    let make = |precision: Precision| {
+        let k = Kernels::CANDLE.for_training(precision, true).unwrap();
+        trainer(TrainConfig {
+            kernels: k,
+            ..cfg()
+        })
+    };
+    let (f32_run, bf16_run) = (make(Precision::F32), make(Precision::Bf16));
+    let (want, want_loss) = f32_run.accumulate(&[(b.clone(), "f32".into())]).unwrap();
+    let (got, got_loss) = bf16_run.accumulate(&[(b.clone(), "bf16".into())]).unwrap();
+    let rel = (got_loss.total - want_loss.total).abs() / want_loss.total.abs();
+    eprintln!(
+        "loss f32 {} bf16 {} (relative {rel:.2e})",
+        want_loss.total, got_loss.total
+    );
+    assert!(rel < 2e-2 && rel > 0.0, "{rel}");
+    // Per tensor, the relative L2 error ||g_bf16 - g_f32|| / ||g_f32||; and over all of
+    // them, the cosine of the whole gradient with the f32 one.
+    let norm = |t: &Tensor| {
+        t.sqr()
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap()
+    };
+    let (mut worst, mut moved) = ((0f32, String::new()), 0);
+    let (mut dot, mut nn_want, mut nn_got) = (0f64, 0f64, 0f64);
+    for (k, g) in want.grads() {
+        let h = &got.grads()[k];
+        assert_eq!(h.dtype(), candle_core::DType::F32, "{k}");
+        let (gg, hh) = (norm(g), norm(h));
+        dot += (g * h)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap() as f64;
+        (nn_want, nn_got) = (nn_want + gg as f64, nn_got + hh as f64);
+        if gg < 1e-12 {
+            continue;
+        }
+        let d = (norm(&(h - g).unwrap()) / gg).sqrt();
+        moved += usize::from(d > 0.0);
+        if d > worst.0 {
+            worst = (d, k.clone());
+        }
+    }
+    let cosine = dot / (nn_want.sqrt() * nn_got.sqrt());
+    eprintln!(
+        "worst relative L2 gradient error {worst:?}, {moved} tensors differ, cosine {cosine}"
+    );
+    assert!(worst.0 < 5e-2, "{worst:?}");
+    assert!(cosine > 0.999, "{cosine}");
+    assert!(moved > want.grads().len() / 2, "{moved}");
+
+    let mut t = make(Precision::Bf16);
+    let first = step(&mut t, &b).loss.total;
+    let mut last = first;
+    for _ in 0..7 {
+        last = step(&mut t, &b).loss.total;
+    }
+    eprintln!("bf16 loss {first} -> {last}");
+    assert!(last < 0.8 * first, "{first} -> {last}");
+    let weights = t.tensors().unwrap();
+    assert!(weights
+        .values()
+        .all(|v| v.dtype() == candle_core::DType::F32));
+}
+
+#[test]
+fn bf16_training_with_gr1_cpu_kernels_is_refused_naming_the_device() {
+    use gr1_kernels::{Kernels, Precision};
+    let err = Kernels::FAST
+        .for_training(Precision::Bf16, true)
+        .unwrap_err();
+    assert!(err.contains("--device cuda"), "{err}");
+    assert!(Kernels::FAST.for_training(Precision::Bf16, false).is_ok());
+    assert!(Kernels::FAST.for_training(Precision::F32, true).is_ok());
 }

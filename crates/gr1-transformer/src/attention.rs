@@ -26,7 +26,8 @@ pub fn scaled_dot_product(
     dropout: Option<Dropout<'_>>,
     kernels: Kernels,
 ) -> Result<Tensor> {
-    let mut scores = (q.contiguous()?.matmul(&k.t()?.contiguous()?)? * scale)?; // (b, h, n_q, n_k)
+    let k_t = k.t()?.contiguous()?;
+    let mut scores = (gr1_kernels::matmul(kernels, &q.contiguous()?, &k_t)? * scale)?; // (b, h, n_q, n_k)
     if let Some(keep) = mask.keep {
         scores = scores.broadcast_mul(keep)?;
     }
@@ -37,7 +38,7 @@ pub fn scaled_dot_product(
     if let Some(d) = dropout.filter(|d| d.p > 0.0) {
         probs = d.stream.dropout(&probs, d.p)?;
     }
-    probs.matmul(&v.contiguous()?)
+    gr1_kernels::matmul(kernels, &probs, &v.contiguous()?)
 }
 
 /// `(b, n, heads * d)` -> `(b, heads, n, d)` with the head-major channel split

@@ -13,13 +13,18 @@ use candle_core::{Module, Result, Tensor, D};
 use candle_nn::{Init, VarBuilder};
 use gr1_kernels::{Bf16Weight, Kernels, LinearRef};
 
-fn matmul_last_dim(xs: &Tensor, weight_in_out: &Tensor, bias: Option<&Tensor>) -> Result<Tensor> {
+fn matmul_last_dim(
+    xs: &Tensor,
+    weight_in_out: &Tensor,
+    bias: Option<&Tensor>,
+    k: Kernels,
+) -> Result<Tensor> {
     let mut out_shape = xs.dims().to_vec();
     let in_dim = xs.dim(D::Minus1)?;
     let out_dim = weight_in_out.dim(1)?;
     *out_shape.last_mut().expect("rank >= 1") = out_dim;
     let x2 = xs.reshape(((), in_dim))?;
-    let y = x2.matmul(weight_in_out)?;
+    let y = gr1_kernels::matmul(k, &x2, weight_in_out)?;
     let y = match bias {
         Some(b) => y.broadcast_add(b)?,
         None => y,
@@ -104,7 +109,7 @@ impl Module for Linear {
         if let Some(out) = gr1_kernels::linear(self.kernels, xs, w, b, true, &self.bf16) {
             return out;
         }
-        matmul_last_dim(xs, &w.t()?, b)
+        matmul_last_dim(xs, &w.t()?, b, self.kernels)
     }
 }
 
@@ -164,7 +169,7 @@ impl Module for Conv1D {
         if let Some(out) = gr1_kernels::linear(self.kernels, xs, w, b, false, &self.bf16) {
             return out;
         }
-        matmul_last_dim(xs, w, b)
+        matmul_last_dim(xs, w, b, self.kernels)
     }
 }
 

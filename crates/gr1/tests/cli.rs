@@ -609,11 +609,34 @@ fn a_device_this_build_cannot_open_is_an_error_naming_it() {
     assert!(!out.exists());
     let (ok, text) = predict("cpu");
     assert!(ok, "{text}");
-    let (ok, text) = gr1(&["bench", "train", "--device", "cuda"]);
+    let (ok, text) = gr1(&["bench", "train", "--device", "cuda", "--batch", "1"]);
+    assert!(!ok && text.contains("`cuda` feature"), "{text}");
+    let (ok, text) = gr1(&["bench", "kernels", "--device", "cuda"]);
     assert!(!ok && text.contains("runs on the CPU only"), "{text}");
+    // bf16 training is for CUDA devices; on the CPU it is refused before anything is written.
+    let run = dir.path().join("bf16-run");
+    let data = gr1_testkit::fixture("calvin/training");
+    let tiny = gr1_testkit::repo_root().join("models/gr1-tiny.json");
+    let (ok, text) = gr1(&[
+        "finetune",
+        "--data",
+        data.to_str().unwrap(),
+        "--config",
+        tiny.to_str().unwrap(),
+        "--precision",
+        "bf16",
+        "--out",
+        run.to_str().unwrap(),
+    ]);
+    assert!(
+        !ok && text.contains("--precision") && text.contains("--device cuda"),
+        "{text}"
+    );
+    assert!(!run.exists());
+    let (ok, text) = gr1(&["bench", "train", "--bf16", "--batch", "1"]);
+    assert!(!ok && text.contains("--device cuda"), "{text}");
     // The feature cache's encoders take --device too; nothing is written on refusal.
     let cache = dir.path().join("cache");
-    let tiny = gr1_testkit::repo_root().join("models/gr1-tiny.json");
     let calvin = gr1_testkit::fixture("calvin/training");
     let (ok, text) = gr1(&[
         "cache-features",

@@ -85,6 +85,49 @@ fn every_output_and_intermediate_matches_pytorch_with(k: Kernels) {
     assert_eq!(checked, 6 + 11, "all eleven recorded intermediates");
 }
 
+/// How far bf16 autocast products (`--precision bf16`, what CUDA runs; candle's composition on
+/// the CPU here) move the official outputs: each prediction within 2% of its range of the f32
+/// PyTorch outputs, and none equal to them (the products did run in bf16); the pixel targets,
+/// which take no product, stay within 1e-4. docs/PERFORMANCE.md quotes
+/// the printed differences.
+#[test]
+fn bf16_autocast_outputs_stay_near_pytorch_f32() {
+    let dev = Device::Cpu;
+    let cfg = tiny_config();
+    let store = WeightStore::from_safetensors(&fixture("model.safetensors")).unwrap();
+    let k = Kernels::CANDLE
+        .for_training(gr1_model::Precision::Bf16, true)
+        .unwrap();
+    let (model, _) = build_model(&cfg, &store, &dev, k).unwrap();
+    let inputs = read_inputs(&fixture("inputs.safetensors"), &cfg, &dev).unwrap();
+    let out = model
+        .forward(&inputs, &cfg.layout(TrainingTargets::ALL), None, None)
+        .unwrap();
+    let golden = golden();
+    for (name, got) in out.named() {
+        let want = &golden[name];
+        let d = max_abs_diff(got, want);
+        let range = want
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        eprintln!(
+            "bf16 {name}: max abs diff {d:.2e}, {:.2}% of the output's largest magnitude {range:.3}",
+            100.0 * d / range
+        );
+        if name.ends_with("_targets") {
+            // Pixel targets: patchified, normalised frames, no matrix product.
+            assert!(d <= ATOL, "{name}: max abs diff {d}");
+            continue;
+        }
+        assert!(d > ATOL / 100.0, "{name}: bf16 gave the f32 outputs");
+        assert!(d <= 0.02 * range, "{name}: max abs diff {d} of {range}");
+    }
+}
+
 #[test]
 fn sincos_table_matches_the_official_generator() {
     let want = &golden()["ref.decoder_pos_embed_sincos"];

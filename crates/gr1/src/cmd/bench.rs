@@ -61,13 +61,16 @@ fn load(args: &Args, k: gr1_model::Kernels) -> Result<Gr1> {
 }
 
 pub fn run(args: Args) -> Result<ExitCode> {
-    let kernels = args.speed.kernels()?;
+    let kernels = if args.what == What::Train {
+        args.speed.training_kernels()?
+    } else {
+        args.speed.kernels()?
+    };
     println!("{}", super::SpeedArgs::describe(kernels));
-    if matches!(args.what, What::Kernels | What::Train) && !args.speed.on_cpu()? {
+    if args.what == What::Kernels && !args.speed.on_cpu()? {
         anyhow::bail!(
-            "--device: `gr1 bench {:?}` runs on the CPU only; `bench model`, `step` and `serve` \
-             take --device cuda",
-            args.what
+            "--device: `gr1 bench kernels` compares gr1's CPU kernels with candle's and runs on \
+             the CPU only; `bench model`, `step`, `serve` and `train` take --device cuda"
         );
     }
     if args.what == What::Kernels {
@@ -91,10 +94,11 @@ pub fn run(args: Args) -> Result<ExitCode> {
             Some(dir) => gr1_model::io::read_config(&dir.join("config.json"))?,
             None => super::config::preset(&args.preset)?,
         };
+        let device = args.speed.device()?;
         println!(
             "gr1 bench train: fresh model, synthetic fine-tuning batches (both cameras, every loss), \
-             encoders frozen, f32, {} timed steps after a warm-up, medians",
-            args.repeats
+             encoders frozen, {:?} products, on {:?}, {} timed steps after a warm-up, medians",
+            kernels.precision, device, args.repeats
         );
         let gib = |b: Option<u64>| {
             b.map_or("n/a".into(), |b| {
@@ -105,11 +109,24 @@ pub fn run(args: Args) -> Result<ExitCode> {
             // The cached variant first, so that its peak memory is its own.
             let dir =
                 std::env::temp_dir().join(format!("gr1-bench-cache-{}-{b}", std::process::id()));
-            let cached =
-                gr1_train::bench::time_training_with(&cfg, b, args.repeats, kernels, Some(&dir));
+            let cached = gr1_train::bench::time_training_with(
+                &cfg,
+                b,
+                args.repeats,
+                kernels,
+                Some(&dir),
+                &device,
+            );
             let _ = std::fs::remove_dir_all(&dir);
             let cached = cached?;
-            let t = gr1_train::bench::time_training(&cfg, b, args.repeats, kernels)?;
+            let t = gr1_train::bench::time_training_with(
+                &cfg,
+                b,
+                args.repeats,
+                kernels,
+                None,
+                &device,
+            )?;
             for (what, t) in [("encoders in the loop", &t), ("feature cache", &cached)] {
                 println!(
                     "batch {b:3}, {what:20}: step {:9.0} ms (forward+backward {:.0} ms, optimizer {:.0} ms), {:.3} samples/s, peak RSS so far {}",

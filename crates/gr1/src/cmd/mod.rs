@@ -99,9 +99,29 @@ pub struct SpeedArgs {
     /// Element-wise, softmax, LayerNorm and attention kernels: gr1's (`fast`) or candle's.
     #[arg(long, value_enum, default_value = "fast")]
     kernels: KernelChoice,
-    /// Run the linear layers in bf16 with f32 accumulation (AMX; needs the `mkl` build).
+    /// Run the linear layers in bf16 with f32 accumulation: on the CPU MKL's bf16 GEMM (AMX;
+    /// the `mkl` build), on CUDA every matrix product as torch.autocast runs it (`bench train`:
+    /// CUDA, or the CPU with `--kernels candle`).
     #[arg(long)]
     bf16: bool,
+}
+
+/// `--precision` of training: f32, or bf16 products as torch.autocast runs them.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum PrecisionChoice {
+    /// f32 everywhere.
+    F32,
+    /// bf16 operands of the matrix products, f32 accumulation, f32 everything else.
+    Bf16,
+}
+
+impl From<PrecisionChoice> for Precision {
+    fn from(p: PrecisionChoice) -> Self {
+        match p {
+            PrecisionChoice::F32 => Precision::F32,
+            PrecisionChoice::Bf16 => Precision::Bf16,
+        }
+    }
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
@@ -122,18 +142,38 @@ impl SpeedArgs {
             == gr1_model::device::DeviceSpec::Cpu)
     }
 
-    /// The kernels and precision the switches ask for.
-    pub fn kernels(&self) -> anyhow::Result<Kernels> {
-        let k = match self.kernels {
-            KernelChoice::Fast => Kernels::FAST,
-            KernelChoice::Candle => Kernels::CANDLE,
-        };
-        let p = if self.bf16 {
+    fn precision(&self) -> Precision {
+        if self.bf16 {
             Precision::Bf16
         } else {
             Precision::F32
-        };
-        k.with_precision(p).map_err(anyhow::Error::msg)
+        }
+    }
+
+    fn kernel_set(&self) -> Kernels {
+        match self.kernels {
+            KernelChoice::Fast => Kernels::FAST,
+            KernelChoice::Candle => Kernels::CANDLE,
+        }
+    }
+
+    /// The kernels and precision the switches ask for at inference: on the CPU, bf16 is MKL's
+    /// bf16 GEMM (the `mkl` build); on a CUDA device, autocast products ([`gr1_kernels::matmul`]).
+    pub fn kernels(&self) -> anyhow::Result<Kernels> {
+        let k = self.kernel_set();
+        if self.on_cpu()? {
+            k.with_precision(self.precision())
+                .map_err(anyhow::Error::msg)
+        } else {
+            self.training_kernels()
+        }
+    }
+
+    /// The kernels and precision the switches ask for in training ([`Kernels::for_training`]).
+    pub fn training_kernels(&self) -> anyhow::Result<Kernels> {
+        self.kernel_set()
+            .for_training(self.precision(), self.on_cpu()?)
+            .map_err(|e| anyhow::anyhow!("--bf16: {e}"))
     }
 
     /// One line naming the matmul backend, the kernels `k` and their precision.

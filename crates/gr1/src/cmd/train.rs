@@ -34,6 +34,11 @@ pub struct Args {
     /// torchrun (`WORLD_SIZE` set), each rank takes `cuda:$LOCAL_RANK` (the `nccl` build).
     #[arg(long, default_value = "cpu")]
     device: String,
+    /// Precision of the matrix products, as torch.autocast runs them: `bf16` rounds both operands
+    /// of every linear layer and attention product to bf16 (f32 accumulation); master weights,
+    /// AdamW moments, LayerNorm, softmax and the losses stay f32. bf16 trains on CUDA devices.
+    #[arg(long, value_enum, default_value = "f32")]
+    precision: super::PrecisionChoice,
     /// Train configuration JSON (defaults: paper Table 3).
     #[arg(long)]
     train_config: Option<PathBuf>,
@@ -203,6 +208,14 @@ fn run_inputs(args: &Args, hub: &gr1_model::hub::HubOptions) -> Result<RunInputs
 }
 
 pub fn run(args: Args, stage: Stage) -> Result<ExitCode> {
+    // Refused before anything is read or written: bf16 trains on CUDA devices.
+    let on_cpu =
+        args.device.parse::<gr1_model::device::DeviceSpec>()? == gr1_model::device::DeviceSpec::Cpu;
+    if std::env::var_os("WORLD_SIZE").is_none() {
+        gr1_model::Kernels::FAST
+            .for_training(args.precision.into(), on_cpu)
+            .map_err(|e| anyhow::anyhow!("--precision: {e}"))?;
+    }
     let hub = super::hub_options();
     let tok = gr1_model::sources::load_tokenizer(&hub);
     let inputs = run_inputs(&args, &hub)?;
@@ -377,7 +390,12 @@ pub fn run(args: Args, stage: Stage) -> Result<ExitCode> {
         trainer.layout().tokens_per_step()
     );
     let (comm, device) = collective(&args.device)?;
-    let mut trainer = trainer.to_device(&device)?;
+    let kernels = trainer
+        .cfg
+        .kernels
+        .for_training(args.precision.into(), device.is_cpu())
+        .map_err(|e| anyhow::anyhow!("--precision: {e}"))?;
+    let mut trainer = trainer.with_kernels_on(kernels, &device)?;
     let lead = comm.rank() == 0;
     let bar = if lead {
         indicatif::ProgressBar::new(0)
