@@ -27,6 +27,10 @@ pub struct Progress {
     pub total: u64,
     /// Samples per second over the step.
     pub samples_per_s: f64,
+    /// The share of the step's wall time spent waiting for its batches (blocked on the
+    /// loader's threads, then collating them on this thread) rather than computing: near 0
+    /// when the loader keeps ahead of the device.
+    pub data_wait_share: f64,
     /// The last validation loss, when computed at this step.
     pub val_loss: Option<f64>,
 }
@@ -41,6 +45,7 @@ fn metrics_line(run: &Path, p: &Progress) -> Result<()> {
     let mut v = serde_json::to_value(p.report).expect("report");
     v["epoch"] = p.state.epoch.into();
     v["samples_per_s"] = p.samples_per_s.into();
+    v["data_wait_share"] = p.data_wait_share.into();
     if let Some(val) = p.val_loss {
         v["val_loss"] = val.into();
     }
@@ -124,7 +129,13 @@ pub fn train_over(
         let mut received = 0;
         let mut micro = Vec::new();
         let mut t0 = Instant::now();
-        for loaded in rx {
+        let mut waited = 0f64;
+        let mut batches = rx.into_iter();
+        loop {
+            let t_wait = Instant::now();
+            let Some(loaded) = batches.next() else {
+                break;
+            };
             let (samples, _) = loaded?;
             received += 1;
             let origins = samples
@@ -137,6 +148,7 @@ pub fn train_over(
             } else {
                 Some((Batch::collate(&samples, &dev)?, origins))
             });
+            waited += t_wait.elapsed().as_secs_f64();
             if micro.len() < cfg.grad_accum.max(1) {
                 continue;
             }
@@ -163,13 +175,16 @@ pub fn train_over(
                     write_grid(trainer, b, run, step)?;
                 }
             }
+            let wall = t0.elapsed().as_secs_f64().max(1e-9);
             let p = Progress {
                 report,
                 state: trainer.state,
                 total,
-                samples_per_s: n as f64 / t0.elapsed().as_secs_f64().max(1e-9),
+                samples_per_s: n as f64 / wall,
+                data_wait_share: (waited / wall).min(1.0),
                 val_loss,
             };
+            waited = 0.0;
             if lead {
                 metrics_line(run, &p)?;
             }

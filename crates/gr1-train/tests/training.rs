@@ -763,6 +763,71 @@ fn a_panicking_loader_ends_the_run_with_an_error_not_a_short_epoch() {
     assert!(t.state.step < 4, "{}", t.state.step);
 }
 
+/// A loader that takes `delay` per sample, one sample at a time whatever the loader's threads.
+struct Slow {
+    inner: Arc<WindowSource>,
+    delay: std::time::Duration,
+    one_at_a_time: std::sync::Mutex<()>,
+}
+
+impl SampleSource for Slow {
+    fn len(&self) -> usize {
+        self.inner.len()
+    }
+    fn load(&self, i: usize, seed: u64) -> gr1_data::Result<Sample> {
+        let _turn = self.one_at_a_time.lock().unwrap();
+        std::thread::sleep(self.delay);
+        self.inner.load(i, seed)
+    }
+}
+
+/// Every step reports the share of its time spent waiting for data (metrics.jsonl's
+/// `data_wait_share`): most of it with a loader far slower than the step, little without.
+#[test]
+fn the_share_of_a_step_spent_waiting_for_data_is_reported() {
+    let shares = |delay_ms: u64| {
+        let src: Arc<dyn SampleSource> = Arc::new(Slow {
+            inner: source(6),
+            delay: std::time::Duration::from_millis(delay_ms),
+            one_at_a_time: Default::default(),
+        });
+        let run_dir = tempfile::tempdir().unwrap();
+        let mut t = trainer(TrainConfig {
+            epochs: 1,
+            batch_size: 1,
+            ..cfg()
+        });
+        let mut seen = Vec::new();
+        run::train(&mut t, src, &[], run_dir.path(), |p| {
+            seen.push(p.data_wait_share);
+            true
+        })
+        .unwrap();
+        let logged: Vec<f64> = std::fs::read_to_string(run_dir.path().join("metrics.jsonl"))
+            .unwrap()
+            .lines()
+            .map(|l| {
+                serde_json::from_str::<serde_json::Value>(l).unwrap()["data_wait_share"]
+                    .as_f64()
+                    .unwrap()
+            })
+            .collect();
+        assert_eq!(logged.len(), seen.len());
+        assert!(logged.iter().zip(&seen).all(|(a, b)| (a - b).abs() < 1e-12));
+        assert!(seen.iter().all(|s| (0.0..=1.0).contains(s)), "{seen:?}");
+        // The first step waits for the loader to start; the steady state is the median.
+        let mut rest = seen[1..].to_vec();
+        rest.sort_by(f64::total_cmp);
+        rest[rest.len() / 2]
+    };
+    let (fast, slow) = (shares(0), shares(1500));
+    eprintln!(
+        "median data-wait share: {fast:.3} with an instant loader, {slow:.3} with 1.5 s a sample"
+    );
+    assert!(slow > 0.5, "{slow}");
+    assert!(fast < slow / 2.0, "{fast} {slow}");
+}
+
 #[test]
 fn an_instruction_over_77_tokens_is_an_error_naming_it() {
     let t = trainer(cfg());

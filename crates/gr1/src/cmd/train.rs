@@ -414,7 +414,7 @@ pub fn run(args: Args, stage: Stage) -> Result<ExitCode> {
         bar.set_position(p.report.step);
         let l = p.report.loss;
         bar.set_message(format!(
-            "loss {:.4} (arm {:.4} grip {:.4} video {:.4}+{:.4}) lr {:.2e} {:.1} samples/s{}",
+            "loss {:.4} (arm {:.4} grip {:.4} video {:.4}+{:.4}) lr {:.2e} {:.1} samples/s, data wait {:.0}%{}",
             l.total,
             l.arm,
             l.gripper,
@@ -422,6 +422,7 @@ pub fn run(args: Args, stage: Stage) -> Result<ExitCode> {
             l.video_hand,
             p.report.lr,
             p.samples_per_s,
+            100.0 * p.data_wait_share,
             p.val_loss
                 .map(|v| format!(" val {v:.4}"))
                 .unwrap_or_default()
