@@ -84,7 +84,13 @@ pub fn peak_rss_bytes() -> Option<u64> {
 
 /// Writes a feature cache of `batch`'s input frames (ids `0..b*l`, sample-major) into `dir`
 /// with `trainer`'s encoders, points the batch at it and the trainer to it.
-fn cache_batch(trainer: &mut Trainer, batch: &mut Batch, dir: &std::path::Path) -> Result<()> {
+/// Off the CPU the cache is loaded into the device's memory ([`FeatureCache::load_on`]).
+fn cache_batch(
+    trainer: &mut Trainer,
+    batch: &mut Batch,
+    dir: &std::path::Path,
+    device: &Device,
+) -> Result<()> {
     use crate::feature_cache::{encoder_fingerprint, write_extra, write_shard, CacheManifest};
     let (b, l, _, s, _) = batch.rgb.dims5()?;
     let ids: Vec<u64> = (0..(b * l) as u64).collect();
@@ -116,7 +122,10 @@ fn cache_batch(trainer: &mut Trainer, batch: &mut Batch, dir: &std::path::Path) 
         mapping: None,
     };
     manifest.write(dir)?;
-    let cache = crate::feature_cache::FeatureCache::open(dir)?;
+    let mut cache = crate::feature_cache::FeatureCache::open(dir)?;
+    if !device.is_cpu() {
+        cache.load_on(device)?;
+    }
     trainer.use_feature_cache(std::sync::Arc::new(cache))?;
     batch.frame_ids = ids
         .chunks(l)
@@ -158,7 +167,7 @@ pub fn time_training_with(
     trainer.state.steps_per_epoch = 1000;
     let mut batch = synthetic_batch(model, batch_size)?;
     if let Some(dir) = cache_dir {
-        cache_batch(&mut trainer, &mut batch, dir)?;
+        cache_batch(&mut trainer, &mut batch, dir, device)?;
     }
     let mut trainer = trainer.to_device(device)?;
     let mut timing = TrainTiming {

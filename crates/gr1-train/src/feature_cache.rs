@@ -256,7 +256,17 @@ pub(crate) fn write_extra(
     Ok(())
 }
 
-/// An opened cache: shards memory-mapped, rows copied out per batch.
+/// Every row of the cache in device memory ([`FeatureCache::load_on`]): per camera, CLS
+/// `(N + 1, D)` and patches `(N + 1, P, D)`, row N the padding frame.
+struct Resident {
+    cls: HashMap<&'static str, Tensor>,
+    patches: HashMap<&'static str, Tensor>,
+    position: HashMap<u64, u32>,
+    pad: u32,
+}
+
+/// An opened cache: shards memory-mapped, rows copied out per batch, or with
+/// [`FeatureCache::load_on`] every row in one device's memory, gathered there per batch.
 pub struct FeatureCache {
     /// Its folder.
     pub dir: PathBuf,
@@ -270,6 +280,7 @@ pub struct FeatureCache {
     /// `(D, P)`.
     dims: (usize, usize),
     language: HashMap<String, Tensor>,
+    resident: Option<Resident>,
 }
 
 fn row(view: &safetensors::tensor::TensorView<'_>, r: usize, out: &mut Vec<f32>) {
@@ -368,10 +379,79 @@ impl FeatureCache {
             pad_patches: pad_patches.flatten_all()?.to_vec1()?,
             dims,
             language,
+            resident: None,
         })
     }
 
+    /// The bytes every row of the cache takes in memory (both cameras where it has them).
+    pub fn resident_bytes(&self) -> u64 {
+        let (d, p) = self.dims;
+        let cams = if self.manifest.hand { 2 } else { 1 };
+        (self.rows.len() as u64 + 1) * ((p + 1) * d) as u64 * 4 * cams
+    }
+
+    /// Copies every row into `device`'s memory ([`Self::resident_bytes`]), so a batch's
+    /// features are gathered there (`index_select`) instead of read from the memory-mapped
+    /// shards and copied over: the cache on the GPU. Same values as the mapped path.
+    pub fn load_on(&mut self, device: &Device) -> Result<()> {
+        let (d, p) = self.dims;
+        let mut ids: Vec<u64> = self.rows.keys().copied().collect();
+        ids.sort_unstable();
+        let order: Vec<Vec<Option<u64>>> = vec![ids.iter().copied().map(Some).collect()];
+        let cams: &[&'static str] = if self.manifest.hand {
+            &["static", "hand"]
+        } else {
+            &["static"]
+        };
+        let (mut cls, mut patches) = (HashMap::new(), HashMap::new());
+        let pad = |t: Tensor, row: &[f32], shape: &[usize]| -> Result<Tensor> {
+            let pad = Tensor::from_slice(row, shape, &Device::Cpu)?;
+            Ok(Tensor::cat(&[t, pad], 0)?.to_device(device)?)
+        };
+        for &cam in cams {
+            let f = self.camera_mapped(cam, &order)?;
+            cls.insert(cam, pad(f.cls, &self.pad_cls, &[1, d])?);
+            patches.insert(cam, pad(f.patches, &self.pad_patches, &[1, p, d])?);
+        }
+        let position = ids
+            .iter()
+            .enumerate()
+            .map(|(i, &f)| (f, i as u32))
+            .collect();
+        self.resident = Some(Resident {
+            cls,
+            patches,
+            position,
+            pad: ids.len() as u32,
+        });
+        Ok(())
+    }
+
     fn camera(&self, cam: &str, ids: &[Vec<Option<u64>>]) -> Result<MaeFeatures> {
+        let Some(r) = &self.resident else {
+            return self.camera_mapped(cam, ids);
+        };
+        let rows: Vec<u32> = ids
+            .iter()
+            .flatten()
+            .map(|id| match id {
+                None => Ok(r.pad),
+                Some(f) => r
+                    .position
+                    .get(f)
+                    .copied()
+                    .ok_or_else(|| err(&self.dir, format!("frame {f} is not in the cache"))),
+            })
+            .collect::<Result<_>>()?;
+        let (cls, patches) = (&r.cls[cam], &r.patches[cam]);
+        let rows = Tensor::from_vec(rows, ids.iter().map(Vec::len).sum::<usize>(), cls.device())?;
+        Ok(MaeFeatures {
+            cls: cls.index_select(&rows, 0)?,
+            patches: patches.index_select(&rows, 0)?,
+        })
+    }
+
+    fn camera_mapped(&self, cam: &str, ids: &[Vec<Option<u64>>]) -> Result<MaeFeatures> {
         let (d, p) = self.dims;
         let n: usize = ids.iter().map(Vec::len).sum();
         let (mut cls, mut patches) = (Vec::with_capacity(n * d), Vec::with_capacity(n * p * d));

@@ -606,20 +606,38 @@ fn training_from_the_feature_cache_gives_the_same_losses_and_weights() {
     assert!(!m.instructions.is_empty() && m.hand);
     let cache = Arc::new(FeatureCache::open(&at).unwrap());
     cached.use_feature_cache(cache.clone()).unwrap();
+    // The cache loaded into (here the CPU's) device memory, gathered per batch there.
+    let mut resident_cache = FeatureCache::open(&at).unwrap();
+    resident_cache.load_on(&Device::Cpu).unwrap();
+    assert!(resident_cache.resident_bytes() > 0);
+    let mut resident = trainer(cfg());
+    resident
+        .use_feature_cache(Arc::new(resident_cache))
+        .unwrap();
     let src = source(8);
     for range in [0..4, 4..8, 0..4] {
         let b = batch(&src, range);
-        let (p, c) = (step(&mut plain, &b), step(&mut cached, &b));
+        let (p, c, r) = (
+            step(&mut plain, &b),
+            step(&mut cached, &b),
+            step(&mut resident, &b),
+        );
         assert!(
             (p.loss.total - c.loss.total).abs() < 1e-5,
             "{:?} vs {:?}",
             p.loss,
             c.loss
         );
+        assert_eq!(
+            c.loss.total, r.loss.total,
+            "the resident cache gives the mapped values"
+        );
     }
     let (want, got) = (plain.tensors().unwrap(), cached.tensors().unwrap());
+    let got_resident = resident.tensors().unwrap();
     for (k, w) in &want {
         assert!(max_diff(&got[k], w) < 1e-5, "{k}");
+        assert_eq!(max_diff(&got_resident[k], &got[k]), 0.0, "{k}");
     }
     // A second build into the same folder is refused; nothing is overwritten.
     let e = build(

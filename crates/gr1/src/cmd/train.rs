@@ -80,6 +80,10 @@ pub struct Args {
     /// --data and the same encoders) instead of running them; needs no augmentation.
     #[arg(long)]
     feature_cache: Option<std::path::PathBuf>,
+    /// Copy the whole feature cache into the training device's memory (the GPU's) instead of
+    /// reading it memory-mapped per batch; needs --feature-cache and the room for it.
+    #[arg(long)]
+    cache_on_device: bool,
     /// The 10% data setting: at most 66 annotations per task, drawn with this seed.
     #[arg(long)]
     ten_percent: Option<u64>,
@@ -216,6 +220,9 @@ pub fn run(args: Args, stage: Stage) -> Result<ExitCode> {
             .for_training(args.precision.into(), on_cpu)
             .map_err(|e| anyhow::anyhow!("--precision: {e}"))?;
     }
+    if args.cache_on_device && args.feature_cache.is_none() && !args.resume {
+        anyhow::bail!("--cache-on-device needs a feature cache (--feature-cache DIR)");
+    }
     let hub = super::hub_options();
     let tok = gr1_model::sources::load_tokenizer(&hub);
     let inputs = run_inputs(&args, &hub)?;
@@ -351,6 +358,10 @@ pub fn run(args: Args, stage: Stage) -> Result<ExitCode> {
         }
         None => Vec::new(),
     };
+    if args.cache_on_device && inputs.feature_cache.is_none() {
+        anyhow::bail!("--cache-on-device: the resumed run has no feature cache");
+    }
+    let mut pending_cache = None;
     if let Some(dir) = &inputs.feature_cache {
         let cache = gr1_train::feature_cache::FeatureCache::open(dir)?;
         let (a, b) = (
@@ -379,8 +390,7 @@ pub fn run(args: Args, stage: Stage) -> Result<ExitCode> {
                 dir.display()
             );
         }
-        trainer.use_feature_cache(std::sync::Arc::new(cache))?;
-        eprintln!("reading encoder features from {}", dir.display());
+        pending_cache = Some(cache);
     }
     eprintln!(
         "{}: {} windows, {:?} layout of {} tokens per step",
@@ -396,6 +406,20 @@ pub fn run(args: Args, stage: Stage) -> Result<ExitCode> {
         .for_training(args.precision.into(), device.is_cpu())
         .map_err(|e| anyhow::anyhow!("--precision: {e}"))?;
     let mut trainer = trainer.with_kernels_on(kernels, &device)?;
+    if let Some(mut cache) = pending_cache {
+        let dir = cache.dir.clone();
+        if args.cache_on_device {
+            eprintln!(
+                "copying the feature cache into {device:?} memory ({:.2} GiB)",
+                cache.resident_bytes() as f64 / (1u64 << 30) as f64
+            );
+            cache
+                .load_on(&device)
+                .with_context(|| format!("--cache-on-device: {}", dir.display()))?;
+        }
+        trainer.use_feature_cache(std::sync::Arc::new(cache))?;
+        eprintln!("reading encoder features from {}", dir.display());
+    }
     let lead = comm.rank() == 0;
     let bar = if lead {
         indicatif::ProgressBar::new(0)
