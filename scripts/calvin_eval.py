@@ -8,7 +8,10 @@ subtask the policy is reset, the instruction is `new_playtable_validation.yaml[s
 up to 360 steps are run, and the task oracle (`new_playtable_tasks.yaml`) decides success from
 the subtask's start info and the current info; a chain stops at its first failure. It writes the
 paper's Table 1 row (tasks completed in a row 1..5, average length) and per-task success rates
-as JSON and Markdown, and optionally rollout GIFs.
+as JSON and Markdown (written atomically), and optionally rollout GIFs. Each finished chain is
+appended to `chains.jsonl` in --out: an evaluation stopped and started again with the same
+arguments goes on after its last finished chain. `--start` splits the chains across processes;
+`--tasks` scores chains of the trained tasks only (see restricted_sequences).
 
 Needs a CALVIN checkout (mees/calvin, with mees/calvin_env installed from its git clone as its
 README says, `pip install -e calvin_env`) and `pip install msgpack numpy websockets`. The
@@ -30,7 +33,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from calvin_collect import ARTICULATED, evaluation_conditions  # noqa: E402
+from calvin_collect import ARTICULATED, atomic_write, evaluation_conditions  # noqa: E402
 from gr1_client import Gr1Client, observation  # noqa: E402
 
 EP_LEN = 360
@@ -90,7 +93,7 @@ def load_sequences(cache, start, num_chains):
         print(f"get_sequences({NUM_SEQUENCES}) took {time.time() - t:.0f} s", file=sys.stderr)
         if cache:
             Path(cache).parent.mkdir(parents=True, exist_ok=True)
-            Path(cache).write_text(json.dumps(seqs))
+            atomic_write(Path(cache), lambda f: f.write(json.dumps(seqs).encode()))
     return seqs[start : start + num_chains]
 
 
@@ -221,7 +224,29 @@ def main():
     env_s = policy_s = 0.0
     steps = 0
     start = time.time()
+    # Each finished chain is appended to chains.jsonl; a stopped evaluation started again with
+    # the same chains goes on after the last finished one.
+    key = {"chains": args.tasks or "official", "start": args.start, "calvin_env_commit": calvin_env_commit(env_root)}
+    progress = out / "chains.jsonl"
+    finished = []
+    if progress.exists():
+        for line in progress.read_text().splitlines():
+            row = json.loads(line)
+            if row.get("key") != key:
+                raise SystemExit(f"{progress}: field `key` is {row.get('key')}, expected {key}: another evaluation's progress; use another --out")
+            finished.append(row)
+        finished = finished[: len(chains)]
+        for row in finished:
+            results.append(row["done"])
+            attempts.update(row["chain"][: row["done"] + (row["done"] < len(row["chain"]))])
+            successes.update(row["chain"][: row["done"]])
+            steps += row["steps"]
+        if finished:
+            print(f"{progress}: {len(finished)} chains done, going on", file=sys.stderr)
     for i, (state, chain) in enumerate(chains):
+        if i < len(finished):
+            continue
+        chain_steps = steps
         robot_obs, scene_obs = get_env_state_for_initial_condition(state)
         env.reset(robot_obs=robot_obs, scene_obs=scene_obs)
         done = 0
@@ -250,6 +275,8 @@ def main():
             successes[subtask] += 1
             done += 1
         results.append(done)
+        with open(progress, "a") as f:
+            f.write(json.dumps({"key": key, "i": args.start + i, "chain": list(chain), "done": done, "steps": steps - chain_steps}) + "\n")
         if frames:
             save_gif(frames, out / f"chain_{i:04d}.gif")
         sr = count_success(results)
@@ -273,13 +300,13 @@ def main():
         "calvin_env_commit": calvin_env_commit(env_root),
         "server": {k: (v.decode() if isinstance(v, bytes) else v) for k, v in client.metadata.items() if not isinstance(v, (list, dict))},
     }
-    (out / "results.json").write_text(json.dumps(report, indent=2))
+    atomic_write(out / "results.json", lambda f: f.write(json.dumps(report, indent=2).encode()))
     md = [f"Chains: {report['chains']}, {args.start}..{args.start + len(results) - 1}", "", "| chains | 1 | 2 | 3 | 4 | 5 | Avg. Len. |", "| --- | --- | --- | --- | --- | --- | --- |"]
     md.append(f"| {len(results)} | " + " | ".join(f"{v * 100:.1f}%" for v in sr) + f" | {np.mean(results):.2f} |")
     md += ["", "| task | success | attempts |", "| --- | --- | --- |"]
     md += [f"| {t} | {successes[t] / attempts[t] * 100:.1f}% ({successes[t]}/{attempts[t]}) | {attempts[t]} |" for t in sorted(attempts)]
     md += ["", f"{steps} steps: env {report['env_step_ms']:.1f} ms/step, policy (round trip) {report['policy_step_ms']:.1f} ms/step, wall {report['wall_s']:.0f} s"]
-    (out / "results.md").write_text("\n".join(md) + "\n")
+    atomic_write(out / "results.md", lambda f: f.write(("\n".join(md) + "\n").encode()))
     print("\n".join(md))
     client.close()
 
