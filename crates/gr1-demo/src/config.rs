@@ -84,6 +84,11 @@ pub struct DemoConfig {
     /// empty: GR-1, and with `ablation` Table 4's ablations.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub arms: Vec<String>,
+    /// Where the video pre-training and the fine-tuning runs train (`cuda:N` needs the `cuda`
+    /// build); the data, the image encoder's stage, the feature cache's build and the
+    /// evaluation stay on the CPU. Not part of a result: a study's rows do not record it.
+    #[serde(skip)]
+    pub device: gr1_model::device::DeviceSpec,
 }
 
 /// Seconds per unit of the demo's stages, measured on a 2-core AMD EPYC (Zen 3).
@@ -180,6 +185,7 @@ impl DemoConfig {
             clip_desks: all_desks(),
             clip_view: Default::default(),
             arms: Vec::new(),
+            device: Default::default(),
         }
     }
 

@@ -19,7 +19,7 @@ use gr1_train::{run, Stage, TrainConfig, Trainer};
 use rayon::prelude::*;
 
 use crate::config::{finetune_label, DemoConfig};
-use crate::error::{io, Result};
+use crate::error::{io, DemoError, Result};
 use crate::eval::{evaluate, ServedPolicy};
 use crate::generate::generate;
 use crate::report::{write_markdown, write_rollout_strips, DemoReport, StageSummary};
@@ -113,7 +113,15 @@ fn train(
 
 /// Points `trainer` at a feature cache of `data` built with its frozen encoders under `dir`
 /// (one per set of encoder weights: the ablations' fresh encoders share one).
-fn cache_features(trainer: &mut Trainer, data: &Path, dir: &Path, ui: &mut dyn Ui) -> Result<()> {
+/// Builds (on the CPU) or reuses the feature cache of `data` for `trainer`'s frozen encoders;
+/// on another `device` the whole cache is then copied into that device's memory.
+fn cache_features(
+    trainer: &mut Trainer,
+    data: &Path,
+    dir: &Path,
+    device: &Device,
+    ui: &mut dyn Ui,
+) -> Result<()> {
     use gr1_train::feature_cache::{build, encoder_fingerprint, frame_config, FeatureCache};
     let fingerprint = encoder_fingerprint(&trainer.frozen_tensors())?;
     let cache_dir = dir.join(&fingerprint[..16]);
@@ -130,7 +138,11 @@ fn cache_features(trainer: &mut Trainer, data: &Path, dir: &Path, ui: &mut dyn U
             |done, _| ui.progress(done, "frames"),
         )?;
     }
-    trainer.use_feature_cache(Arc::new(FeatureCache::open(&cache_dir)?))?;
+    let mut cache = FeatureCache::open(&cache_dir)?;
+    if !device.is_cpu() {
+        cache.load_on(device)?;
+    }
+    trainer.use_feature_cache(Arc::new(cache))?;
     Ok(())
 }
 
@@ -244,9 +256,14 @@ pub fn eval_chains(cfg: &DemoConfig) -> Vec<gr1_sim::chain::Chain> {
     )
 }
 
+/// The trained model on the CPU, where the evaluation runs.
 fn eval_model(trainer: &Trainer) -> Result<(Gr1, gr1_model::weights::LoadedWeights)> {
-    let store =
-        WeightStore::from_tensors("trained weights", trainer.tensors()?.into_iter().collect());
+    let tensors = trainer
+        .tensors()?
+        .into_iter()
+        .map(|(k, t)| Ok((k, t.to_device(&Device::Cpu)?)))
+        .collect::<candle_core::Result<_>>()?;
+    let store = WeightStore::from_tensors("trained weights", tensors);
     Ok(gr1_model::build_model(
         trainer.model.config(),
         &store,
@@ -285,6 +302,10 @@ pub fn run_demo_with(
     let t_all = Instant::now();
     let mut stage_seconds = BTreeMap::new();
     let mut training = BTreeMap::new();
+    let device = cfg
+        .device
+        .open()
+        .map_err(|e| DemoError::Config(format!("--device: {e}")))?;
     std::fs::create_dir_all(out).map_err(|e| io(out, e))?;
     // A fresh run: the demo's own folders from an earlier run go (the data would otherwise keep
     // episodes beyond this run's count, and the metrics logs would append).
@@ -325,7 +346,8 @@ pub fn run_demo_with(
     if cfg.pretrains() {
         let t = Instant::now();
         let mut trainer =
-            Trainer::fresh_with(&model_cfg, pre_cfg, ClipTokenizer::embedded(), &encoder)?;
+            Trainer::fresh_with(&model_cfg, pre_cfg, ClipTokenizer::embedded(), &encoder)?
+                .to_device(&device)?;
         let s = train(
             "pre-training on clips",
             &mut trainer,
@@ -410,7 +432,8 @@ pub fn run_demo_with(
             None => Trainer::fresh_with(&model_cfg, run_cfg, ClipTokenizer::embedded(), &encoder)?,
         };
         let key = if name == "gr1" { "finetune" } else { name };
-        cache_features(&mut trainer, &data.calvin_training, &features, ui)?;
+        cache_features(&mut trainer, &data.calvin_training, &features, &device, ui)?;
+        let mut trainer = trainer.to_device(&device)?;
         let s = train(
             finetune_label(name),
             &mut trainer,

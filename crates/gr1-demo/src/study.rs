@@ -456,9 +456,10 @@ pub fn run_study(
     let mut encoder_planned = std::collections::BTreeSet::new();
     for (setting, seed) in cfg.cells() {
         let mut cell = cfg.cell(setting, seed);
-        // What a row records of its cell: the cell without its list of arms.
+        // What a row records of its cell: the cell without its list of arms and its device.
         let mut recorded = cell.clone();
         recorded.arms.clear();
+        recorded.device = Default::default();
         let mut todo = Vec::new();
         for arm in &cell.arms {
             let path = row_path(out, setting, seed, arm);

@@ -17,9 +17,10 @@
 use candle_core::Device;
 
 /// A device as the user names it.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub enum DeviceSpec {
     /// The CPU.
+    #[default]
     Cpu,
     /// CUDA GPU number N (`cuda` is `cuda:0`).
     Cuda(usize),

@@ -73,7 +73,8 @@ fn load_into(slot: &mut Tensor, name: &str, src: &Tensor, source: &str) -> Resul
             slot.dims()
         )));
     }
-    *slot = src.to_dtype(DType::F32)?;
+    // A trainer is built on the CPU (and then moved): so are the tensors it starts from.
+    *slot = src.to_dtype(DType::F32)?.to_device(&Device::Cpu)?;
     Ok(())
 }
 

@@ -24,6 +24,10 @@ pub struct Args {
     /// Seed of the data, the training and the chains.
     #[arg(long)]
     seed: Option<u64>,
+    /// Where video pre-training and fine-tuning train: `cpu`, `cuda` or `cuda:N` (the `cuda`
+    /// build); data, the image encoder's stage and the evaluation stay on the CPU.
+    #[arg(long, default_value = "cpu")]
+    device: String,
     /// Desks of the training data, e.g. `ABC` for CALVIN's ABC->D.
     #[arg(long)]
     scenes: Option<String>,
@@ -250,6 +254,9 @@ fn apply_sizes(args: &Args, cfg: &mut DemoConfig) -> Result<()> {
     if let Some(v) = args.seed {
         cfg.seed = v
     }
+    cfg.device = args.device.parse()?;
+    // A device this build or machine cannot open is refused before anything is written.
+    cfg.device.open()?;
     if let Some(v) = args.chains {
         cfg.chains = v
     }
