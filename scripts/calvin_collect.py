@@ -25,11 +25,12 @@ a rejected segment is counted, never written, and ends its chain. The recording 
 attempt with the oracle's verdict; the writer drops the rejected ones.
 
     # collect (resumable: a second call goes on at the next episode id)
-    python3 scripts/calvin_collect.py collect --calvin-root ~/calvin --scene D --chains 200 \\
-        --out data/calvin_sim/training
-    # record a chain to one file (the CI fixture), and write a recording as a split folder
-    python3 scripts/calvin_collect.py record --calvin-root ~/calvin --chains 1 --out rec.npz
-    python3 scripts/calvin_collect.py write rec.npz --out data/split
+    python3 scripts/calvin_collect.py collect --calvin-root ~/calvin --scene D --chains 300 \\
+        --workers 2 --out data/calvin_sim/training
+    # record one chain to a file (the CI fixture), and write recordings as a split folder
+    python3 scripts/calvin_collect.py record --calvin-root ~/calvin --seed 12 --out rec.npz
+    python3 scripts/calvin_collect.py write rec.npz --out data/split \\
+        --annotations ~/calvin/calvin_models/conf/annotations/new_playtable.yaml
 """
 import argparse
 import json
