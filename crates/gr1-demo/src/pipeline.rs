@@ -138,11 +138,7 @@ fn cache_features(
             |done, _| ui.progress(done, "frames"),
         )?;
     }
-    let mut cache = FeatureCache::open(&cache_dir)?;
-    if !device.is_cpu() {
-        cache.load_on(device)?;
-    }
-    trainer.use_feature_cache(Arc::new(cache))?;
+    trainer.use_feature_cache(Arc::new(FeatureCache::open_on(&cache_dir, device)?))?;
     Ok(())
 }
 

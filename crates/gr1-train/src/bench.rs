@@ -122,10 +122,7 @@ fn cache_batch(
         mapping: None,
     };
     manifest.write(dir)?;
-    let mut cache = crate::feature_cache::FeatureCache::open(dir)?;
-    if !device.is_cpu() {
-        cache.load_on(device)?;
-    }
+    let cache = crate::feature_cache::FeatureCache::open_on(dir, device)?;
     trainer.use_feature_cache(std::sync::Arc::new(cache))?;
     batch.frame_ids = ids
         .chunks(l)

@@ -383,6 +383,16 @@ impl FeatureCache {
         })
     }
 
+    /// [`Self::open`], and off the CPU [`Self::load_on`] `device`: where the model trains,
+    /// there its cache lies.
+    pub fn open_on(dir: &Path, device: &Device) -> Result<Self> {
+        let mut cache = Self::open(dir)?;
+        if !device.is_cpu() {
+            cache.load_on(device)?;
+        }
+        Ok(cache)
+    }
+
     /// The bytes every row of the cache takes in memory (both cameras where it has them).
     pub fn resident_bytes(&self) -> u64 {
         let (d, p) = self.dims;
