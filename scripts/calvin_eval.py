@@ -11,7 +11,8 @@ paper's Table 1 row (tasks completed in a row 1..5, average length) and per-task
 as JSON and Markdown (written atomically), and optionally rollout GIFs. Each finished chain is
 appended to `chains.jsonl` in --out: an evaluation stopped and started again with the same
 arguments goes on after its last finished chain. `--start` splits the chains across processes;
-`--tasks` scores chains of the trained tasks only (see restricted_sequences).
+`--tasks` scores chains of the trained tasks only (see restricted_sequences); `--merge DIR...`
+writes one report from the parts.
 
 Needs a CALVIN checkout (mees/calvin, with mees/calvin_env installed from its git clone as its
 README says, `pip install -e calvin_env`) and `pip install msgpack numpy websockets`. The
@@ -177,6 +178,85 @@ def save_gif(frames, path):
     imgs[0].save(path, save_all=True, append_images=imgs[1:], duration=66, loop=0)
 
 
+def success_in_a_row(results):
+    """calvin_agent's count_success: the share of chains that completed at least k subtasks, k = 1..5."""
+    n = max(len(results), 1)
+    return [sum(r >= k for r in results) / n for k in range(1, 6)]
+
+
+def write_report(out, report):
+    """results.json and results.md (the paper's Table 1 row and per-task success), atomically."""
+    atomic_write(out / "results.json", lambda f: f.write(json.dumps(report, indent=2).encode()))
+    sr, results = report["success_in_a_row"], report["chain_lengths"]
+    successes, attempts = report["successes"], report["attempts"]
+    span = ", ".join(f"{a}..{b}" for a, b in report["spans"]) if "spans" in report else f"{report['start']}..{report['start'] + len(results) - 1}"
+    md = [f"Chains: {report['chains']}, {span}", "", "| chains | 1 | 2 | 3 | 4 | 5 | Avg. Len. |", "| --- | --- | --- | --- | --- | --- | --- |"]
+    md.append(f"| {len(results)} | " + " | ".join(f"{v * 100:.1f}%" for v in sr) + f" | {np.mean(results):.2f} |")
+    md += ["", "| task | success | attempts |", "| --- | --- | --- |"]
+    md += [f"| {t} | {successes.get(t, 0) / attempts[t] * 100:.1f}% ({successes.get(t, 0)}/{attempts[t]}) | {attempts[t]} |" for t in sorted(attempts)]
+    md += ["", f"{report['steps']} steps: env {report['env_step_ms']:.1f} ms/step, policy (round trip) {report['policy_step_ms']:.1f} ms/step, wall {report['wall_s']:.0f} s"]
+    atomic_write(out / "results.md", lambda f: f.write(("\n".join(md) + "\n").encode()))
+    print("\n".join(md))
+
+
+def merge(dirs, out):
+    """One report from the results.json of evaluations that split the same chains with --start:
+    they must score the same kind of chains in the same calvin_env, with servers that report the
+    same metadata, and their chain ranges must not overlap. Step times are weighted by steps; wall_s is the longest
+    part (the parts ran side by side) and process_s their sum."""
+    parts = []
+    for d in dirs:
+        path = Path(d) / "results.json"
+        if not path.exists():
+            raise SystemExit(f"--merge: {path} does not exist; expected a finished evaluation's folder")
+        try:
+            part = json.loads(path.read_text())
+        except json.JSONDecodeError as e:
+            raise SystemExit(f"--merge: {path} is not JSON ({e})")
+        missing = [k for k in ("chains", "start", "chain_lengths", "successes", "attempts", "steps", "env_step_ms", "policy_step_ms", "wall_s", "calvin_env_commit", "server") if k not in part]
+        if missing:
+            raise SystemExit(f"--merge: {path} lacks field(s) {', '.join(missing)}; expected calvin_eval.py's results.json")
+        parts.append((path, part))
+    parts.sort(key=lambda p: p[1]["start"])
+    first_path, first = parts[0]
+    for path, part in parts[1:]:
+        for field in ("chains", "calvin_env_commit", "server"):
+            if part[field] != first[field]:
+                raise SystemExit(f"--merge: {path} field `{field}` is {part[field]!r}, but {first_path} has {first[field]!r}; expected the same evaluation split by --start")
+    spans = [(p["start"], p["start"] + len(p["chain_lengths"]) - 1) for _, p in parts]
+    for (path, _), (a, _), (_, b) in zip(parts[1:], spans[1:], spans[:-1]):
+        if a <= b:
+            raise SystemExit(f"--merge: {path} starts at chain {a}, inside the previous part (up to chain {b}); expected parts that do not overlap")
+    results = [r for _, p in parts for r in p["chain_lengths"]]
+    successes, attempts = Counter(), Counter()
+    for _, p in parts:
+        successes.update(p["successes"])
+        attempts.update(p["attempts"])
+    steps = sum(p["steps"] for _, p in parts)
+    report = {
+        "chains": first["chains"],
+        "start": spans[0][0],
+        "spans": spans,
+        "num_chains": len(results),
+        "success_in_a_row": success_in_a_row(results),
+        "avg_len": float(np.mean(results)),
+        "per_task": {t: successes[t] / attempts[t] for t in sorted(attempts)},
+        "successes": dict(successes),
+        "attempts": dict(attempts),
+        "chain_lengths": results,
+        "wall_s": max(p["wall_s"] for _, p in parts),
+        "process_s": sum(p["wall_s"] for _, p in parts),
+        "env_step_ms": sum(p["env_step_ms"] * p["steps"] for _, p in parts) / max(steps, 1),
+        "policy_step_ms": sum(p["policy_step_ms"] * p["steps"] for _, p in parts) / max(steps, 1),
+        "steps": steps,
+        "calvin_env_commit": first["calvin_env_commit"],
+        "server": first["server"],
+        "parts": [str(path.parent) for path, _ in parts],
+    }
+    out.mkdir(parents=True, exist_ok=True)
+    write_report(out, report)
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--url", default="ws://127.0.0.1:8000", help="the gr1 serve address")
@@ -191,13 +271,16 @@ def main():
     ap.add_argument("--videos", type=int, default=0, help="write GIFs of the first K chains")
     ap.add_argument("--egl", action="store_true", help="render with EGL (closer to the dataset's OpenGL frames, 1.5-2x slower on a CPU)")
     ap.add_argument("--out", default="eval/calvin", help="output folder")
+    ap.add_argument("--merge", nargs="+", metavar="DIR", default=None, help="write one report to --out from the folders of evaluations split with --start (runs no chain)")
     args = ap.parse_args()
+    if args.merge:
+        return merge(args.merge, Path(args.out))
     if not args.calvin_root:
         ap.error("set CALVIN_ROOT or pass --calvin-root")
     root = Path(args.calvin_root).expanduser()
     sys.path.insert(0, str(root / "calvin_models"))
     helpers = import_calvin_helpers()
-    count_success, get_env_state_for_initial_condition = helpers.count_success, helpers.get_env_state_for_initial_condition
+    get_env_state_for_initial_condition = helpers.get_env_state_for_initial_condition
     import hydra
     from omegaconf import OmegaConf
 
@@ -279,10 +362,10 @@ def main():
             f.write(json.dumps({"key": key, "i": args.start + i, "chain": list(chain), "done": done, "steps": steps - chain_steps}) + "\n")
         if frames:
             save_gif(frames, out / f"chain_{i:04d}.gif")
-        sr = count_success(results)
+        sr = success_in_a_row(results)
         print(f"chain {i + 1}/{len(chains)}: {done} | " + " ".join(f"{k + 1}:{v * 100:.1f}%" for k, v in enumerate(sr)) + f" | avg len {np.mean(results):.2f}", file=sys.stderr)
 
-    sr = count_success(results)
+    sr = success_in_a_row(results)
     report = {
         "chains": f"restricted to {','.join(task_list)}" if args.tasks else "official get_sequences(1000)",
         "start": args.start,
@@ -300,14 +383,7 @@ def main():
         "calvin_env_commit": calvin_env_commit(env_root),
         "server": {k: (v.decode() if isinstance(v, bytes) else v) for k, v in client.metadata.items() if not isinstance(v, (list, dict))},
     }
-    atomic_write(out / "results.json", lambda f: f.write(json.dumps(report, indent=2).encode()))
-    md = [f"Chains: {report['chains']}, {args.start}..{args.start + len(results) - 1}", "", "| chains | 1 | 2 | 3 | 4 | 5 | Avg. Len. |", "| --- | --- | --- | --- | --- | --- | --- |"]
-    md.append(f"| {len(results)} | " + " | ".join(f"{v * 100:.1f}%" for v in sr) + f" | {np.mean(results):.2f} |")
-    md += ["", "| task | success | attempts |", "| --- | --- | --- |"]
-    md += [f"| {t} | {successes[t] / attempts[t] * 100:.1f}% ({successes[t]}/{attempts[t]}) | {attempts[t]} |" for t in sorted(attempts)]
-    md += ["", f"{steps} steps: env {report['env_step_ms']:.1f} ms/step, policy (round trip) {report['policy_step_ms']:.1f} ms/step, wall {report['wall_s']:.0f} s"]
-    atomic_write(out / "results.md", lambda f: f.write(("\n".join(md) + "\n").encode()))
-    print("\n".join(md))
+    write_report(out, report)
     client.close()
 
 

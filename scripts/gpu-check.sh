@@ -24,6 +24,7 @@
 #      limit, as planned), whose loss must fall, and a shorter one in bf16;
 #   5. the tiny model as a 1-rank NCCL job (WORLD_SIZE=1, the nccl build);
 #   6. scripts/bench_torch_train.py on the same GPU, f32 and bf16 autocast, for the ratio.
+# Every step's peak GPU memory is sampled the same way (see step), for the memory goal.
 # Typical time on one H100: well under the limits, which add up to about 13 minutes.
 set -uo pipefail
 cd "$(dirname "$0")/.."
@@ -67,18 +68,33 @@ export LD_LIBRARY_PATH
 
 results=()
 # step NAME SECONDS COMMAND...: runs it, keeps its output in out/NAME.log, records the result.
+# The GPU's used memory is sampled every 100 ms while it runs (nvidia-smi, out/NAME.mem), the
+# same way for gr1 and for PyTorch: `gpu_peak_mib` is the most the device held, CUDA context
+# and allocator caches included, less what it held before the step.
 step() {
   local name="$1" limit="$2"
   shift 2
-  local t0=$SECONDS rc
+  local t0=$SECONDS rc sampler
+  nvidia-smi --query-gpu=memory.used --format=csv,noheader,nounits -i 0 -lms 100 >"$out/$name.mem" 2>/dev/null &
+  sampler=$!
   timeout "$limit" "$@" >"$out/$name.log" 2>&1
   rc=$?
+  kill "$sampler" 2>/dev/null
+  wait "$sampler" 2>/dev/null
   local secs=$((SECONDS - t0))
-  results+=("$("$python" -c 'import json,sys; print(json.dumps({"step": sys.argv[1], "rc": int(sys.argv[2]), "seconds": round(float(sys.argv[3]), 1), "tail": open(sys.argv[4], errors="replace").read()[-3000:]}))' "$name" "$rc" "$secs" "$out/$name.log")")
+  results+=("$("$python" - "$name" "$rc" "$secs" "$out/$name.log" "$out/$name.mem" "$idle_mib" <<'PY'
+import json, sys
+name, rc, secs, log, mem, idle = sys.argv[1:]
+used = [int(l) for l in open(mem, errors="replace").read().split() if l.isdigit()]
+peak = max(used) - int(idle) if used and idle.isdigit() else None
+print(json.dumps({"step": name, "rc": int(rc), "seconds": round(float(secs), 1), "gpu_peak_mib": peak, "tail": open(log, errors="replace").read()[-3000:]}))
+PY
+)")
   echo "$name: rc $rc in $secs s"
 }
 
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv >"$out/gpu.txt" 2>&1
+idle_mib="$(nvidia-smi --query-gpu=memory.used --format=csv,noheader,nounits -i 0 2>/dev/null | head -n 1 | tr -d ' ')"
 step convert 30 "$gr1" convert --weights "$fx/model.safetensors" --official-config "$fx/config.json" --out "$out/model"
 step parity 60 bash -c "'$gr1' predict --device cuda:0 --model '$out/model' --inputs '$fx/inputs.safetensors' --out '$out/outputs.safetensors' --trace && '$gr1' compare '$out/outputs.safetensors' '$fx/outputs.safetensors' --atol 1e-4"
 step parity_bf16 30 bash -c "'$gr1' predict --device cuda:0 --bf16 --model '$out/model' --inputs '$fx/inputs.safetensors' --out '$out/outputs-bf16.safetensors' && '$gr1' compare '$out/outputs-bf16.safetensors' '$fx/outputs.safetensors' --atol 0.05"
@@ -111,6 +127,12 @@ doc = {
     "finetune_loss": losses("ft"),
     "finetune_bf16_loss": losses("ft-bf16"),
     "nccl_loss": losses("ft-nccl"),
+}
+# The memory goal: gr1's training bench against PyTorch's, as nvidia-smi saw them.
+peak = {s["step"]: s.get("gpu_peak_mib") for s in steps}
+doc["gpu_peak_mib"] = {
+    precision: {"gr1": peak.get(g), "torch": peak.get(t), "gr1_at_most_torch": None if None in (peak.get(g), peak.get(t)) else peak[g] <= peak[t]}
+    for precision, g, t in (("f32", "bench_train", "torch_f32"), ("bf16", "bench_train_bf16", "torch_bf16"))
 }
 # The 2-minute fine-tuning run ends at its time limit (124) by design.
 planned = {"finetune": (0, 124)}
