@@ -233,6 +233,8 @@ def merge(dirs, out):
         successes.update(p["successes"])
         attempts.update(p["attempts"])
     steps = sum(p["steps"] for _, p in parts)
+    # Step times are per timed step (a resumed part timed only the chains it ran itself).
+    timed = [p.get("timed_steps", p["steps"]) for _, p in parts]
     report = {
         "chains": first["chains"],
         "start": spans[0][0],
@@ -246,9 +248,10 @@ def merge(dirs, out):
         "chain_lengths": results,
         "wall_s": max(p["wall_s"] for _, p in parts),
         "process_s": sum(p["wall_s"] for _, p in parts),
-        "env_step_ms": sum(p["env_step_ms"] * p["steps"] for _, p in parts) / max(steps, 1),
-        "policy_step_ms": sum(p["policy_step_ms"] * p["steps"] for _, p in parts) / max(steps, 1),
+        "env_step_ms": sum(p["env_step_ms"] * t for (_, p), t in zip(parts, timed)) / max(sum(timed), 1),
+        "policy_step_ms": sum(p["policy_step_ms"] * t for (_, p), t in zip(parts, timed)) / max(sum(timed), 1),
         "steps": steps,
+        "timed_steps": sum(timed),
         "calvin_env_commit": first["calvin_env_commit"],
         "server": first["server"],
         "parts": [str(path.parent) for path, _ in parts],
@@ -305,7 +308,8 @@ def main():
 
     results, attempts, successes = [], Counter(), Counter()
     env_s = policy_s = 0.0
-    steps = 0
+    steps = 0  # every chain's, the resumed ones too
+    timed_steps = 0  # this process's, which env_s and policy_s time
     start = time.time()
     # Each finished chain is appended to chains.jsonl; a stopped evaluation started again with
     # the same chains goes on after the last finished one.
@@ -348,6 +352,7 @@ def main():
                 policy_s += t1 - t0
                 env_s += t2 - t1
                 steps += 1
+                timed_steps += 1
                 if i < args.videos:
                     frames.append(obs["rgb_obs"]["rgb_static"])
                 if task_oracle.get_task_info_for_set(start_info, info, {subtask}):
@@ -377,9 +382,10 @@ def main():
         "attempts": dict(attempts),
         "chain_lengths": results,
         "wall_s": time.time() - start,
-        "env_step_ms": 1e3 * env_s / max(steps, 1),
-        "policy_step_ms": 1e3 * policy_s / max(steps, 1),
+        "env_step_ms": 1e3 * env_s / max(timed_steps, 1),
+        "policy_step_ms": 1e3 * policy_s / max(timed_steps, 1),
         "steps": steps,
+        "timed_steps": timed_steps,
         "calvin_env_commit": calvin_env_commit(env_root),
         "server": {k: (v.decode() if isinstance(v, bytes) else v) for k, v in client.metadata.items() if not isinstance(v, (list, dict))},
     }

@@ -74,6 +74,12 @@ fn merged_parts_give_the_report_of_all_their_chains() {
     );
     part(&a, 0, &[5, 3, 0], "gr1");
     part(&b, 3, &[1, 2], "gr1");
+    // Part a was resumed: it timed 1,000 of its 3,000 steps itself.
+    let path = a.join("results.json");
+    let mut resumed: Value =
+        serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    resumed["timed_steps"] = json!(1000);
+    std::fs::write(&path, resumed.to_string()).unwrap();
     // Given in either order, the parts are put in chain order.
     let run = merge(&py, &[&b, &a], &out);
     assert!(run.status.success(), "{}", stderr(&run));
@@ -88,10 +94,13 @@ fn merged_parts_give_the_report_of_all_their_chains() {
     assert_eq!(report["attempts"]["open_drawer"], 5);
     assert_eq!(report["successes"]["open_drawer"], 4);
     assert_eq!(report["per_task"]["open_drawer"], 0.8);
-    // Parts ran side by side: wall is the longest, process time the sum; step times by steps.
+    // Parts ran side by side: wall is the longest, process time the sum; step times are
+    // weighted by the steps each part timed.
     assert_eq!(report["wall_s"], 300.0);
     assert_eq!(report["process_s"], 500.0);
-    let env_ms = (70.0 * 3000.0 + 73.0 * 2000.0) / 5000.0;
+    assert_eq!(report["steps"], 5000);
+    assert_eq!(report["timed_steps"], 3000);
+    let env_ms = (70.0 * 1000.0 + 73.0 * 2000.0) / 3000.0;
     assert!((report["env_step_ms"].as_f64().unwrap() - env_ms).abs() < 1e-9);
     let md = std::fs::read_to_string(out.join("results.md")).unwrap();
     assert!(md.contains("0..2, 3..4"), "{md}");
