@@ -184,6 +184,19 @@ def success_in_a_row(results):
     return [sum(r >= k for r in results) / n for k in range(1, 6)]
 
 
+def chain_scores(results, successes, attempts):
+    """The report's score fields from the chain lengths and the per-task counts."""
+    return {
+        "num_chains": len(results),
+        "success_in_a_row": success_in_a_row(results),
+        "avg_len": float(np.mean(results)),
+        "per_task": {t: successes[t] / attempts[t] for t in sorted(attempts)},
+        "successes": dict(successes),
+        "attempts": dict(attempts),
+        "chain_lengths": results,
+    }
+
+
 def write_report(out, report):
     """results.json and results.md (the paper's Table 1 row and per-task success), atomically."""
     atomic_write(out / "results.json", lambda f: f.write(json.dumps(report, indent=2).encode()))
@@ -202,8 +215,9 @@ def write_report(out, report):
 def merge(dirs, out):
     """One report from the results.json of evaluations that split the same chains with --start:
     they must score the same kind of chains in the same calvin_env, with servers that report the
-    same metadata, and their chain ranges must not overlap. Step times are weighted by steps; wall_s is the longest
-    part (the parts ran side by side) and process_s their sum."""
+    same metadata, and their chain ranges must not overlap. Step times are weighted by the steps
+    each part timed; wall_s is the longest part (the parts ran side by side) and process_s their
+    sum."""
     parts = []
     for d in dirs:
         path = Path(d) / "results.json"
@@ -239,13 +253,7 @@ def merge(dirs, out):
         "chains": first["chains"],
         "start": spans[0][0],
         "spans": spans,
-        "num_chains": len(results),
-        "success_in_a_row": success_in_a_row(results),
-        "avg_len": float(np.mean(results)),
-        "per_task": {t: successes[t] / attempts[t] for t in sorted(attempts)},
-        "successes": dict(successes),
-        "attempts": dict(attempts),
-        "chain_lengths": results,
+        **chain_scores(results, successes, attempts),
         "wall_s": max(p["wall_s"] for _, p in parts),
         "process_s": sum(p["wall_s"] for _, p in parts),
         "env_step_ms": sum(p["env_step_ms"] * t for (_, p), t in zip(parts, timed)) / max(sum(timed), 1),
@@ -370,17 +378,10 @@ def main():
         sr = success_in_a_row(results)
         print(f"chain {i + 1}/{len(chains)}: {done} | " + " ".join(f"{k + 1}:{v * 100:.1f}%" for k, v in enumerate(sr)) + f" | avg len {np.mean(results):.2f}", file=sys.stderr)
 
-    sr = success_in_a_row(results)
     report = {
         "chains": f"restricted to {','.join(task_list)}" if args.tasks else "official get_sequences(1000)",
         "start": args.start,
-        "num_chains": len(results),
-        "success_in_a_row": sr,
-        "avg_len": float(np.mean(results)),
-        "per_task": {t: successes[t] / attempts[t] for t in sorted(attempts)},
-        "successes": dict(successes),
-        "attempts": dict(attempts),
-        "chain_lengths": results,
+        **chain_scores(results, successes, attempts),
         "wall_s": time.time() - start,
         "env_step_ms": 1e3 * env_s / max(timed_steps, 1),
         "policy_step_ms": 1e3 * policy_s / max(timed_steps, 1),
