@@ -84,11 +84,53 @@ pub struct DemoConfig {
     /// empty: GR-1, and with `ablation` Table 4's ablations.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub arms: Vec<String>,
+    /// The trunk's width and depth where they differ from `models/gr1-demo.json`'s 64 x 3 (a
+    /// probe of whether video prediction and actions compete for a narrow trunk); the image
+    /// encoder and the text tower stay as they are.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub trunk: Option<Trunk>,
     /// Where the video pre-training and the fine-tuning runs train (`cuda:N` needs the `cuda`
     /// build); the data, the image encoder's stage, the feature cache's build and the
     /// evaluation stay on the CPU. Not part of a result: a study's rows do not record it.
     #[serde(skip)]
     pub device: gr1_model::device::DeviceSpec,
+}
+
+/// A trunk size: the width of every token (the trunk, the state encoder, the action head and
+/// the video decoder) and the number of GPT-2 blocks.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Trunk {
+    /// `hidden_size`: 64 in the demo, 384 in the paper.
+    pub width: usize,
+    /// `transformer.n_layer`: 3 in the demo, 12 in the paper.
+    pub layers: usize,
+}
+
+impl std::str::FromStr for Trunk {
+    type Err = String;
+
+    /// `WIDTHxLAYERS`, e.g. `128x6`; the width a multiple of 16 (heads of 16 or more).
+    fn from_str(s: &str) -> Result<Self, String> {
+        let bad = || format!("{s}: expected WIDTHxLAYERS, e.g. 128x6");
+        let (w, l) = s.split_once('x').ok_or_else(bad)?;
+        let width: usize = w.parse().map_err(|_| bad())?;
+        let layers: usize = l.parse().map_err(|_| bad())?;
+        if !(16..=1024).contains(&width) || !width.is_multiple_of(16) {
+            return Err(format!(
+                "{s}: the width {width} must be a multiple of 16 from 16 to 1024"
+            ));
+        }
+        if !(1..=24).contains(&layers) {
+            return Err(format!("{s}: {layers} layers, expected 1 to 24"));
+        }
+        Ok(Self { width, layers })
+    }
+}
+
+impl std::fmt::Display for Trunk {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{}x{}", self.width, self.layers)
+    }
 }
 
 /// Seconds per unit of the demo's stages, measured on a 2-core AMD EPYC (Zen 3).
@@ -185,6 +227,7 @@ impl DemoConfig {
             clip_desks: all_desks(),
             clip_view: Default::default(),
             arms: Vec::new(),
+            trunk: None,
             device: Default::default(),
         }
     }
@@ -258,10 +301,11 @@ impl DemoConfig {
                 s.encoder_step * self.encoder_steps as f64,
             ));
         }
+        let trunk = self.trunk_cost();
         if self.pretrains() {
             stages.push((
                 "pre-training on clips".into(),
-                s.pretrain_step * self.pretrain_steps as f64,
+                trunk * s.pretrain_step * self.pretrain_steps as f64,
             ));
         }
         stages.push((
@@ -276,7 +320,7 @@ impl DemoConfig {
             };
             stages.push((
                 finetune_label(name).to_string(),
-                step * self.finetune_steps as f64,
+                trunk * step * self.finetune_steps as f64,
             ));
             stages.push((format!("evaluating `{name}`"), s.chain * self.chains as f64));
         }
@@ -284,20 +328,90 @@ impl DemoConfig {
         stages
     }
 
+    /// How much a training step of [`Self::trunk`] costs against the demo's 64 x 3 trunk: the
+    /// ratio of the trunk's and decoder's matrix work, width squared times blocks.
+    pub fn trunk_cost(&self) -> f64 {
+        let m = Self::model();
+        let work = |w: usize, l: usize| (w * w * (l + m.decoder.depth)) as f64;
+        match self.trunk {
+            None => 1.0,
+            Some(t) => work(t.width, t.layers) / work(m.hidden_size, m.transformer.n_layer),
+        }
+    }
+
     /// About how long the demo takes on a 2-core machine, in seconds ([`Self::stage_estimates`]).
     pub fn estimated_seconds(&self) -> f64 {
         self.stage_estimates(false).iter().map(|s| s.1).sum()
     }
 
-    /// The demo's model configuration.
+    /// The demo's model configuration, `models/gr1-demo.json`.
     pub fn model() -> gr1_model::Gr1Config {
         serde_json::from_str(MODEL_JSON).expect("models/gr1-demo.json is a gr1 config")
+    }
+
+    /// The model this run trains: [`Self::model`] with [`Self::trunk`]'s width and depth. Heads
+    /// stay 4 (in the trunk and the decoder), the feed-forward width 4 times the width.
+    pub fn model_config(&self) -> gr1_model::Gr1Config {
+        let mut m = Self::model();
+        if let Some(t) = self.trunk {
+            m.hidden_size = t.width;
+            m.transformer.n_embd = t.width;
+            m.transformer.n_inner = 4 * t.width;
+            m.transformer.n_layer = t.layers;
+            m.state.hidden_size = t.width;
+            m.action_head.hidden_size = t.width;
+            m.action_head.mlp_hidden = t.width;
+            m.decoder.hidden_size = t.width;
+        }
+        m
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_trunk_override_widens_every_token_and_keeps_the_encoders() {
+        let t: Trunk = "128x6".parse().unwrap();
+        assert_eq!(
+            t,
+            Trunk {
+                width: 128,
+                layers: 6
+            }
+        );
+        assert_eq!(t.to_string(), "128x6");
+        for (bad, says) in [
+            ("128", "expected WIDTHxLAYERS"),
+            ("x6", "expected WIDTHxLAYERS"),
+            ("100x6", "multiple of 16"),
+            ("128x0", "expected 1 to 24"),
+        ] {
+            let e = bad.parse::<Trunk>().unwrap_err();
+            assert!(e.contains(says), "{bad}: {e}");
+        }
+        let plain = DemoConfig::full();
+        assert_eq!(plain.model_config(), DemoConfig::model());
+        assert_eq!(plain.trunk_cost(), 1.0);
+        let wide = DemoConfig {
+            trunk: Some(t),
+            ..DemoConfig::full()
+        };
+        let m = wide.model_config();
+        m.validate("--trunk 128x6").unwrap();
+        assert_eq!((m.hidden_size, m.transformer.n_layer), (128, 6));
+        assert_eq!(m.mae, DemoConfig::model().mae);
+        assert_eq!(m.clip, DemoConfig::model().clip);
+        // 4 times the width squared, 8 blocks against 5 (the decoder's 2 included).
+        assert!((wide.trunk_cost() - 4.0 * 8.0 / 5.0).abs() < 1e-12);
+        // A run without the override serialises as before (rows of earlier studies still
+        // match), and one with it records it.
+        assert!(!serde_json::to_string(&plain).unwrap().contains("trunk"));
+        let back: DemoConfig =
+            serde_json::from_str(&serde_json::to_string(&wide).unwrap()).unwrap();
+        assert_eq!(back.trunk, Some(t));
+    }
 
     #[test]
     fn runs_fit_their_budgets_and_ablations_do_not_repeat_a_run() {

@@ -311,7 +311,7 @@ pub fn run_demo_with(
             std::fs::remove_dir_all(&p).map_err(|e| io(&p, e))?;
         }
     }
-    let model_cfg = DemoConfig::model();
+    let model_cfg = cfg.model_config();
     let tokenizer = ClipTokenizer::embedded();
 
     let t = Instant::now();

@@ -94,6 +94,13 @@ pub fn notes(cfg: &DemoConfig) -> Vec<String> {
             TaskSet::Articulated => format!("Tasks: the {} tasks of the desk's articulated parts (sliding door, drawer, LED button, lightbulb switch) in the data and the chains, no block tasks (`--tasks all` for all {}): a policy given the true state and trained on this much data completes few block tasks (docs/DEMO.md).", TaskSet::Articulated.tasks().len(), TaskSet::All.tasks().len()),
         },
     ];
+    if let Some(t) = cfg.trunk {
+        let m = DemoConfig::model();
+        notes.push(format!(
+            "Trunk: {} wide with {} GPT-2 blocks, the state encoder, action head and video decoder as wide (the demo: {} x {}; the paper: 384 x 12).",
+            t.width, t.layers, m.hidden_size, m.transformer.n_layer
+        ));
+    }
     if let Some(f) = cfg.data_fraction {
         notes.push(format!(
             "Data: fine-tuning uses {:.0}% of each task's annotated segments, drawn with seed {} (the paper's 10% setting takes 66 of CALVIN's annotations per task).",

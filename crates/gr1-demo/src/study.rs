@@ -577,11 +577,14 @@ pub fn markdown(r: &StudyReport) -> String {
     let settings = &cfg.settings;
     let _ = writeln!(
         md,
-        "# Does video pre-training help?\n\n{} seeds ({}), {} fine-tuning steps per arm, {} chains per run{}. Mean over seeds [95% bootstrap interval of the mean].\n",
+        "# Does video pre-training help?\n\n{} seeds ({}), {} fine-tuning steps per arm, {} chains per run{}{}. Mean over seeds [95% bootstrap interval of the mean].\n",
         cfg.seeds.len(),
         cfg.seeds.iter().map(|s| s.to_string()).collect::<Vec<_>>().join(", "),
         cfg.base.finetune_steps,
         cfg.base.chains,
+        cfg.base
+            .trunk
+            .map_or(String::new(), |t| format!(", a {t} trunk (width x blocks)")),
         if r.complete { "" } else { "; **incomplete**: some runs are not done yet" }
     );
     let header = |md: &mut String, first: &str| {

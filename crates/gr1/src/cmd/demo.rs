@@ -112,6 +112,10 @@ pub struct Args {
     /// Steps of the image encoder's own (MAE-style) pre-training.
     #[arg(long)]
     encoder_steps: Option<u64>,
+    /// The trunk's width and GPT-2 blocks, `WIDTHxLAYERS` (default 64x3; the paper's is
+    /// 384x12): a probe of whether a wider trunk carries video prediction and actions both.
+    #[arg(long)]
+    trunk: Option<String>,
 }
 
 fn print_table(policies: &std::collections::BTreeMap<String, gr1_sim::rollout::EvalSummary>) {
@@ -299,6 +303,9 @@ fn apply_sizes(args: &Args, cfg: &mut DemoConfig) -> Result<()> {
             "robot" => gr1_sim::clips::ClipView::Robot,
             _ => anyhow::bail!("--clip-view {v}: expected `free` or `robot`"),
         };
+    }
+    if let Some(t) = &args.trunk {
+        cfg.trunk = Some(t.parse().map_err(|e| anyhow::anyhow!("--trunk {e}"))?);
     }
     if let Some(t) = &args.tasks {
         cfg.tasks = TaskSet::from_name(t)
