@@ -328,14 +328,20 @@ impl DemoConfig {
         stages
     }
 
-    /// How much a training step of [`Self::trunk`] costs against the demo's 64 x 3 trunk: the
-    /// ratio of the trunk's and decoder's matrix work, width squared times blocks.
+    /// How much a training step of [`Self::trunk`] costs against the demo's 64 x 3 trunk. Of
+    /// the ratio `r` of the trunk's and decoder's matrix work (width squared times blocks) a
+    /// step pays `(r + 2) / 3`: the rest of a step (the resampler, the losses, the optimiser's
+    /// other parts, the data) does not grow with the trunk. Fitted to 128 x 3 (r = 4) on the
+    /// 2-core EPYC: fine-tuning 2.1 times as long, pre-training 2.6.
     pub fn trunk_cost(&self) -> f64 {
         let m = Self::model();
         let work = |w: usize, l: usize| (w * w * (l + m.decoder.depth)) as f64;
         match self.trunk {
             None => 1.0,
-            Some(t) => work(t.width, t.layers) / work(m.hidden_size, m.transformer.n_layer),
+            Some(t) => {
+                let r = work(t.width, t.layers) / work(m.hidden_size, m.transformer.n_layer);
+                (r + 2.0) / 3.0
+            }
         }
     }
 
@@ -404,7 +410,7 @@ mod tests {
         assert_eq!(m.mae, DemoConfig::model().mae);
         assert_eq!(m.clip, DemoConfig::model().clip);
         // 4 times the width squared, 8 blocks against 5 (the decoder's 2 included).
-        assert!((wide.trunk_cost() - 4.0 * 8.0 / 5.0).abs() < 1e-12);
+        assert!((wide.trunk_cost() - (4.0 * 8.0 / 5.0 + 2.0) / 3.0).abs() < 1e-12);
         // A run without the override serialises as before (rows of earlier studies still
         // match), and one with it records it.
         assert!(!serde_json::to_string(&plain).unwrap().contains("trunk"));
