@@ -938,6 +938,31 @@ fn demo_refuses_a_data_fraction_outside_0_to_1() {
 }
 
 #[test]
+fn demo_refuses_a_malformed_trunk() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("d");
+    for (t, expected) in [
+        ("128", "--trunk 128: expected WIDTHxLAYERS, e.g. 128x6"),
+        (
+            "100x3",
+            "--trunk 100x3: the width 100 must be a multiple of 16",
+        ),
+        ("128x0", "--trunk 128x0: 0 layers, expected 1 to 24"),
+    ] {
+        let (ok, text) = gr1(&[
+            "demo",
+            "--quick",
+            "--out",
+            out.to_str().unwrap(),
+            "--trunk",
+            t,
+        ]);
+        assert!(!ok && text.contains(expected), "{t}: {text}");
+    }
+    assert!(!out.exists());
+}
+
+#[test]
 fn demo_study_refuses_flags_that_its_settings_choose() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("s");
