@@ -184,13 +184,37 @@ def success_in_a_row(results):
     return [sum(r >= k for r in results) / n for k in range(1, 6)]
 
 
+def wilson_interval(successes, attempts, z=1.959964):
+    """The 95% Wilson score interval of a success rate (sound at the small counts a task gets)."""
+    if attempts == 0:
+        return [0.0, 1.0]
+    p, n = successes / attempts, attempts
+    d = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / d
+    half = z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / d
+    return [float(max(0.0, centre - half)), float(min(1.0, centre + half))]
+
+
+def bootstrap_interval(values, resamples=10000, seed=0):
+    """The 95% percentile bootstrap interval of the mean, resampling chains (a fixed seed, so a
+    report is reproducible)."""
+    a = np.asarray(values, dtype=float)
+    if len(a) == 0:
+        return [0.0, 0.0]
+    means = a[np.random.default_rng(seed).integers(0, len(a), (resamples, len(a)))].mean(axis=1)
+    return [float(v) for v in np.percentile(means, [2.5, 97.5])]
+
+
 def chain_scores(results, successes, attempts):
-    """The report's score fields from the chain lengths and the per-task counts."""
+    """The report's score fields from the chain lengths and the per-task counts, with 95%
+    intervals: a bootstrap over chains for Avg. Len., Wilson's for each task's rate."""
     return {
         "num_chains": len(results),
         "success_in_a_row": success_in_a_row(results),
         "avg_len": float(np.mean(results)),
+        "avg_len_ci95": bootstrap_interval(results),
         "per_task": {t: successes[t] / attempts[t] for t in sorted(attempts)},
+        "per_task_ci95": {t: wilson_interval(successes.get(t, 0), attempts[t]) for t in sorted(attempts)},
         "successes": dict(successes),
         "attempts": dict(attempts),
         "chain_lengths": results,
@@ -205,8 +229,13 @@ def write_report(out, report):
     span = ", ".join(f"{a}..{b}" for a, b in report["spans"]) if "spans" in report else f"{report['start']}..{report['start'] + len(results) - 1}"
     md = [f"Chains: {report['chains']}, {span}", "", "| chains | 1 | 2 | 3 | 4 | 5 | Avg. Len. |", "| --- | --- | --- | --- | --- | --- | --- |"]
     md.append(f"| {len(results)} | " + " | ".join(f"{v * 100:.1f}%" for v in sr) + f" | {np.mean(results):.2f} |")
-    md += ["", "| task | success | attempts |", "| --- | --- | --- |"]
-    md += [f"| {t} | {successes.get(t, 0) / attempts[t] * 100:.1f}% ({successes.get(t, 0)}/{attempts[t]}) | {attempts[t]} |" for t in sorted(attempts)]
+    lo, hi = bootstrap_interval(results)
+    md += ["", f"Avg. Len. {np.mean(results):.2f}, 95% interval [{lo:.2f}, {hi:.2f}] (bootstrap over the {len(results)} chains)"]
+    md += ["", "| task | success | attempts | 95% interval (Wilson) |", "| --- | --- | --- | --- |"]
+    for t in sorted(attempts):
+        k, n = successes.get(t, 0), attempts[t]
+        lo, hi = wilson_interval(k, n)
+        md.append(f"| {t} | {k / n * 100:.1f}% ({k}/{n}) | {n} | {lo * 100:.0f}-{hi * 100:.0f}% |")
     md += ["", f"{report['steps']} steps: env {report['env_step_ms']:.1f} ms/step, policy (round trip) {report['policy_step_ms']:.1f} ms/step, wall {report['wall_s']:.0f} s"]
     atomic_write(out / "results.md", lambda f: f.write(("\n".join(md) + "\n").encode()))
     print("\n".join(md))

@@ -94,6 +94,16 @@ fn merged_parts_give_the_report_of_all_their_chains() {
     assert_eq!(report["attempts"]["open_drawer"], 5);
     assert_eq!(report["successes"]["open_drawer"], 4);
     assert_eq!(report["per_task"]["open_drawer"], 0.8);
+    // 95% intervals: Wilson's for 4 of 5 is [0.376, 0.964]; the bootstrap over the five chains
+    // brackets their mean 2.2 inside the range of the lengths.
+    let wilson = &report["per_task_ci95"]["open_drawer"];
+    for (bound, want) in [(0, 0.3755), (1, 0.9638)] {
+        let got = wilson[bound].as_f64().unwrap();
+        assert!((got - want).abs() < 1e-3, "{wilson}");
+    }
+    let ci = &report["avg_len_ci95"];
+    let (lo, hi) = (ci[0].as_f64().unwrap(), ci[1].as_f64().unwrap());
+    assert!(0.0 < lo && lo < 2.2 && 2.2 < hi && hi < 5.0, "{ci}");
     // Parts ran side by side: wall is the longest, process time the sum; step times are
     // weighted by the steps each part timed.
     assert_eq!(report["wall_s"], 300.0);
@@ -108,7 +118,14 @@ fn merged_parts_give_the_report_of_all_their_chains() {
         md.contains("| 5 | 80.0% | 60.0% | 40.0% | 20.0% | 20.0% | 2.20 |"),
         "{md}"
     );
-    assert!(md.contains("| open_drawer | 80.0% (4/5) | 5 |"), "{md}");
+    assert!(
+        md.contains("| open_drawer | 80.0% (4/5) | 5 | 38-96% |"),
+        "{md}"
+    );
+    assert!(
+        md.contains(&format!("Avg. Len. 2.20, 95% interval [{lo:.2}, {hi:.2}]")),
+        "{md}"
+    );
 }
 
 #[test]
