@@ -229,12 +229,12 @@ def write_report(out, report):
     span = ", ".join(f"{a}..{b}" for a, b in report["spans"]) if "spans" in report else f"{report['start']}..{report['start'] + len(results) - 1}"
     md = [f"Chains: {report['chains']}, {span}", "", "| chains | 1 | 2 | 3 | 4 | 5 | Avg. Len. |", "| --- | --- | --- | --- | --- | --- | --- |"]
     md.append(f"| {len(results)} | " + " | ".join(f"{v * 100:.1f}%" for v in sr) + f" | {np.mean(results):.2f} |")
-    lo, hi = bootstrap_interval(results)
+    lo, hi = report["avg_len_ci95"]
     md += ["", f"Avg. Len. {np.mean(results):.2f}, 95% interval [{lo:.2f}, {hi:.2f}] (bootstrap over the {len(results)} chains)"]
     md += ["", "| task | success | attempts | 95% interval (Wilson) |", "| --- | --- | --- | --- |"]
     for t in sorted(attempts):
         k, n = successes.get(t, 0), attempts[t]
-        lo, hi = wilson_interval(k, n)
+        lo, hi = report["per_task_ci95"][t]
         md.append(f"| {t} | {k / n * 100:.1f}% ({k}/{n}) | {n} | {lo * 100:.0f}-{hi * 100:.0f}% |")
     md += ["", f"{report['steps']} steps: env {report['env_step_ms']:.1f} ms/step, policy (round trip) {report['policy_step_ms']:.1f} ms/step, wall {report['wall_s']:.0f} s"]
     atomic_write(out / "results.md", lambda f: f.write(("\n".join(md) + "\n").encode()))
