@@ -20,6 +20,7 @@ use serde::{Deserialize, Serialize};
 
 /// OpenAI CLIP's text-side constructor arguments (`clip.model.CLIP`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct ClipTextConfig {
     /// Width of the projected feature (512 for ViT-B/32; `lang_feat_dim` in GR-1).
     pub embed_dim: usize,

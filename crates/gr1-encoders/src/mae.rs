@@ -18,6 +18,7 @@ use serde::{Deserialize, Serialize};
 
 /// Constructor arguments of the MAE ViT encoder.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct MaeConfig {
     /// Input side in pixels (224).
     pub img_size: usize,

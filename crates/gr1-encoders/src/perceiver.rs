@@ -19,6 +19,7 @@ use serde::{Deserialize, Serialize};
 
 /// Constructor arguments of `PerceiverResampler`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct PerceiverResamplerConfig {
     /// Token width of media and latents (MAE width, 768).
     pub dim: usize,

@@ -12,6 +12,7 @@ use serde::{Deserialize, Serialize};
 
 /// Sizes of the state encoder.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct StateEncoderConfig {
     /// Arm state width (`state_dim - 1` = 6).
     pub arm_dim: usize,

@@ -13,6 +13,7 @@ use serde::{Deserialize, Serialize};
 
 /// Sizes of the action head.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct ActionHeadConfig {
     /// Width of the \[ACT\] token (H, 384).
     pub hidden_size: usize,

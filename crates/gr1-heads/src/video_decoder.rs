@@ -20,6 +20,7 @@ use crate::sincos::sincos_2d;
 
 /// Hyper-parameters of the decoder.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct VideoDecoderConfig {
     /// Token width H (384).
     pub hidden_size: usize,

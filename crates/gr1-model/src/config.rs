@@ -16,6 +16,7 @@ use crate::error::{Error, Result};
 
 /// Which outputs a forward pass computes (the official `training_target` list).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct TrainingTargets {
     /// Arm and gripper actions from the \[ACT\] query.
     pub act_pred: bool,
@@ -64,6 +65,7 @@ impl TrainingTargets {
 
 /// The whole GR-1 configuration.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct Gr1Config {
     /// Width H of the trunk and every GR-1 embedding (`embed_dim`, 384).
     pub hidden_size: usize,
@@ -569,13 +571,6 @@ fn clip_from_json(v: &Value, file: &str) -> Result<ClipTextConfig> {
 fn mae_from_json(v: &Value, file: &str) -> Result<MaeConfig> {
     let mut v = v.clone();
     if let Some(obj) = v.as_object_mut() {
-        // timm's `img_size` may be given as a one-element list (`img_size=[224]`).
-        if let Some(Value::Array(a)) = obj.get("img_size").cloned() {
-            if let Some(first) = a.first() {
-                obj.insert("img_size".into(), first.clone());
-            }
-        }
-        obj.entry("layer_norm_eps").or_insert(Value::from(1e-6));
         if let Some(n) = obj.get("num_classes").and_then(Value::as_u64) {
             if n != 0 {
                 return Err(Error::Config {
@@ -585,6 +580,17 @@ fn mae_from_json(v: &Value, file: &str) -> Result<MaeConfig> {
                 });
             }
         }
+        // The timm constructor takes more arguments than GR-1 reads (`num_classes`,
+        // `global_pool`, ...): keep MaeConfig's own, since it refuses any other key.
+        let known = serde_json::to_value(MaeConfig::vit_base_patch16()).expect("a JSON object");
+        obj.retain(|k, _| known.get(k).is_some());
+        // timm's `img_size` may be given as a one-element list (`img_size=[224]`).
+        if let Some(Value::Array(a)) = obj.get("img_size").cloned() {
+            if let Some(first) = a.first() {
+                obj.insert("img_size".into(), first.clone());
+            }
+        }
+        obj.entry("layer_norm_eps").or_insert(Value::from(1e-6));
     }
     serde_json::from_value(v).map_err(|e| Error::Config {
         file: file.to_string(),

@@ -17,6 +17,7 @@ pub enum Stage {
 
 /// Weights of the loss terms.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct LossWeights {
     /// Smooth-L1 on the 6 arm values.
     pub arm: f64,
@@ -50,6 +51,7 @@ pub enum TextEncoderInit {
 
 /// Hyper-parameters of a run.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct TrainConfig {
     /// Pre-training or fine-tuning.
     pub stage: Stage,

@@ -24,6 +24,7 @@ pub const MASKED_SCORE: f64 = -1e4;
 
 /// Hyper-parameters of the trunk, named as in `transformers.GPT2Config`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct Gpt2Config {
     /// Hidden size H (GR-1: `embed_dim` 384).
     pub n_embd: usize,

@@ -986,3 +986,56 @@ fn demo_study_refuses_flags_that_its_settings_choose() {
     assert!(!ok && text.contains("--study"), "{text}");
     assert!(!out.exists());
 }
+
+#[test]
+fn a_misspelled_key_in_a_config_is_refused_naming_the_file_and_the_key() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = gr1_testkit::fixture("calvin/training");
+    let models = gr1_testkit::repo_root().join("models");
+    // The shipped CALVIN recipe with `max_steps` misspelled: without the check, the run would
+    // silently train all 100 epochs.
+    let train = std::fs::read_to_string(models.join("gr1-calvin-sim.train.json")).unwrap();
+    assert!(train.contains("\"max_steps\""));
+    let bad_train = dir.path().join("bad.train.json");
+    std::fs::write(&bad_train, train.replace("\"max_steps\"", "\"max_step\"")).unwrap();
+    let model = std::fs::read_to_string(models.join("gr1-tiny.json")).unwrap();
+    let bad_model = dir.path().join("bad-model.json");
+    std::fs::write(&bad_model, model.replacen("\"seq_len\"", "\"seq_lne\"", 1)).unwrap();
+    // A key inside a part: the image encoder's.
+    let bad_part = dir.path().join("bad-part.json");
+    std::fs::write(
+        &bad_part,
+        model.replacen("\"img_size\"", "\"img_sise\": 1, \"img_size\"", 1),
+    )
+    .unwrap();
+    let good_train = models.join("gr1-calvin-sim.train.json");
+    for (config, train_config, file, key) in [
+        (
+            models.join("gr1-tiny.json"),
+            &bad_train,
+            "bad.train.json",
+            "max_step",
+        ),
+        (bad_model.clone(), &good_train, "bad-model.json", "seq_lne"),
+        (bad_part.clone(), &good_train, "bad-part.json", "img_sise"),
+    ] {
+        let out = dir.path().join("run");
+        let (ok, text) = gr1(&[
+            "finetune",
+            "--data",
+            data.to_str().unwrap(),
+            "--config",
+            config.to_str().unwrap(),
+            "--train-config",
+            train_config.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ]);
+        assert!(!ok, "{text}");
+        assert!(
+            text.contains(file) && text.contains(&format!("unknown field `{key}`")),
+            "{text}"
+        );
+        assert!(!out.join("checkpoints").exists(), "{text}");
+    }
+}
