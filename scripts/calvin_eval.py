@@ -227,7 +227,12 @@ def write_report(out, report):
     sr, results = report["success_in_a_row"], report["chain_lengths"]
     successes, attempts = report["successes"], report["attempts"]
     span = ", ".join(f"{a}..{b}" for a, b in report["spans"]) if "spans" in report else f"{report['start']}..{report['start'] + len(results) - 1}"
-    md = [f"Chains: {report['chains']}, {span}", "", "| chains | 1 | 2 | 3 | 4 | 5 | Avg. Len. |", "| --- | --- | --- | --- | --- | --- | --- |"]
+    phrasings = report.get("instructions", "validation")
+    if phrasings == "validation":
+        phrasings = "new_playtable_validation.yaml's first (CALVIN's evaluation)"
+    else:
+        phrasings = "; ".join(f"{t}: \"{p}\"" for t, p in sorted(phrasings.items())) + " (--instructions; the others the validation ones)"
+    md = [f"Chains: {report['chains']}, {span}", f"Instructions: {phrasings}", "", "| chains | 1 | 2 | 3 | 4 | 5 | Avg. Len. |", "| --- | --- | --- | --- | --- | --- | --- |"]
     md.append(f"| {len(results)} | " + " | ".join(f"{v * 100:.1f}%" for v in sr) + f" | {np.mean(results):.2f} |")
     lo, hi = report["avg_len_ci95"]
     md += ["", f"Avg. Len. {np.mean(results):.2f}, 95% interval [{lo:.2f}, {hi:.2f}] (bootstrap over the {len(results)} chains)"]
@@ -261,9 +266,11 @@ def merge(dirs, out):
             raise SystemExit(f"--merge: {path} lacks field(s) {', '.join(missing)}; expected calvin_eval.py's results.json")
         parts.append((path, part))
     parts.sort(key=lambda p: p[1]["start"])
+    for _, part in parts:
+        part.setdefault("instructions", "validation")
     first_path, first = parts[0]
     for path, part in parts[1:]:
-        for field in ("chains", "calvin_env_commit", "server"):
+        for field in ("chains", "calvin_env_commit", "server", "instructions"):
             if part[field] != first[field]:
                 raise SystemExit(f"--merge: {path} field `{field}` is {part[field]!r}, but {first_path} has {first[field]!r}; expected the same evaluation split by --start")
     spans = [(p["start"], p["start"] + len(p["chain_lengths"]) - 1) for _, p in parts]
@@ -290,11 +297,30 @@ def merge(dirs, out):
         "steps": steps,
         "timed_steps": sum(timed),
         "calvin_env_commit": first["calvin_env_commit"],
+        "instructions": first["instructions"],
         "server": first["server"],
         "parts": [str(path.parent) for path, _ in parts],
     }
     out.mkdir(parents=True, exist_ok=True)
     write_report(out, report)
+
+
+def read_instructions(path):
+    """The `--instructions` file: a JSON object of task name -> instruction, both non-empty
+    strings. A SystemExit names the file and the entry that is wrong."""
+    path = Path(path)
+    try:
+        value = json.loads(path.read_text())
+    except OSError as e:
+        raise SystemExit(f"--instructions: cannot read {path} ({e})")
+    except json.JSONDecodeError as e:
+        raise SystemExit(f"--instructions: {path} is not JSON ({e})")
+    if not isinstance(value, dict) or not value:
+        raise SystemExit(f"--instructions: {path} holds {type(value).__name__}; expected a non-empty object of task name -> instruction")
+    for task, text in value.items():
+        if not isinstance(text, str) or not text.strip():
+            raise SystemExit(f"--instructions: {path} field `{task}` is {text!r}; expected a non-empty instruction")
+    return value
 
 
 def main():
@@ -315,6 +341,7 @@ def main():
     args = ap.parse_args()
     if args.merge:
         return merge(args.merge, Path(args.out))
+    overrides = read_instructions(args.instructions) if args.instructions else None
     if not args.calvin_root:
         ap.error("set CALVIN_ROOT or pass --calvin-root")
     root = Path(args.calvin_root).expanduser()
@@ -328,8 +355,11 @@ def main():
     task_oracle = hydra.utils.instantiate(OmegaConf.load(conf / "callbacks/rollout/tasks/new_playtable_tasks.yaml"))
     annotations = OmegaConf.load(conf / "annotations/new_playtable_validation.yaml")
     instructions = {task: str(annotations[task][0]) for task in annotations}
-    if args.instructions:
-        instructions.update(json.loads(Path(args.instructions).read_text()))
+    if overrides:
+        unknown = sorted(set(overrides) - set(instructions))
+        if unknown:
+            raise SystemExit(f"--instructions: {args.instructions} names task(s) {', '.join(unknown)}; expected tasks of new_playtable_validation.yaml")
+        instructions.update(overrides)
     import calvin_env
 
     env_root = Path(args.calvin_env_root) if args.calvin_env_root else Path(calvin_env.__file__).resolve().parents[1]
@@ -351,6 +381,9 @@ def main():
     # Each finished chain is appended to chains.jsonl; a stopped evaluation started again with
     # the same chains goes on after the last finished one.
     key = {"chains": args.tasks or "official", "start": args.start, "calvin_env_commit": calvin_env_commit(env_root)}
+    if overrides:
+        # Other phrasings are another evaluation: never resumed into the validation one.
+        key["instructions"] = overrides
     progress = out / "chains.jsonl"
     finished = []
     if progress.exists():
@@ -417,6 +450,7 @@ def main():
         "steps": steps,
         "timed_steps": timed_steps,
         "calvin_env_commit": calvin_env_commit(env_root),
+        "instructions": overrides or "validation",
         "server": {k: (v.decode() if isinstance(v, bytes) else v) for k, v in client.metadata.items() if not isinstance(v, (list, dict))},
     }
     write_report(out, report)

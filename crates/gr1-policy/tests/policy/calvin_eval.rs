@@ -115,6 +115,10 @@ fn merged_parts_give_the_report_of_all_their_chains() {
     let md = std::fs::read_to_string(out.join("results.md")).unwrap();
     assert!(md.contains("0..2, 3..4"), "{md}");
     assert!(
+        md.contains("Instructions: new_playtable_validation.yaml's first"),
+        "{md}"
+    );
+    assert!(
         md.contains("| 5 | 80.0% | 60.0% | 40.0% | 20.0% | 20.0% | 2.20 |"),
         "{md}"
     );
@@ -150,6 +154,14 @@ fn parts_of_different_evaluations_or_overlapping_chains_are_refused() {
         "starts at chain 2, inside the previous part (up to chain 2)",
     );
     refused(&py, &[&a, &c], &out, "field `server`");
+    // Another phrasing of the tasks is another evaluation (reports without the field are
+    // CALVIN's validation phrasings).
+    part(&c, 3, &[1], "gr1");
+    let path = c.join("results.json");
+    let mut other: Value = serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    other["instructions"] = json!({"open_drawer": "open the drawer"});
+    std::fs::write(&path, other.to_string()).unwrap();
+    refused(&py, &[&a, &c], &out, "field `instructions`");
     let missing = tmp.path().join("missing");
     refused(
         &py,
@@ -163,4 +175,37 @@ fn parts_of_different_evaluations_or_overlapping_chains_are_refused() {
         !out.join("results.json").exists(),
         "a refused merge wrote a report"
     );
+}
+
+#[test]
+fn a_bad_instructions_file_is_refused_naming_the_file_and_the_entry() {
+    let Some(py) = gr1_testkit::python_with(&["numpy", "msgpack", "websockets"]) else {
+        return;
+    };
+    let tmp = tempfile::tempdir().unwrap();
+    let file = tmp.path().join("phrasings.json");
+    for (text, message) in [
+        (
+            "[\"open the drawer\"]",
+            "holds list; expected a non-empty object",
+        ),
+        (
+            "{\"open_drawer\": 3}",
+            "field `open_drawer` is 3; expected a non-empty instruction",
+        ),
+        ("{\"open_drawer\": \" \"}", "field `open_drawer` is ' '"),
+        ("{\"open_drawer\": ", "phrasings.json is not JSON"),
+    ] {
+        std::fs::write(&file, text).unwrap();
+        // Checked before calvin_env is needed: no --calvin-root here.
+        let run = Command::new(&py)
+            .arg(gr1_testkit::repo_root().join("scripts/calvin_eval.py"))
+            .arg("--instructions")
+            .arg(&file)
+            .env_remove("CALVIN_ROOT")
+            .output()
+            .unwrap();
+        assert!(!run.status.success(), "{text}: {}", stderr(&run));
+        assert!(stderr(&run).contains(message), "{text}: {}", stderr(&run));
+    }
 }
