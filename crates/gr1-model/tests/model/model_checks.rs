@@ -247,14 +247,27 @@ fn model_configs_in_the_repository_match_the_presets() {
         let cfg = gr1_model::io::read_config(&dir.join(file)).unwrap();
         assert_eq!(cfg, preset, "{file}");
     }
-    // The demo's small world configuration builds a model.
-    let cfg = gr1_model::io::read_config(&dir.join("gr1-demo.json")).unwrap();
-    let (model, _) = gr1_model::build_model(
-        &cfg,
-        &gr1_model::WeightStore::seeded(0),
-        &Device::Cpu,
-        Kernels::FAST,
-    )
-    .unwrap();
-    assert_eq!(model.config().mae.img_size, 48);
+    // The small configurations, the demo's and real CALVIN's on a 2-core CPU, build a model at
+    // the image size and patch their documents state.
+    for (file, img_size, patch_size, hand) in [
+        ("gr1-demo.json", 48, 8, false),
+        ("gr1-calvin-sim.json", 64, 8, true),
+        ("gr1-calvin-sim-128.json", 128, 16, true),
+    ] {
+        let cfg = gr1_model::io::read_config(&dir.join(file)).unwrap();
+        let (model, _) = gr1_model::build_model(
+            &cfg,
+            &gr1_model::WeightStore::seeded(0),
+            &Device::Cpu,
+            Kernels::FAST,
+        )
+        .unwrap();
+        let mae = &model.config().mae;
+        assert_eq!(
+            (mae.img_size, mae.patch_size),
+            (img_size, patch_size),
+            "{file}"
+        );
+        assert_eq!(model.config().use_hand_rgb, hand, "{file}");
+    }
 }
