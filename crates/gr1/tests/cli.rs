@@ -1016,8 +1016,8 @@ fn a_misspelled_key_in_a_config_is_refused_naming_the_file_and_the_key() {
             "bad.train.json",
             "max_step",
         ),
-        (bad_model.clone(), &good_train, "bad-model.json", "seq_lne"),
-        (bad_part.clone(), &good_train, "bad-part.json", "img_sise"),
+        (bad_model, &good_train, "bad-model.json", "seq_lne"),
+        (bad_part, &good_train, "bad-part.json", "img_sise"),
     ] {
         let out = dir.path().join("run");
         let (ok, text) = gr1(&[
