@@ -97,6 +97,9 @@ pub struct TrainConfig {
     pub text_encoder_init: TextEncoderInit,
     /// Random-shift augmentation of the robot frames.
     pub augment: bool,
+    /// Re-phrasing of the training instructions ([`crate::language`]); none when absent.
+    #[serde(default)]
+    pub language_augment: Option<crate::language::LanguageAugment>,
     /// Seed of initialisation, shuffling, augmentation and dropout.
     pub seed: u64,
     /// Stop after this many optimiser steps (all epochs when None).
@@ -138,6 +141,7 @@ impl TrainConfig {
             standardise_inputs: false,
             text_encoder_init: TextEncoderInit::Random,
             augment: true,
+            language_augment: None,
             seed: 0,
             max_steps: None,
             checkpoint_every: 500,

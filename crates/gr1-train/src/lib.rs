@@ -5,9 +5,11 @@
 //! on robot data ([`Stage::Finetune`]), with the losses of [`losses`], AdamW with decay groups
 //! and gradient clipping ([`optim`]), warm-up + cosine schedule ([`schedule`]), gradient
 //! accumulation, reproducible dropout, atomic, resumable checkpoints ([`checkpoint`]), input
-//! standardisation folded into the layers of a fresh model ([`standardise`]), and a cache of the
-//! frozen encoders' outputs so that training runs the trunk only ([`feature_cache`]), and data
-//! parallelism over ranks that sum their gradients through a [`dist::Collective`].
+//! standardisation folded into the layers of a fresh model ([`standardise`]), instruction
+//! re-phrasing for a text tower that does not carry over to new phrasings ([`language`]), a
+//! cache of the frozen encoders' outputs so that training runs the trunk only
+//! ([`feature_cache`]), and data parallelism over ranks that sum their gradients through a
+//! [`dist::Collective`].
 //!
 //! ```
 //! use gr1_encoders::ClipTokenizer;
@@ -29,6 +31,7 @@ pub mod encoder_pretraining;
 pub mod error;
 pub mod feature_cache;
 pub mod images;
+pub mod language;
 pub mod losses;
 pub mod optim;
 pub mod run;

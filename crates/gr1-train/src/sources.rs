@@ -116,7 +116,8 @@ pub enum Subset {
 }
 
 /// Opens `path` as the training data of `stage` for `model` (windows of `model.seq_len`, frames
-/// at the image encoder's size, `cfg.delta_t`, `cfg.augment`); `subset` draws part of the
+/// at the image encoder's size, `cfg.delta_t`, `cfg.augment`, instructions re-phrased per
+/// `cfg.language_augment`: open validation data without it); `subset` draws part of the
 /// annotations ([`Subset`]); `mapping` is a LeRobot dataset's. Clips
 /// without frames are skipped and counted in the second value.
 pub fn open_source(
@@ -186,14 +187,27 @@ pub fn open_source(
                 }
                 .into());
             }
-            Ok((
-                Arc::new(WindowSource {
-                    source,
-                    windows: w,
-                    cfg: wc,
-                }),
-                0,
-            ))
+            let phrasings = cfg.language_augment.map(|_| {
+                crate::language::Phrasings::new(segments.iter().map(|&i| {
+                    let s = &source.segments()[i];
+                    (s.task.as_str(), s.instruction.as_str())
+                }))
+            });
+            let windows: Arc<dyn SampleSource> = Arc::new(WindowSource {
+                source,
+                windows: w,
+                cfg: wc,
+            });
+            Ok(match (cfg.language_augment, phrasings) {
+                (Some(aug), Some(p)) => {
+                    aug.check().map_err(crate::TrainError::Config)?;
+                    (
+                        Arc::new(crate::language::AugmentLanguage::new(windows, aug, p)),
+                        0,
+                    )
+                }
+                _ => (windows, 0),
+            })
         }
     }
 }

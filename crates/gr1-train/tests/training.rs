@@ -740,6 +740,55 @@ fn a_bag_of_words_text_encoder_ignores_word_order_but_not_words() {
     assert!(features(&loaded, reordered) > 1e-3);
 }
 
+#[test]
+fn language_augmentation_rephrases_training_instructions_from_their_task_only() {
+    let data = gr1_testkit::fixture("calvin/training");
+    let model = Gr1Config::tiny();
+    let open = |language_augment| {
+        let c = TrainConfig {
+            language_augment,
+            ..cfg()
+        };
+        gr1_train::sources::open_source(&data, Stage::Finetune, &model, &c, None, None)
+            .unwrap()
+            .0
+    };
+    let plain = open(None);
+    let aug = gr1_train::language::LanguageAugment {
+        mix: 1.0,
+        word_dropout: 0.3,
+    };
+    let augmented = open(Some(aug));
+    assert_eq!(plain.len(), augmented.len());
+    let mut changed = 0;
+    let items: Vec<(usize, u64)> = (0..plain.len()).map(|i| (i, 11 + i as u64)).collect();
+    let batch = augmented.load_batch(&items);
+    for (&(i, seed), b) in items.iter().zip(batch) {
+        let (p, a, b) = (
+            plain.load(i, seed).unwrap(),
+            augmented.load(i, seed).unwrap(),
+            b.unwrap(),
+        );
+        // The same draw one by one and in a batch; the frames are untouched.
+        assert_eq!(a.instruction, b.instruction);
+        assert_eq!(a.static_frames, p.static_frames);
+        assert!(!a.instruction.is_empty());
+        for w in a.instruction.split_whitespace() {
+            assert!(
+                p.instruction.split_whitespace().any(|x| x == w),
+                "{w} not in {p:?}",
+                p = p.instruction
+            );
+        }
+        changed += usize::from(a.instruction != p.instruction);
+    }
+    assert!(
+        changed * 2 > plain.len(),
+        "{changed} of {} re-phrased",
+        plain.len()
+    );
+}
+
 /// A source that panics while loading one item, as a bug in a user's reader would.
 struct PanicsAt {
     inner: Arc<WindowSource>,

@@ -988,7 +988,7 @@ fn demo_study_refuses_flags_that_its_settings_choose() {
 }
 
 #[test]
-fn a_misspelled_key_in_a_config_is_refused_naming_the_file_and_the_key() {
+fn a_misspelled_key_or_bad_value_in_a_config_is_refused_naming_the_file() {
     let dir = tempfile::tempdir().unwrap();
     let data = gr1_testkit::fixture("calvin/training");
     let models = gr1_testkit::repo_root().join("models");
@@ -1008,16 +1008,34 @@ fn a_misspelled_key_in_a_config_is_refused_naming_the_file_and_the_key() {
         model.replacen("\"img_size\"", "\"img_sise\": 1, \"img_size\"", 1),
     )
     .unwrap();
+    // A value out of range: dropping every word would leave no instruction.
+    let bad_value = dir.path().join("bad-value.train.json");
+    std::fs::write(
+        &bad_value,
+        train.replacen(
+            "\"augment\"",
+            "\"language_augment\": {\"mix\": 0.5, \"word_dropout\": 1.0}, \"augment\"",
+            1,
+        ),
+    )
+    .unwrap();
     let good_train = models.join("gr1-calvin-sim.train.json");
-    for (config, train_config, file, key) in [
+    let unknown = |key: &str| format!("unknown field `{key}`");
+    for (config, train_config, file, expected) in [
         (
             models.join("gr1-tiny.json"),
             &bad_train,
             "bad.train.json",
-            "max_step",
+            unknown("max_step"),
         ),
-        (bad_model, &good_train, "bad-model.json", "seq_lne"),
-        (bad_part, &good_train, "bad-part.json", "img_sise"),
+        (bad_model, &good_train, "bad-model.json", unknown("seq_lne")),
+        (bad_part, &good_train, "bad-part.json", unknown("img_sise")),
+        (
+            models.join("gr1-tiny.json"),
+            &bad_value,
+            "bad-value.train.json",
+            "language_augment.word_dropout is 1, expected a probability in [0, 1)".into(),
+        ),
     ] {
         let out = dir.path().join("run");
         let (ok, text) = gr1(&[
@@ -1032,10 +1050,7 @@ fn a_misspelled_key_in_a_config_is_refused_naming_the_file_and_the_key() {
             out.to_str().unwrap(),
         ]);
         assert!(!ok, "{text}");
-        assert!(
-            text.contains(file) && text.contains(&format!("unknown field `{key}`")),
-            "{text}"
-        );
+        assert!(text.contains(file) && text.contains(&expected), "{text}");
         assert!(!out.join("checkpoints").exists(), "{text}");
     }
 }

@@ -245,10 +245,17 @@ pub fn run(args: Args, stage: Stage) -> Result<ExitCode> {
         t
     } else {
         let mut cfg = match &args.train_config {
-            Some(p) => serde_json::from_str(
-                &std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?,
-            )
-            .with_context(|| format!("{} is not a train config", p.display()))?,
+            Some(p) => {
+                let cfg: TrainConfig = serde_json::from_str(
+                    &std::fs::read_to_string(p)
+                        .with_context(|| format!("reading {}", p.display()))?,
+                )
+                .with_context(|| format!("{} is not a train config", p.display()))?;
+                if let Some(Err(e)) = cfg.language_augment.map(|a| a.check()) {
+                    anyhow::bail!("{}: {e}", p.display())
+                }
+                cfg
+            }
             None if stage == Stage::Pretrain => TrainConfig::pretrain(),
             None => TrainConfig::finetune(),
         };
@@ -346,14 +353,12 @@ pub fn run(args: Args, stage: Stage) -> Result<ExitCode> {
     let val = match &inputs.val {
         Some(p) => {
             let p = resolve_data(p, &hub)?;
-            let (vs, _) = open_source(
-                &p,
-                trainer.cfg.stage,
-                &model_cfg,
-                &trainer.cfg,
-                None,
-                mapping,
-            )?;
+            // Validation asks in the data's own phrasings.
+            let val_cfg = TrainConfig {
+                language_augment: None,
+                ..trainer.cfg.clone()
+            };
+            let (vs, _) = open_source(&p, trainer.cfg.stage, &model_cfg, &val_cfg, None, mapping)?;
             validation_batches(vs.as_ref(), 4, trainer.cfg.batch_size)?
         }
         None => Vec::new(),
