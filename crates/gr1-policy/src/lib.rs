@@ -26,10 +26,12 @@
 
 pub mod bench;
 pub mod client;
+pub mod known;
 pub mod policy;
 pub mod server;
 pub mod wire;
 
 pub use client::PolicyClient;
+pub use known::KnownInstructions;
 pub use policy::{Action, Gr1Policy, Image, InferenceMode, Observation, PolicyError, StepTiming};
 pub use server::{PolicyServer, ServerConfig};

@@ -27,6 +27,8 @@ use gr1_model::{Camera, FrameTokens, Gr1, Gr1Inputs, RobotState, TokenInputs, Tr
 use gr1_preprocess::gripper_one_hot;
 use gr1_preprocess::image::preprocess_u8_hwc;
 
+use crate::known::{KnownInstructions, Snap};
+
 /// Errors of a policy step; each says which input was wrong.
 #[derive(Debug, thiserror::Error)]
 pub enum PolicyError {
@@ -44,6 +46,9 @@ pub enum PolicyError {
     /// The instruction cannot be tokenized.
     #[error(transparent)]
     Tokenizer(#[from] gr1_encoders::TokenizerError),
+    /// The known instructions cannot be used.
+    #[error("known instructions: {0}")]
+    KnownInstructions(String),
     /// The model failed.
     #[error("model: {0}")]
     Model(#[from] candle_core::Error),
@@ -141,6 +146,9 @@ pub struct Gr1Policy {
     tokenizer: Arc<ClipTokenizer>,
     mode: InferenceMode,
     instruction: Option<String>,
+    /// The phrasing the model reads the instruction as ([`Self::with_known_instructions`]).
+    snap: Option<Snap>,
+    known: Option<Arc<KnownInstructions>>,
     language: Option<Tensor>,
     history: VecDeque<Frame>,
     timing: StepTiming,
@@ -154,10 +162,24 @@ impl Gr1Policy {
             tokenizer,
             mode,
             instruction: None,
+            snap: None,
+            known: None,
             language: None,
             history: VecDeque::new(),
             timing: StepTiming::default(),
         }
+    }
+
+    /// Reads every instruction as the nearest of `known` ([`crate::known`]): for a model whose
+    /// text tower does not carry new phrasings over.
+    pub fn with_known_instructions(mut self, known: Arc<KnownInstructions>) -> Self {
+        self.known = Some(known);
+        self
+    }
+
+    /// The known phrasing the current instruction is read as, when known instructions are set.
+    pub fn snapped(&self) -> Option<&Snap> {
+        self.snap.as_ref()
     }
 
     /// The model.
@@ -184,6 +206,11 @@ impl Gr1Policy {
         self.model.core.transformer.wte().device().clone()
     }
 
+    /// What the model reads `instruction` as: the snapped phrasing, else itself.
+    fn read_as<'a>(&'a self, instruction: &'a str) -> &'a str {
+        self.snap.as_ref().map_or(instruction, |s| s.text.as_str())
+    }
+
     fn tokens(&self, text: &str) -> Result<Tensor, PolicyError> {
         let ids = self.tokenizer.encode(text, false)?;
         let n = ids.len();
@@ -192,7 +219,12 @@ impl Gr1Policy {
 
     /// Starts a subtask: clears the history and sets the instruction (encoded once in cached mode).
     pub fn reset(&mut self, instruction: &str) -> Result<(), PolicyError> {
-        let tokens = self.tokens(instruction)?; // fails early on a bad instruction
+        self.tokens(instruction)?; // fails early on a bad instruction
+        self.snap = match &self.known {
+            Some(k) => Some(k.nearest(&self.model, &self.tokenizer, instruction)?),
+            None => None,
+        };
+        let tokens = self.tokens(self.read_as(instruction))?;
         self.history.clear();
         self.language = match self.mode {
             InferenceMode::Cached => {
@@ -230,6 +262,7 @@ impl Gr1Policy {
     /// One control step: appends `obs` to the history and returns the action.
     pub fn step(&mut self, obs: &Observation) -> Result<Action, PolicyError> {
         let instruction = self.instruction.clone().ok_or(PolicyError::NoInstruction)?;
+        let instruction = self.read_as(&instruction).to_string();
         let use_hand = self.model.config().use_hand_rgb;
         if use_hand && obs.rgb_gripper.is_none() {
             return Err(PolicyError::Observation {

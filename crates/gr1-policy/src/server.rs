@@ -21,6 +21,10 @@
 //!
 //! Reply: `actions` f32 `[1, 7]` (6 relative arm values + gripper ±1), `gripper_logit` f32 `[1]`,
 //! `server_timing {infer_ms, prev_total_ms}`, `policy_timing {infer_ms, preprocess_ms}`.
+//!
+//! With [`ServerConfig::known`], each new prompt is read as the nearest known phrasing
+//! ([`crate::known`]); the server logs each prompt it reads as another phrasing, once, and the
+//! metadata's `known_instructions` counts the phrasings (0 without).
 
 use std::io::{Read as _, Write as _};
 use std::net::{TcpListener, TcpStream};
@@ -34,6 +38,7 @@ use rmpv::Value;
 use tungstenite::protocol::WebSocketConfig;
 use tungstenite::Message;
 
+use crate::known::KnownInstructions;
 use crate::policy::{Action, Gr1Policy, Image, InferenceMode, Observation};
 use crate::wire::{self, get, ndarray, WireError, WireLimits};
 
@@ -58,6 +63,8 @@ pub struct ServerConfig {
     /// The units of `observation/state` and `actions` when they are a dataset's rather than
     /// CALVIN's (a model fine-tuned on a LeRobot dataset); None: CALVIN's.
     pub units: Option<Arc<dyn StateUnits>>,
+    /// Read each prompt as the nearest of these phrasings ([`crate::known`]); None: as sent.
+    pub known: Option<Arc<KnownInstructions>>,
 }
 
 /// A robot's own state and action vectors, converted to and from the model's: the arm state
@@ -84,6 +91,7 @@ impl Default for ServerConfig {
             idle_timeout: Duration::from_secs(60),
             limits: WireLimits::default(),
             units: None,
+            known: None,
         }
     }
 }
@@ -95,6 +103,8 @@ pub struct PolicyServer {
     config: ServerConfig,
     sessions: AtomicUsize,
     connections: AtomicUsize,
+    /// Prompts already reported as read as a known phrasing (each is logged once).
+    snapped: std::sync::Mutex<std::collections::BTreeSet<String>>,
 }
 
 /// One parsed request.
@@ -194,6 +204,7 @@ impl PolicyServer {
             config,
             sessions: AtomicUsize::new(0),
             connections: AtomicUsize::new(0),
+            snapped: Default::default(),
         })
     }
 
@@ -216,6 +227,10 @@ impl PolicyServer {
                     .into(),
             ),
             ("action_horizon".into(), Value::from(1u64)),
+            (
+                "known_instructions".into(),
+                Value::from(self.config.known.as_ref().map_or(0, |k| k.texts().len()) as u64),
+            ),
             ("image_size".into(), Value::from(cfg.mae.img_size as u64)),
             ("use_wrist_image".into(), Value::from(cfg.use_hand_rgb)),
             (
@@ -363,6 +378,9 @@ impl PolicyServer {
             Arc::clone(&self.tokenizer),
             self.config.mode,
         );
+        if let Some(k) = &self.config.known {
+            policy = policy.with_known_instructions(Arc::clone(k));
+        }
         let mut prev_total_ms = 0.0;
         loop {
             let msg = match ws.read() {
@@ -425,6 +443,15 @@ impl PolicyServer {
         let req = parse_request(&value, units).map_err(|e| e.to_string())?;
         if req.reset || policy.instruction() != Some(req.prompt.as_str()) {
             policy.reset(&req.prompt).map_err(|e| e.to_string())?;
+            if let Some(snap) = policy.snapped().filter(|s| !s.exact) {
+                let mut seen = self.snapped.lock().unwrap_or_else(|e| e.into_inner());
+                if seen.insert(req.prompt.clone()) {
+                    eprintln!(
+                        "reading {:?} as the known {:?} (distance {:.3})",
+                        req.prompt, snap.text, snap.distance
+                    );
+                }
+            }
         }
         let action = policy.step(&req.observation).map_err(|e| e.to_string())?;
         let timing = policy.last_timing();

@@ -70,8 +70,10 @@ impl LanguageAugment {
     }
 }
 
-/// The distinct phrasings of each task in the training data.
-#[derive(Debug, Clone, Default)]
+/// The distinct phrasings of each task in the training data; serialised as an object of task
+/// name to phrasings (`instructions.json` of a fine-tuning checkpoint).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(transparent)]
 pub struct Phrasings {
     by_task: BTreeMap<String, Vec<String>>,
 }
@@ -87,6 +89,11 @@ impl Phrasings {
             }
         }
         Self { by_task }
+    }
+
+    /// Whether no task has a phrasing.
+    pub fn is_empty(&self) -> bool {
+        self.by_task.is_empty()
     }
 
     /// The phrasings of `task` (empty when unknown).

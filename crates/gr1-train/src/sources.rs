@@ -15,6 +15,7 @@ use gr1_model::Gr1Config;
 
 use crate::config::{Stage, TrainConfig};
 use crate::error::Result;
+use crate::language::{AugmentLanguage, Phrasings};
 
 /// One window per clip of a clip folder.
 pub struct Clips {
@@ -115,6 +116,16 @@ pub enum Subset {
     },
 }
 
+/// Training data opened by [`open_training`].
+pub struct Opened {
+    /// The samples.
+    pub source: Arc<dyn SampleSource>,
+    /// Clips without frames, skipped.
+    pub skipped: usize,
+    /// The phrasings of each task in the robot data used (none for clips).
+    pub phrasings: Phrasings,
+}
+
 /// Opens `path` as the training data of `stage` for `model` (windows of `model.seq_len`, frames
 /// at the image encoder's size, `cfg.delta_t`, `cfg.augment`, instructions re-phrased per
 /// `cfg.language_augment`: open validation data without it); `subset` draws part of the
@@ -128,19 +139,32 @@ pub fn open_source(
     subset: Option<Subset>,
     mapping: Option<&Mapping>,
 ) -> Result<(Arc<dyn SampleSource>, usize)> {
+    open_training(path, stage, model, cfg, subset, mapping).map(|o| (o.source, o.skipped))
+}
+
+/// [`open_source`], with the phrasings of the data used.
+pub fn open_training(
+    path: &Path,
+    stage: Stage,
+    model: &Gr1Config,
+    cfg: &TrainConfig,
+    subset: Option<Subset>,
+    mapping: Option<&Mapping>,
+) -> Result<Opened> {
     let size = model.mae.img_size;
     match stage {
         Stage::Pretrain => {
             let (data, skipped) = gr1_data::ego4d::ClipDataset::open(path, true)?;
-            Ok((
-                Arc::new(Clips {
+            Ok(Opened {
+                source: Arc::new(Clips {
                     data,
                     seq_len: model.seq_len,
                     delta_t: cfg.delta_t,
                     size,
                 }),
                 skipped,
-            ))
+                phrasings: Phrasings::default(),
+            })
         }
         Stage::Finetune => {
             let source = open_frames(path, mapping)?;
@@ -187,26 +211,26 @@ pub fn open_source(
                 }
                 .into());
             }
-            let phrasings = cfg.language_augment.map(|_| {
-                crate::language::Phrasings::new(segments.iter().map(|&i| {
-                    let s = &source.segments()[i];
-                    (s.task.as_str(), s.instruction.as_str())
-                }))
-            });
+            let phrasings = Phrasings::new(segments.iter().map(|&i| {
+                let s = &source.segments()[i];
+                (s.task.as_str(), s.instruction.as_str())
+            }));
             let windows: Arc<dyn SampleSource> = Arc::new(WindowSource {
                 source,
                 windows: w,
                 cfg: wc,
             });
-            Ok(match (cfg.language_augment, phrasings) {
-                (Some(aug), Some(p)) => {
+            let source: Arc<dyn SampleSource> = match cfg.language_augment {
+                Some(aug) => {
                     aug.check().map_err(crate::TrainError::Config)?;
-                    (
-                        Arc::new(crate::language::AugmentLanguage::new(windows, aug, p)),
-                        0,
-                    )
+                    Arc::new(AugmentLanguage::new(windows, aug, phrasings.clone()))
                 }
-                _ => (windows, 0),
+                None => windows,
+            };
+            Ok(Opened {
+                source,
+                skipped: 0,
+                phrasings,
             })
         }
     }

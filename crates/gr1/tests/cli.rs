@@ -541,6 +541,42 @@ fn finetune_tiny_step(out: &str, env: &[(&str, &str)]) -> (bool, String) {
 }
 
 #[test]
+fn a_checkpoint_lists_its_training_phrasings_for_serve_known_instructions() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let (ok, text) = finetune_tiny_step(run.to_str().unwrap(), &[]);
+    assert!(ok, "{text}");
+    let known = run.join("checkpoints/last/instructions.json");
+    let listed: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&known).unwrap()).unwrap();
+    assert_eq!(
+        listed,
+        serde_json::json!({
+            "move_slider_left": ["push the sliding door to the left side"],
+            "open_drawer": ["open the drawer"],
+            "turn_on_led": ["turn on the led light"],
+        })
+    );
+    let bad = dir.path().join("bad-known.json");
+    std::fs::write(&bad, r#"{"open_drawer": [""]}"#).unwrap();
+    let (ok, text) = gr1(&[
+        "serve",
+        "--model",
+        run.join("checkpoints/last").to_str().unwrap(),
+        "--port",
+        "0",
+        "--known-instructions",
+        bad.to_str().unwrap(),
+    ]);
+    assert!(!ok, "{text}");
+    assert!(
+        text.contains("bad-known.json")
+            && text.contains("`open_drawer`[0] is not a non-empty string"),
+        "{text}"
+    );
+}
+
+#[test]
 fn resume_needs_only_out_and_refuses_flags_it_would_ignore() {
     let dir = tempfile::tempdir().unwrap();
     let tiny = gr1_testkit::repo_root().join("models/gr1-tiny.json");

@@ -189,3 +189,33 @@ fn the_python_openpi_style_client_gets_the_library_actions() {
     }
     assert_eq!(steps, 4);
 }
+
+#[test]
+fn a_server_with_known_instructions_answers_a_new_phrasing_as_its_nearest() {
+    let model = model();
+    let texts = vec![
+        "open the drawer".to_string(),
+        "turn on the led light".to_string(),
+    ];
+    let known = Arc::new(gr1_policy::KnownInstructions::new(&model, &tokenizer(), texts).unwrap());
+    let (url, _server) = start(ServerConfig {
+        known: Some(Arc::clone(&known)),
+        ..ServerConfig::default()
+    });
+    let mut client = PolicyClient::connect(&url).unwrap();
+    let count =
+        gr1_policy::wire::get(client.metadata(), "known_instructions").and_then(|v| v.as_u64());
+    assert_eq!(count, Some(2));
+    let new = "please open that drawer";
+    let snap = known.nearest(&model, &tokenizer(), new).unwrap();
+    let mut local = policy(&model, InferenceMode::Cached);
+    local.reset(&snap.text).unwrap();
+    for step in 0..4 {
+        let got = actions(&client.infer(&request(step, 0, new)).unwrap()).unwrap();
+        let want = local.step(&observation(step, 0)).unwrap().to_vec();
+        for (g, w) in got.iter().zip(&want) {
+            assert!((g - w).abs() <= 1e-5, "step {step}: {got:?} vs {want:?}");
+        }
+    }
+    client.close();
+}

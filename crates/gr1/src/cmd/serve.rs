@@ -79,6 +79,11 @@ pub struct Args {
     /// Seconds a session may stay silent before it is closed and its slot freed.
     #[arg(long, default_value_t = 60)]
     idle_timeout_s: u64,
+    /// Read each prompt as the nearest of these training phrasings, in the model's own
+    /// language-token space: a JSON list, or task name to list (`instructions.json` of a
+    /// `gr1 finetune` checkpoint). For a small text tower that does not carry new phrasings.
+    #[arg(long)]
+    known_instructions: Option<PathBuf>,
     #[command(flatten)]
     speed: super::SpeedArgs,
 }
@@ -99,6 +104,21 @@ pub fn run(args: Args) -> Result<ExitCode> {
         handshake_timeout: std::time::Duration::from_secs(args.handshake_timeout_s.max(1)),
         idle_timeout: std::time::Duration::from_secs(args.idle_timeout_s.max(1)),
         units: units_of(&args.model)?,
+        known: match &args.known_instructions {
+            Some(p) => {
+                let texts =
+                    gr1_policy::known::read_known_instructions(p).map_err(anyhow::Error::msg)?;
+                let known = gr1_policy::KnownInstructions::new(&model, &tokenizer, texts)
+                    .with_context(|| format!("--known-instructions {}", p.display()))?;
+                eprintln!(
+                    "reading prompts as the nearest of {} known phrasings ({})",
+                    known.texts().len(),
+                    p.display()
+                );
+                Some(Arc::new(known))
+            }
+            None => None,
+        },
         ..ServerConfig::default()
     };
     if let Some(u) = &config.units {

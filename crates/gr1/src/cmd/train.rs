@@ -329,7 +329,11 @@ pub fn run(args: Args, stage: Stage) -> Result<ExitCode> {
         }
     };
     let model_cfg = trainer.model.config().clone();
-    let (src, skipped) = open_source(
+    let gr1_train::sources::Opened {
+        source: src,
+        skipped,
+        phrasings,
+    } = gr1_train::sources::open_training(
         &data,
         trainer.cfg.stage,
         &model_cfg,
@@ -339,6 +343,13 @@ pub fn run(args: Args, stage: Stage) -> Result<ExitCode> {
             .map(|seed| gr1_train::sources::Subset::TenPercent { seed }),
         mapping,
     )?;
+    if !phrasings.is_empty() {
+        // The phrasings the policy learns, for `gr1 serve --known-instructions`.
+        trainer.model_files.insert(
+            "instructions.json".into(),
+            serde_json::to_string_pretty(&phrasings)?,
+        );
+    }
     if let Some(m) = mapping {
         // What `gr1 serve` needs to answer in the dataset's units, in every checkpoint.
         let ds = gr1_data::lerobot::LeRobotDataset::open(&data, Some(m.clone()))?;
