@@ -232,7 +232,11 @@ def write_report(out, report):
         phrasings = "new_playtable_validation.yaml's first (CALVIN's evaluation)"
     else:
         phrasings = "; ".join(f"{t}: \"{p}\"" for t, p in sorted(phrasings.items())) + " (--instructions; the others the validation ones)"
-    md = [f"Chains: {report['chains']}, {span}", f"Instructions: {phrasings}", "", "| chains | 1 | 2 | 3 | 4 | 5 | Avg. Len. |", "| --- | --- | --- | --- | --- | --- | --- |"]
+    md = [f"Chains: {report['chains']}, {span}", f"Instructions: {phrasings}"]
+    known = report.get("server", {}).get("known_instructions", 0)
+    if known:
+        md.append(f"Policy: reads each prompt as the nearest of {known} known phrasings (gr1 serve --known-instructions)")
+    md += ["", "| chains | 1 | 2 | 3 | 4 | 5 | Avg. Len. |", "| --- | --- | --- | --- | --- | --- | --- |"]
     md.append(f"| {len(results)} | " + " | ".join(f"{v * 100:.1f}%" for v in sr) + f" | {np.mean(results):.2f} |")
     lo, hi = report["avg_len_ci95"]
     md += ["", f"Avg. Len. {np.mean(results):.2f}, 95% interval [{lo:.2f}, {hi:.2f}] (bootstrap over the {len(results)} chains)"]

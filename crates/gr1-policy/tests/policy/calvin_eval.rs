@@ -118,6 +118,7 @@ fn merged_parts_give_the_report_of_all_their_chains() {
         md.contains("Instructions: new_playtable_validation.yaml's first"),
         "{md}"
     );
+    assert!(!md.contains("Policy:"), "{md}");
     assert!(
         md.contains("| 5 | 80.0% | 60.0% | 40.0% | 20.0% | 20.0% | 2.20 |"),
         "{md}"
@@ -128,6 +129,34 @@ fn merged_parts_give_the_report_of_all_their_chains() {
     );
     assert!(
         md.contains(&format!("Avg. Len. 2.20, 95% interval [{lo:.2}, {hi:.2}]")),
+        "{md}"
+    );
+}
+
+#[test]
+fn a_report_says_when_the_server_read_prompts_as_known_phrasings() {
+    let Some(py) = gr1_testkit::python_with(&["numpy", "msgpack", "websockets"]) else {
+        return;
+    };
+    let tmp = tempfile::tempdir().unwrap();
+    let (a, b, out) = (
+        tmp.path().join("a"),
+        tmp.path().join("b"),
+        tmp.path().join("all"),
+    );
+    part(&a, 0, &[5, 3], "gr1");
+    part(&b, 2, &[1], "gr1");
+    for dir in [&a, &b] {
+        let path = dir.join("results.json");
+        let mut r: Value = serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+        r["server"]["known_instructions"] = json!(97);
+        std::fs::write(&path, r.to_string()).unwrap();
+    }
+    let run = merge(&py, &[&a, &b], &out);
+    assert!(run.status.success(), "{}", stderr(&run));
+    let md = std::fs::read_to_string(out.join("results.md")).unwrap();
+    assert!(
+        md.contains("Policy: reads each prompt as the nearest of 97 known phrasings"),
         "{md}"
     );
 }
