@@ -69,8 +69,9 @@ fn language_tokens(
 }
 
 impl KnownInstructions {
-    /// The phrasings `texts` (duplicates removed), encoded by `model`. Errors on an empty list
-    /// or a phrasing that does not tokenize.
+    /// The phrasings `texts` (duplicates removed), encoded by `model`, the model that
+    /// [`Self::nearest`] and the policy are then given. Errors on an empty list or a phrasing
+    /// that does not tokenize.
     pub fn new(
         model: &Gr1,
         tokenizer: &ClipTokenizer,
