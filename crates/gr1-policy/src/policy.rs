@@ -262,7 +262,6 @@ impl Gr1Policy {
     /// One control step: appends `obs` to the history and returns the action.
     pub fn step(&mut self, obs: &Observation) -> Result<Action, PolicyError> {
         let instruction = self.instruction.clone().ok_or(PolicyError::NoInstruction)?;
-        let instruction = self.read_as(&instruction).to_string();
         let use_hand = self.model.config().use_hand_rgb;
         if use_hand && obs.rgb_gripper.is_none() {
             return Err(PolicyError::Observation {
@@ -308,7 +307,7 @@ impl Gr1Policy {
         }
         let (arm, logit) = match self.mode {
             InferenceMode::Cached => self.act_cached()?,
-            InferenceMode::Uncached => self.act_uncached(&instruction)?,
+            InferenceMode::Uncached => self.act_uncached(self.read_as(&instruction))?,
         };
         self.timing = StepTiming {
             preprocess_ms: (t1 - t0).as_secs_f64() * 1e3,
