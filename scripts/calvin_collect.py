@@ -16,8 +16,15 @@ Two halves, so the writer can be tested where calvin_env cannot be installed:
 
 The expert drives the TCP with relative actions (CALVIN's `rel_actions`: position steps of
 up to 2 cm, orientation steps of up to 0.05 rad, gripper +-1) through way-points placed on the
-scene's own link positions as PyBullet reports them (the drawer handle, the slider handle, the
-button, the switch lever), with Gaussian noise on the way-points and the steps. Play is
+scene's own link and block positions as PyBullet reports them (the drawer handle, the slider
+handle, the button, the switch lever, each block's position and yaw), with Gaussian noise on
+the way-points and the steps. It does the 8 articulated tasks (`--tasks articulated`, the
+default) and, with `--tasks all`, 21 block tasks: pushing a block 10 cm or more left or right,
+rotating it more than 60 degrees (grasped, turned, let go), lifting it from the table or from
+the open half of the slider cabinet (tilted forward, in from the front), and putting a lifted
+block in the cabinet, in the open drawer or on another block. A task is drawn only where its
+condition holds in the reached state, as CALVIN's task conditions put them; where each block
+is comes from its contacts (`block_state`). Play is
 chained, as CALVIN's data is: each chain starts from a random initial condition of CALVIN's
 evaluation space and runs several tasks one after another from the reached state. A segment
 is kept only if the oracle reports its task (and no other) between its first and last frame;
@@ -53,6 +60,15 @@ ARTICULATED = [
     "turn_on_lightbulb",
     "turn_off_lightbulb",
 ]
+# The block tasks the expert also does (CALVIN's names): pushing and rotating a block on the
+# table, lifting it from the table or from the slider cabinet, and putting a lifted block in
+# the cabinet, in the drawer or on another block.
+COLORS = ["red", "blue", "pink"]
+BLOCKS = (
+    [f"{verb}_{c}_block_{side}" for verb in ("push", "rotate") for c in COLORS for side in ("right", "left")]
+    + [f"lift_{c}_block_{where}" for where in ("table", "slider") for c in COLORS]
+    + ["place_in_slider", "place_in_drawer", "stack_block"]
+)
 FRAME_KEYS = {
     "actions": ((7,), np.float64),
     "rel_actions": ((7,), np.float64),
@@ -314,17 +330,118 @@ class Expert:
         near = hits[hits[:, 1] < hits[:, 1].min() + 0.015]
         return np.array([near[:, 0].mean(), hits[:, 1].min(), near[:, 2].mean()])
 
+    def blocks(self):
+        """Every block's position, yaw and logical state now (see `block_state`)."""
+        info = self.env.get_info()
+        objects = info["scene_info"]["movable_objects"]
+        out = {}
+        for name, o in objects.items():
+            pos = np.array(o["current_pos"])
+            yaw = self.p.getEulerFromQuaternion(o["current_orn"])[2]
+            out[name] = (pos, yaw, block_state(o, pos, objects, info, self.table, self.links))
+        return out
+
+    def grasp_orn(self, yaw):
+        """The TCP orientation that closes the fingers across a block of this yaw: the one of
+        its four equivalent yaws nearest the start orientation."""
+        best = min((yaw + k * np.pi / 2 for k in range(-4, 5)), key=lambda y: abs(wrap(y - self.home_orn[2])))
+        return np.array([self.home_orn[0], self.home_orn[1], best])
+
     def plan(self, task, start_tcp):
-        """Way-points (position, gripper, tolerance, max steps) for one task from the TCP at
-        `start_tcp`: back off towards the robot, travel in front of the furniture, then the
-        task's own approach, contact and retreat."""
-        moves = self.task_plan(task)
+        """Way-points (position or None to stay, gripper, tolerance, max steps, orientation or
+        None for the start orientation) for one task from the TCP at `start_tcp`: back off
+        towards the robot, travel in front of the furniture, then the task's own approach,
+        contact and retreat."""
+        moves = [m if len(m) == 5 else (*m, None) for m in self.task_plan(task)]
         start = np.asarray(start_tcp, dtype=np.float64)
         if np.linalg.norm(moves[0][0] - start) > 0.08:
             back = start + np.array([0, -0.06, 0.02])
             travel = np.array([start[0], min(start[1], -0.17), 0.56])
-            moves = [(back, CLOSED, 0.03, 20), (travel, CLOSED, 0.04, 40)] + moves
+            grip = OPEN if moves[0][1] == OPEN else CLOSED
+            moves = [(back, CLOSED, 0.03, 20, None), (travel, grip, 0.04, 40, None)] + moves
         return moves
+
+    def block_plan(self, task):
+        j = lambda v: v + self.rng.normal(0, self.noise, 3)  # noqa: E731
+        blocks = self.blocks()
+        up = np.array([0, 0, 1.0])
+        if task.startswith(("push_", "rotate_", "lift_")):
+            pos, yaw, _ = blocks["block_" + task.split("_")[1]]
+        if task.startswith("push_"):
+            side = -1.0 if task.endswith("_right") else 1.0  # start on the far side of the push
+            # a block near the button is pushed left on a slant that passes behind it
+            slant = 0.5 if side > 0 and pos[0] < BUTTON_CLEAR_X else 0.0
+            way = np.array([-side, slant, 0]) / np.hypot(1, slant)
+            at = pos - 0.05 * way
+            return [
+                (j(at + 0.08 * up), CLOSED, 0.01, 60),
+                (j(at), CLOSED, 0.008, 40),
+                (at + 0.15 * way / abs(way[0]), CLOSED, 0.01, 50),  # the block goes 13 cm or more in x
+                (at + 0.15 * way / abs(way[0]) + 0.08 * up, CLOSED, 0.02, 30),
+            ]
+        if task.startswith("rotate_"):
+            orn = self.grasp_orn(yaw)
+            turned = orn + np.array([0, 0, 1.4 if task.endswith("_left") else -1.4])
+            return [
+                (j(pos + 0.10 * up), OPEN, 0.01, 60, orn),
+                (pos + 0.005 * up, OPEN, 0.008, 40, orn),
+                (None, CLOSED, 0, 8, orn),
+                (pos + 0.015 * up, CLOSED, 0.02, 60, turned),
+                (None, OPEN, 0, 8, turned),
+                (pos + 0.10 * up, OPEN, 0.02, 30, turned),
+            ]
+        if task.startswith("lift_") and task.endswith("_table"):
+            orn = self.grasp_orn(yaw)
+            return [
+                (j(pos + 0.10 * up), OPEN, 0.01, 60, orn),
+                (pos + 0.005 * up, OPEN, 0.008, 40, orn),
+                (None, CLOSED, 0, 8, orn),
+                (pos + 0.12 * up, CLOSED, 0.01, 40, orn),
+            ]
+        if task.startswith("lift_"):  # from the slider cabinet: in from the front, tilted forward
+            orn = self.grasp_orn(yaw) + np.array([0, SLIDER_PITCH, 0])
+            front = pos + np.array([0, -0.11, 0.01])
+            return [
+                (np.array([front[0], front[1] - 0.03, 0.58]), OPEN, 0.02, 60, orn),  # over the button
+                (j(front + 0.02 * up), OPEN, 0.01, 60, orn),
+                (pos + 0.01 * up, OPEN, 0.008, 40, orn),
+                (None, CLOSED, 0, 8, orn),
+                (pos + 0.05 * up, CLOSED, 0.01, 30, orn),
+                (front + 0.06 * up, CLOSED, 0.015, 40, orn),
+            ]
+        held = next(b for b in blocks.values() if b[2] == "grasped")
+        orn = self.grasp_orn(held[1])
+        if task == "place_in_slider":
+            state = logical_state(self.env.get_info())
+            x = SLIDER_LEFT_X if state["slider"] == "right" else SLIDER_RIGHT_X
+            inside = np.array([x, 0.09, 0.49])
+            orn = orn + np.array([0, SLIDER_PITCH, 0])
+            return [
+                (np.array([x, -0.07, 0.58]), CLOSED, 0.02, 60, orn),
+                (j(inside + np.array([0, -0.13, 0.01])), CLOSED, 0.015, 60, orn),
+                (inside, CLOSED, 0.01, 40, orn),
+                (None, OPEN, 0, 8, orn),
+                (inside + np.array([0, -0.13, 0.01]), OPEN, 0.02, 40, orn),
+            ]
+        if task == "place_in_drawer":
+            lo, hi = self.p.getAABB(self.table, self.links["drawer_link"], physicsClientId=self.env.cid)
+            over = np.array([(lo[0] + hi[0]) / 2, lo[1] + 0.10, hi[2] + 0.08])
+            return [
+                (j(over + 0.04 * up), CLOSED, 0.015, 60, orn),
+                (over, CLOSED, 0.01, 30, orn),
+                (None, OPEN, 0, 8, orn),
+                (over + 0.08 * up, OPEN, 0.02, 30, orn),
+            ]
+        if task == "stack_block":
+            pos, yaw, _ = next(b for b in blocks.values() if b[2] == "table")
+            orn = self.grasp_orn(yaw)
+            return [
+                (j(pos + 0.12 * up), CLOSED, 0.01, 60, orn),
+                (pos + 0.055 * up, CLOSED, 0.008, 30, orn),
+                (None, OPEN, 0, 8, orn),
+                (pos + 0.14 * up, OPEN, 0.02, 30, orn),
+            ]
+        raise CollectError(f"the expert has no plan for task `{task}`")
 
     def task_plan(self, task):
         j = lambda v: v + self.rng.normal(0, self.noise, 3)  # noqa: E731
@@ -382,11 +499,14 @@ class Expert:
                 (above + np.array([0, -0.13, -0.10]), CLOSED, 0.02, 30),
                 (above + np.array([0, -0.13, 0.0]), CLOSED, 0.03, 30),
             ]
-        raise CollectError(f"the expert has no plan for task `{task}`")
+        return self.block_plan(task)
 
-    def action(self, tcp, orn, target, gripper):
-        step = np.clip((target - tcp) / MAX_POS, -1, 1) + self.rng.normal(0, 0.05, 3)
-        rot = np.clip(wrap(self.home_orn - orn) / MAX_ORN, -1, 1)
+    def action(self, tcp, orn, target, gripper, target_orn=None):
+        """A relative action towards `target` (None: stay) and `target_orn` (None: the start
+        orientation), with noise on the position step."""
+        step = np.zeros(3) if target is None else np.clip((target - tcp) / MAX_POS, -1, 1)
+        step = step + self.rng.normal(0, 0.05, 3)
+        rot = np.clip(wrap((self.home_orn if target_orn is None else target_orn) - orn) / MAX_ORN, -1, 1)
         return np.concatenate([np.clip(step, -1, 1), rot, [gripper]])
 
 
@@ -443,6 +563,76 @@ def logical_state(info):
     }
 
 
+# The two places of the slider cabinet (x of get_env_state_for_initial_condition's blocks).
+SLIDER_LEFT_X, SLIDER_RIGHT_X = -0.24, 0.07
+BUTTON_CLEAR_X = 0.12  # a block left of this, pushed 10 cm left, would hit the button
+SLIDER_PITCH = float(os.environ.get("PITCH", "-0.5"))  # tilted forward, into the cabinet
+
+
+def block_state(o, pos, objects, info, table, links):
+    """Where a block is, in the words of CALVIN's task conditions, read from its contacts as
+    PyBullet reports them: `grasped` (held by the robot alone), `slider_left`/`slider_right`
+    (on the cabinet's plank), `drawer`, `stacked_top`/`stacked_bottom`, `table`, or `moving`."""
+    robot = info["robot_info"]["uid"]
+    touching = {(c[2], c[4]) for c in o["contacts"]}
+    bodies = {b for b, _ in touching}
+    others = {n: np.array(v["current_pos"]) for n, v in objects.items() if v["uid"] in bodies and v["uid"] != o["uid"]}
+    if bodies == {robot}:
+        return "grasped"
+    if (table, links["plank_link"]) in touching:
+        return "slider_left" if pos[0] < (SLIDER_LEFT_X + SLIDER_RIGHT_X) / 2 else "slider_right"
+    if (table, links["drawer_link"]) in touching:
+        return "drawer"
+    for other in others.values():
+        if abs(other[2] - pos[2]) > 0.03:
+            return "stacked_top" if pos[2] > other[2] else "stacked_bottom"
+    if (table, -1) in touching:
+        return "table"
+    return "moving"
+
+
+def scene_state(info, blocks):
+    """The logical state the task conditions read: the articulated part from the joints and
+    the lights, each block's place from its contacts, and whether one is grasped."""
+    state = logical_state(info)
+    for name, (_, _, where) in blocks.items():
+        state[name.split("_")[1] + "_block"] = where
+    state["grasped"] = int(any(where == "grasped" for _, _, where in blocks.values()))
+    return state
+
+
+def can_do(task, state):
+    """Whether `task`'s condition holds in `state`, as CALVIN's task conditions
+    (calvin_agent's multistep_sequences) put them."""
+    if task in TASK_RULES:
+        return not state["grasped"] and all(state[k] == v for k, v in TASK_RULES[task][0].items())
+    if task.startswith(("push_", "rotate_")) or (task.startswith("lift_") and task.endswith("_table")):
+        return not state["grasped"] and state[task.split("_")[1] + "_block"] == "table"
+    if task.startswith("lift_") and task.endswith("_slider"):
+        where = state[task.split("_")[1] + "_block"]
+        return not state["grasped"] and (where, state["slider"]) in (("slider_left", "right"), ("slider_right", "left"))
+    if task == "place_in_slider":
+        return bool(state["grasped"])
+    if task == "place_in_drawer":
+        return bool(state["grasped"]) and state["drawer"] == "open"
+    if task == "stack_block":
+        return bool(state["grasped"]) and any(state[c + "_block"] == "table" for c in COLORS)
+    raise CollectError(f"no condition for task `{task}`")
+
+
+def task_list(spec):
+    """`articulated`, `all` (every task the expert does) or a comma-separated list of them."""
+    if spec == "articulated":
+        return list(ARTICULATED)
+    if spec == "all":
+        return ARTICULATED + BLOCKS
+    tasks = spec.split(",")
+    unknown = [t for t in tasks if t not in ARTICULATED + BLOCKS]
+    if unknown:
+        raise CollectError(f"--tasks: the expert has no plan for {unknown}; it does {ARTICULATED + BLOCKS}")
+    return tasks
+
+
 class Recorder:
     """A calvin_env scene, CALVIN's oracle and the expert; records chains of play."""
 
@@ -492,18 +682,19 @@ class Recorder:
         frames, segments = [], []
         previous = None
         for _ in range(length):
-            state = logical_state(self.env.get_info())
-            feasible = [t for t in self.tasks if all(state[k] == v for k, v in TASK_RULES[t][0].items()) and t != previous]
+            state = scene_state(self.env.get_info(), expert.blocks())
+            feasible = [t for t in self.tasks if t != previous and can_do(t, state)]
             if not feasible:
                 break
             task = feasible[rng.integers(len(feasible))]
             start_frame, start_info = len(frames), self.env.get_info()
-            for target, gripper, tolerance, max_steps in expert.plan(task, obs["robot_obs"][:3]):
+            for target, gripper, tolerance, max_steps, target_orn in expert.plan(task, obs["robot_obs"][:3]):
                 for _ in range(max_steps):
                     tcp, orn = obs["robot_obs"][:3], obs["robot_obs"][3:6]
-                    if np.linalg.norm(target - tcp) < tolerance:
+                    turned = target_orn is None or np.abs(wrap(target_orn - orn)).max() < 0.05
+                    if target is not None and np.linalg.norm(target - tcp) < tolerance and turned:
                         break
-                    rel = expert.action(tcp, orn, target, gripper)
+                    rel = expert.action(tcp, orn, target, gripper, target_orn)
                     frame = self.frame(obs)
                     obs, _, _, _ = self.env.step(rel)
                     robot = self.env.robot
@@ -557,14 +748,14 @@ def cmd_collect(args):
 
     writer = SplitWriter(args.out, load_phrasings(Path(args.calvin_root).expanduser() / "calvin_models/conf/annotations/new_playtable.yaml"), seed=args.seed)
     first_chain = writer.state["chains"]
-    if writer.state.get("config") not in (None, vars_config(args)):
+    if not same_config(writer.state.get("config"), vars_config(args)):
         raise CollectError(f"{writer.state_path}: field `config` is {writer.state['config']}: this folder was collected with other settings ({vars_config(args)})")
     writer.state["config"] = vars_config(args)
     todo = range(first_chain, args.chains)
     if first_chain:
         print(f"{args.out}: {first_chain} chains there, going on at episode {writer.next_id}", file=sys.stderr)
     init = {k: getattr(args, k) for k in ("calvin_root", "calvin_env_root", "scene", "egl", "noise")}
-    init["tasks"] = args.tasks.split(",") if args.tasks != "articulated" else ARTICULATED
+    init["tasks"] = task_list(args.tasks)
     jobs = [(chain_seed(args.seed, args.scene, k), args.chain_length) for k in todo]
     start = time.time()
     if args.workers > 1:
@@ -587,11 +778,23 @@ def cmd_collect(args):
 
 
 def vars_config(args):
-    return {"scene": args.scene, "seed": args.seed, "chain_length": args.chain_length, "noise": args.noise, "tasks": args.tasks}
+    """The settings a folder's chains depend on; `tasks` as the list it names, so a folder
+    never takes chains of another task set under the same name."""
+    return {"scene": args.scene, "seed": args.seed, "chain_length": args.chain_length, "noise": args.noise, "tasks": task_list(args.tasks)}
+
+
+def same_config(stored, config):
+    """Whether a folder's stored settings are `config` (a task set stored by name is compared
+    as the list it names)."""
+    if stored is None:
+        return True
+    if isinstance(stored.get("tasks"), str):
+        stored = dict(stored, tasks=task_list(stored["tasks"]))
+    return stored == config
 
 
 def cmd_record(args):
-    rec = Recorder(args.calvin_root, args.calvin_env_root, args.scene, args.egl, ARTICULATED, args.noise)
+    rec = Recorder(args.calvin_root, args.calvin_env_root, args.scene, args.egl, task_list(args.tasks), args.noise)
     frames, segments, meta = rec.chain(chain_seed(args.seed, args.scene, 0), args.chain_length)
     if args.max_steps:
         # a short recording (the CI fixture): the accepted attempts that end before
@@ -628,15 +831,17 @@ def main():
         c.add_argument("--noise", type=float, default=0.004, help="way-point noise (m)")
         c.add_argument("--egl", action="store_true", help="render with EGL (closer to the dataset's OpenGL frames, slower on a CPU)")
         c.add_argument("--out", required=True)
+        c.add_argument("--tasks", default="articulated", help="`articulated` (the 8 of the slider, drawer, button and switch), `all` (also the block tasks) or a comma-separated task list")
         if name == "collect":
             c.add_argument("--chains", type=int, required=True, help="chains in the folder when done")
             c.add_argument("--workers", type=int, default=1, help="env processes (one per core)")
-            c.add_argument("--tasks", default="articulated", help="`articulated` or a comma-separated task list")
             c.add_argument("--keep-recordings", default=None, help="also save each chain as a recording in this folder")
         else:
             c.add_argument("--max-steps", type=int, default=0, help="keep only the segments that end before this step")
     args = ap.parse_args()
     try:
+        if args.cmd != "write":
+            task_list(args.tasks)
         if args.cmd == "write":
             cmd_write(args)
         elif not args.calvin_root:

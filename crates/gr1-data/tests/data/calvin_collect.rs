@@ -221,3 +221,64 @@ np.savez(d + '/nan.npz', **dict(r, rel_actions=nan))
         assert!(!out_dir.join("ep_start_end_ids.npy").exists());
     }
 }
+
+/// The expert's task conditions, as CALVIN's task conditions put them (calvin_agent's
+/// multistep_sequences), and where a block is read from its contacts: no calvin_env needed.
+const CONDITIONS_CHECK: &str = r#"
+import sys
+sys.path.insert(0, sys.argv[1])
+import numpy as np
+import calvin_collect as cc
+base = {'slider': 'right', 'drawer': 'closed', 'lightbulb': 0, 'led': 0,
+        'red_block': 'table', 'blue_block': 'slider_left', 'pink_block': 'slider_right', 'grasped': 0}
+def can(task, **change):
+    return cc.can_do(task, dict(base, **change))
+assert can('push_red_block_left') and can('rotate_red_block_right') and can('lift_red_block_table')
+assert not can('push_blue_block_left') and not can('lift_blue_block_table')
+# a block in the cabinet is lifted from the half the door leaves open
+assert can('lift_blue_block_slider') and not can('lift_pink_block_slider')
+assert can('lift_pink_block_slider', slider='left') and not can('lift_blue_block_slider', slider='left')
+# holding a block: only putting it somewhere
+held = dict(red_block='grasped', grasped=1)
+assert can('place_in_slider', **held) and not can('place_in_drawer', **held)
+assert can('place_in_drawer', drawer='open', **held)
+assert not can('stack_block', **held) and can('stack_block', blue_block='table', **held)
+for t in cc.ARTICULATED + ['push_blue_block_left', 'lift_blue_block_slider']:
+    assert not can(t, **held) or t in ('place_in_slider',), t
+assert can('open_drawer') and not can('close_drawer') and can('turn_on_led') and not can('turn_off_led')
+assert cc.task_list('all') == cc.ARTICULATED + cc.BLOCKS and len(cc.BLOCKS) == 21
+try:
+    cc.task_list('open_drawer,unstack_block')
+    raise SystemExit('unstack_block was taken')
+except cc.CollectError as e:
+    assert "['unstack_block']" in str(e), e
+# where a block is, from PyBullet's contact tuples (c[2]: the other body, c[4]: its link)
+table, robot, links = 5, 1, {'plank_link': 6, 'drawer_link': 3}
+info = {'robot_info': {'uid': robot}}
+def where(contacts, pos, others=()):
+    objects = {'block_red': {'uid': 2, 'contacts': [], 'current_pos': pos}}
+    for i, p in enumerate(others):
+        objects[f'other{i}'] = {'uid': 3 + i, 'current_pos': p}
+    o = {'uid': 2, 'contacts': [(0, 2, b, -1, l) for b, l in contacts]}
+    return cc.block_state(o, np.array(pos), objects, info, table, links)
+assert where([(table, -1)], [0.05, -0.12, 0.46]) == 'table'
+assert where([(robot, 9), (robot, 11)], [0.05, -0.12, 0.56]) == 'grasped'
+assert where([(robot, 9), (table, -1)], [0.05, -0.12, 0.46]) == 'table'
+assert where([(table, 6)], [-0.24, 0.09, 0.46]) == 'slider_left'
+assert where([(table, 6)], [0.07, 0.09, 0.46]) == 'slider_right'
+assert where([(table, 3)], [0.2, -0.2, 0.36]) == 'drawer'
+assert where([(3, -1)], [0.05, -0.12, 0.50], [[0.05, -0.12, 0.46]]) == 'stacked_top'
+assert where([(3, -1), (table, -1)], [0.05, -0.12, 0.46], [[0.05, -0.12, 0.50]]) == 'stacked_bottom'
+assert where([(table, -1), (3, -1)], [0.05, -0.12, 0.46], [[0.10, -0.12, 0.46]]) == 'table'
+assert where([], [0.05, -0.12, 0.30]) == 'moving'
+print('ok')
+"#;
+
+#[test]
+fn the_block_task_conditions_follow_calvins_and_a_block_is_placed_by_its_contacts() {
+    let Some(py) = gr1_testkit::python_with(&["numpy"]) else {
+        return;
+    };
+    let scripts = gr1_testkit::repo_root().join("scripts");
+    assert_eq!(python(&py, CONDITIONS_CHECK, &[&scripts]).trim(), "ok");
+}
