@@ -995,6 +995,18 @@ fn demo_refuses_a_malformed_trunk() {
         ]);
         assert!(!ok && text.contains(expected), "{t}: {text}");
     }
+    let (ok, text) = gr1(&[
+        "demo",
+        "--quick",
+        "--out",
+        out.to_str().unwrap(),
+        "--videos",
+        "0",
+    ]);
+    assert!(
+        !ok && text.contains("--videos 0: pre-training needs at least one video"),
+        "{text}"
+    );
     assert!(!out.exists());
 }
 

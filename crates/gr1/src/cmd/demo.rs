@@ -50,6 +50,9 @@ pub struct Args {
     /// Pre-training steps.
     #[arg(long)]
     pretrain_steps: Option<u64>,
+    /// Pre-training videos to render (each cut into several clips; 500 by default).
+    #[arg(long)]
+    videos: Option<usize>,
     /// Training episodes to generate.
     #[arg(long)]
     episodes: Option<usize>,
@@ -293,6 +296,10 @@ fn apply_sizes(args: &Args, cfg: &mut DemoConfig) -> Result<()> {
     }
     if let Some(v) = args.episodes {
         cfg.episodes = v
+    }
+    if let Some(v) = args.videos {
+        anyhow::ensure!(v > 0, "--videos 0: pre-training needs at least one video");
+        cfg.videos = v
     }
     if let Some(v) = args.encoder_steps {
         cfg.encoder_steps = v
