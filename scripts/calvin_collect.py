@@ -379,25 +379,19 @@ class Expert:
                 (at + 0.15 * way / abs(way[0]), CLOSED, 0.01, 50),  # the block goes 13 cm or more in x
                 (at + 0.15 * way / abs(way[0]) + 0.08 * up, CLOSED, 0.02, 30),
             ]
-        if task.startswith("rotate_"):
+        if task.startswith(("rotate_", "lift_")) and not task.endswith("_slider"):
+            # grasped from above, the fingers across the block's narrow side
             orn = self.grasp_orn(yaw)
+            grasp = [(j(pos + 0.10 * up), OPEN, 0.01, 60, orn), (pos + 0.005 * up, OPEN, 0.008, 40, orn), (None, CLOSED, 0, 8, orn)]
+        if task.startswith("rotate_"):
             turned = orn + np.array([0, 0, 1.4 if task.endswith("_left") else -1.4])
-            return [
-                (j(pos + 0.10 * up), OPEN, 0.01, 60, orn),
-                (pos + 0.005 * up, OPEN, 0.008, 40, orn),
-                (None, CLOSED, 0, 8, orn),
+            return grasp + [
                 (pos + 0.015 * up, CLOSED, 0.02, 60, turned),
                 (None, OPEN, 0, 8, turned),
                 (pos + 0.10 * up, OPEN, 0.02, 30, turned),
             ]
         if task.startswith("lift_") and task.endswith("_table"):
-            orn = self.grasp_orn(yaw)
-            return [
-                (j(pos + 0.10 * up), OPEN, 0.01, 60, orn),
-                (pos + 0.005 * up, OPEN, 0.008, 40, orn),
-                (None, CLOSED, 0, 8, orn),
-                (pos + 0.12 * up, CLOSED, 0.01, 40, orn),
-            ]
+            return grasp + [(pos + 0.12 * up, CLOSED, 0.01, 40, orn)]
         if task.startswith("lift_"):  # from the slider cabinet: in from the front, tilted forward
             orn = self.grasp_orn(yaw) + np.array([0, SLIDER_PITCH, 0])
             front = pos + np.array([0, -0.11, 0.01])
@@ -566,7 +560,7 @@ def logical_state(info):
 # The two places of the slider cabinet (x of get_env_state_for_initial_condition's blocks).
 SLIDER_LEFT_X, SLIDER_RIGHT_X = -0.24, 0.07
 BUTTON_CLEAR_X = 0.12  # a block left of this, pushed 10 cm left, would hit the button
-SLIDER_PITCH = float(os.environ.get("PITCH", "-0.5"))  # tilted forward, into the cabinet
+SLIDER_PITCH = -0.5  # the gripper tilted forward (rad), into the cabinet
 
 
 def block_state(o, pos, objects, info, table, links):
@@ -576,14 +570,14 @@ def block_state(o, pos, objects, info, table, links):
     robot = info["robot_info"]["uid"]
     touching = {(c[2], c[4]) for c in o["contacts"]}
     bodies = {b for b, _ in touching}
-    others = {n: np.array(v["current_pos"]) for n, v in objects.items() if v["uid"] in bodies and v["uid"] != o["uid"]}
+    others = [np.array(v["current_pos"]) for v in objects.values() if v["uid"] in bodies and v["uid"] != o["uid"]]
     if bodies == {robot}:
         return "grasped"
     if (table, links["plank_link"]) in touching:
         return "slider_left" if pos[0] < (SLIDER_LEFT_X + SLIDER_RIGHT_X) / 2 else "slider_right"
     if (table, links["drawer_link"]) in touching:
         return "drawer"
-    for other in others.values():
+    for other in others:
         if abs(other[2] - pos[2]) > 0.03:
             return "stacked_top" if pos[2] > other[2] else "stacked_bottom"
     if (table, -1) in touching:
