@@ -977,36 +977,38 @@ fn demo_refuses_a_data_fraction_outside_0_to_1() {
 fn demo_refuses_a_malformed_trunk() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("d");
-    for (t, expected) in [
-        ("128", "--trunk 128: expected WIDTHxLAYERS, e.g. 128x6"),
+    for (flag, value, expected) in [
         (
+            "--trunk",
+            "128",
+            "--trunk 128: expected WIDTHxLAYERS, e.g. 128x6",
+        ),
+        (
+            "--trunk",
             "100x3",
             "--trunk 100x3: the width 100 must be a multiple of 16",
         ),
-        ("128x0", "--trunk 128x0: 0 layers, expected 1 to 24"),
+        (
+            "--trunk",
+            "128x0",
+            "--trunk 128x0: 0 layers, expected 1 to 24",
+        ),
+        (
+            "--videos",
+            "0",
+            "--videos 0: pre-training needs at least one video",
+        ),
     ] {
         let (ok, text) = gr1(&[
             "demo",
             "--quick",
             "--out",
             out.to_str().unwrap(),
-            "--trunk",
-            t,
+            flag,
+            value,
         ]);
-        assert!(!ok && text.contains(expected), "{t}: {text}");
+        assert!(!ok && text.contains(expected), "{flag} {value}: {text}");
     }
-    let (ok, text) = gr1(&[
-        "demo",
-        "--quick",
-        "--out",
-        out.to_str().unwrap(),
-        "--videos",
-        "0",
-    ]);
-    assert!(
-        !ok && text.contains("--videos 0: pre-training needs at least one video"),
-        "{text}"
-    );
     assert!(!out.exists());
 }
 
